@@ -1,0 +1,273 @@
+"""Parametric policies of the paper: the Gibbs RBF policy and the acrobot's RBF/LQR switch.
+
+As for the plants, the per-step maths lives in ``@njit`` functions shared by
+the batch kernels, the ROS controller node and (through ``.py_func``) the
+plain-Python reference; the classes hold configuration (centres, widths,
+parameter bounds) and validate parameter vectors.
+"""
+
+import math
+
+import numpy as np
+import scipy.linalg
+from numba import njit
+
+from .plants import (ACRO_DT, ACRO_GRAVITY, ACRO_I1, ACRO_I2, ACRO_L1, ACRO_LC1, ACRO_LC2, ACRO_M1,
+                     ACRO_M2, ACRO_MAX_TORQUE, CAR_V_MAX, CAR_X_MAX, CAR_X_MIN, acrobot_in_goal)
+
+
+def check_parameters(params, size, what="policy"):
+    """Return ``params`` as a float64 vector, or raise ``ValueError`` naming the problem."""
+    try:
+        p = np.asarray(params, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} parameters are not numbers: {exc}") from None
+    if p.ndim != 1 or p.size != size:
+        raise ValueError(f"{what} expects {size} parameters, got shape {p.shape}")
+    bad = np.flatnonzero(~np.isfinite(p))
+    if bad.size:
+        raise ValueError(f"{what} parameters must be finite; index {int(bad[0])} is {p[bad[0]]}")
+    return p
+
+
+def _grid_axis(values, name):
+    axis = np.asarray(values, dtype=np.float64)
+    if axis.ndim != 1 or axis.size < 1 or not np.all(np.isfinite(axis)):
+        raise ValueError(f"{name} must be a non-empty list of finite numbers, got {values!r}")
+    return axis
+
+
+def _positive(value, name):
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return value
+
+
+# --------------------------------------------------------------------------
+# Gibbs (softmax) RBF policy over three actions
+# --------------------------------------------------------------------------
+@njit(cache=True)
+def gibbs_rbf_action(params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, u, scratch):
+    """Draw an action in {-1, 0, +1} from the Gibbs RBF policy (paper 3.1, 3.2).
+
+    The state is first scaled, s_k <- (s_k - low[k]) / span[k]. For action i,
+    logit_i = c_i + sum_j a_ij phi_j with phi_j = exp(-|s - mu_j|^2 / (2 sigma^2))
+    over the grid ``centres0 x centres1`` (first axis outer), computed as a
+    product of per-axis exponentials. Layout: ``params[i * (1 + n) ]`` is c_i,
+    the next n entries a_ij. P = softmax(logits) with the maximum subtracted
+    (logits reach several hundred). With u in [0, 1): a = -1 if u <= P0,
+    0 if u <= P0 + P1, else +1. ``scratch`` holds >= len(centres1) floats.
+    """
+    x0 = (s0 - low[0]) / span[0]
+    x1 = (s1 - low[1]) / span[1]
+    n0 = centres0.shape[0]
+    n1 = centres1.shape[0]
+    for k in range(n1):
+        d = x1 - centres1[k]
+        scratch[k] = math.exp(-d * d * inv_two_sigma_sq)
+    stride = 1 + n0 * n1
+    l0 = params[0]
+    l1 = params[stride]
+    l2 = params[2 * stride]
+    j = 1
+    for a in range(n0):
+        d = x0 - centres0[a]
+        e0 = math.exp(-d * d * inv_two_sigma_sq)
+        for k in range(n1):
+            phi = e0 * scratch[k]
+            l0 += params[j] * phi
+            l1 += params[stride + j] * phi
+            l2 += params[2 * stride + j] * phi
+            j += 1
+    top = max(l0, max(l1, l2))
+    e0 = math.exp(l0 - top)
+    e1 = math.exp(l1 - top)
+    e2 = math.exp(l2 - top)
+    total = e0 + e1 + e2
+    p0 = e0 / total
+    if u <= p0:
+        return -1
+    if u <= p0 + e1 / total:
+        return 0
+    return 1
+
+
+class GibbsRBFPolicy:
+    """Softmax over three actions of RBF networks with a constant each (30 parameters by default).
+
+    ``centres`` is a pair of per-axis centre lists (grid, first axis outer),
+    ``sigma`` the common width, and the RBFs see the state scaled by
+    ``(s - state_low) / state_span``. ``bounds`` is the box in which the swarm
+    draws and confines parameters.
+    """
+
+    n_actions = 3
+
+    def __init__(self, centres, sigma, state_low=(0.0, 0.0), state_span=(1.0, 1.0), bounds=(-100.0, 100.0)):
+        self.centres = tuple(_grid_axis(c, f"centres[{k}]") for k, c in enumerate(centres))
+        if len(self.centres) != 2:
+            raise ValueError(f"GibbsRBFPolicy needs centres for 2 state axes, got {len(self.centres)}")
+        self.sigma = _positive(sigma, "sigma")
+        self.inv_two_sigma_sq = 1.0 / (2.0 * self.sigma ** 2)
+        self.state_low = _grid_axis(state_low, "state_low")
+        self.state_span = np.array([_positive(s, "state_span") for s in state_span])
+        self.bounds = _check_bounds(bounds)
+        self.n_parameters = self.n_actions * (1 + self.centres[0].size * self.centres[1].size)
+        self._scratch = np.empty(self.centres[1].size)
+
+    @classmethod
+    def for_pendulum(cls, centres=((-math.pi / 4, 0.0, math.pi / 4), (-1.0, 0.0, 1.0)), sigma=1.0,
+                     bounds=(-100.0, 100.0)):
+        """Paper 3.1: 3 x 3 centres on the raw (theta, theta_dot), sigma = 1."""
+        return cls(centres, sigma, bounds=bounds)
+
+    @classmethod
+    def for_mountain_car(cls, centres=((0.0, 0.5, 1.0), (0.0, 0.5, 1.0)), sigma=0.3, bounds=(-100.0, 100.0)):
+        """Paper 3.2: 3 x 3 centres on the state scaled to [0, 1], sigma = 0.3."""
+        return cls(centres, sigma, state_low=(CAR_X_MIN, -CAR_V_MAX),
+                   state_span=(CAR_X_MAX - CAR_X_MIN, 2 * CAR_V_MAX), bounds=bounds)
+
+    def action(self, params, state, u):
+        """The action in {-1, 0, 1} for ``state`` and toss ``u`` in [0, 1)."""
+        return int(gibbs_rbf_action(params, float(state[0]), float(state[1]), self.centres[0], self.centres[1],
+                                    self.inv_two_sigma_sq, self.state_low, self.state_span, float(u),
+                                    self._scratch))
+
+
+# --------------------------------------------------------------------------
+# Acrobot: tanh RBF swing-up, LQR inside the goal box
+# --------------------------------------------------------------------------
+@njit(cache=True)
+def acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch):
+    """Torque in [-2, 2] N m for the pre-step state (paper equation 6, corrected).
+
+    Inside the goal box: tau = clip(-K . (th1 - pi/2, th2, th1_dot, th2_dot), -2, 2).
+    Elsewhere: tau = 2 tanh(p0 + sum_j p_j exp(-sin^2(th1 - m1)/(2 s1^2)
+    - sin^2(th2 - m2)/(2 s2^2) - (th1_dot - m3)^2/(2 s3^2) - (th2_dot - m4)^2/(2 s4^2)))
+    over the grid m1 x m2 x m3 x m4 (m1 outer), as a product of per-axis
+    exponentials. ``inv_two_s_sq[k]`` is 1 / (2 s_k^2); ``scratch`` holds
+    len(m2) + len(m3) + len(m4) floats.
+    """
+    if acrobot_in_goal(th1, th2, dth1, dth2):
+        u = -(gain[0] * (th1 - 0.5 * math.pi) + gain[1] * th2 + gain[2] * dth1 + gain[3] * dth2)
+        return min(max(u, -ACRO_MAX_TORQUE), ACRO_MAX_TORQUE)
+    n2 = m2.shape[0]
+    n3 = m3.shape[0]
+    n4 = m4.shape[0]
+    for k in range(n2):
+        s = math.sin(th2 - m2[k])
+        scratch[k] = math.exp(-s * s * inv_two_s_sq[1])
+    for k in range(n3):
+        d = dth1 - m3[k]
+        scratch[n2 + k] = math.exp(-d * d * inv_two_s_sq[2])
+    for k in range(n4):
+        d = dth2 - m4[k]
+        scratch[n2 + n3 + k] = math.exp(-d * d * inv_two_s_sq[3])
+    acc = params[0]
+    j = 1
+    for a in range(m1.shape[0]):
+        s = math.sin(th1 - m1[a])
+        e1 = math.exp(-s * s * inv_two_s_sq[0])
+        for b in range(n2):
+            e12 = e1 * scratch[b]
+            for c in range(n3):
+                e123 = e12 * scratch[n2 + c]
+                inner = 0.0
+                for d in range(n4):
+                    inner += params[j + d] * scratch[n2 + n3 + d]
+                acc += e123 * inner
+                j += n4
+    return ACRO_MAX_TORQUE * math.tanh(acc)
+
+
+def acrobot_linearisation():
+    """(A, B) of the continuous acrobot linearised about upright at rest.
+
+    State (th1 - pi/2, th2, th1_dot, th2_dot). At th1 = pi/2, th2 = 0:
+    q_ddot = D^-1 (-dphi/dq dq + (0, tau)), with D the inertia matrix and
+    dphi/dq the gravity Jacobian; gives A[2:, :2] = [[12.6, -12.6], [-16.8, 46.2]]
+    and B = (0, 0, -30/7, 96/7) for the paper's constants.
+    """
+    d11 = ACRO_M1 * ACRO_LC1 ** 2 + ACRO_M2 * (ACRO_L1 ** 2 + ACRO_LC2 ** 2 + 2 * ACRO_L1 * ACRO_LC2) + ACRO_I1 + ACRO_I2
+    d12 = ACRO_M2 * (ACRO_LC2 ** 2 + ACRO_L1 * ACRO_LC2) + ACRO_I2
+    d22 = ACRO_M2 * ACRO_LC2 ** 2 + ACRO_I2
+    inertia_inv = np.linalg.inv(np.array([[d11, d12], [d12, d22]]))
+    # d(phi)/dq at upright: sin(pi/2) = 1 and cos terms vanish.
+    g1 = (ACRO_M1 * ACRO_LC1 + ACRO_M2 * ACRO_L1) * ACRO_GRAVITY
+    g2 = ACRO_M2 * ACRO_LC2 * ACRO_GRAVITY
+    dphi = -np.array([[g1 + g2, g2], [g2, g2]])
+    a = np.zeros((4, 4))
+    a[0, 2] = a[1, 3] = 1.0
+    a[2:, :2] = inertia_inv @ (-dphi)
+    b = np.zeros((4, 1))
+    b[2:, 0] = inertia_inv @ np.array([0.0, 1.0])
+    return a, b
+
+
+def lqrd_gain(a, b, q, r, dt):
+    """Discrete LQR gain K (u = -K x) for a continuous plant sampled with zero-order hold.
+
+    As MATLAB's ``lqrd``: the discrete plant is the ZOH map and the discrete
+    cost is the continuous cost integrated over one sample, which adds a
+    state-input cross term N. Van Loan's block exponential gives
+    [[Qd, N], [N', Rd]] exactly; then the discrete Riccati equation.
+    """
+    n, m = b.shape
+    az = np.zeros((n + m, n + m))
+    az[:n, :n] = a
+    az[:n, n:] = b
+    cost = scipy.linalg.block_diag(q, r)
+    van_loan = np.block([[-az.T, cost], [np.zeros_like(az), az]]) * dt
+    e = scipy.linalg.expm(van_loan)
+    phi = e[n + m:, n + m:]
+    w = phi.T @ e[:n + m, n + m:]
+    ad, bd = phi[:n, :n], phi[:n, n:]
+    qd, nd, rd = w[:n, :n], w[:n, n:], w[n:, n:]
+    p = scipy.linalg.solve_discrete_are(ad, bd, qd, rd, s=nd)
+    return np.linalg.solve(rd + bd.T @ p @ bd, bd.T @ p @ ad + nd.T)
+
+
+class AcrobotRBFLQRPolicy:
+    """The acrobot controller: 2 tanh(RBF) swing-up, LQR inside the goal box (paper 3.3).
+
+    Defaults are the authors' code: angle centres linspace(-pi/4, 3pi/4, 4),
+    velocity centres linspace(-9, 9, 4), widths (0.25, 0.25, 2.25, 2.25),
+    257 parameters (bias first), parameters in [-300, 300]. The paper's text
+    (centres up to 5pi/4, velocity widths 4.5) is available through the
+    arguments. The LQR gain is computed with :func:`lqrd_gain` (Q = I, R = 1,
+    dt = 0.01 s) unless ``gain`` is given.
+    """
+
+    def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0), gain=None):
+        if centres is None:
+            angles = np.linspace(-math.pi / 4, 3 * math.pi / 4, 4)
+            speeds = np.linspace(-9.0, 9.0, 4)
+            centres = (angles, angles, speeds, speeds)
+        self.centres = tuple(_grid_axis(c, f"centres[{k}]") for k, c in enumerate(centres))
+        if len(self.centres) != 4:
+            raise ValueError(f"AcrobotRBFLQRPolicy needs centres for 4 state axes, got {len(self.centres)}")
+        if len(widths) != 4:
+            raise ValueError(f"AcrobotRBFLQRPolicy needs 4 widths, got {len(widths)}")
+        self.widths = np.array([_positive(w, f"widths[{k}]") for k, w in enumerate(widths)])
+        self.inv_two_s_sq = 1.0 / (2.0 * self.widths ** 2)
+        self.bounds = _check_bounds(bounds)
+        if gain is None:
+            a, b = acrobot_linearisation()
+            gain = lqrd_gain(a, b, np.eye(4), np.eye(1), ACRO_DT)
+        self.gain = check_parameters(np.ravel(gain), 4, "LQR gain")
+        self.n_parameters = 1 + int(np.prod([c.size for c in self.centres]))
+        self._scratch = np.empty(sum(c.size for c in self.centres[1:]))
+
+    def torque(self, params, state):
+        """Torque in N m for the 4-component ``state``."""
+        c = self.centres
+        return float(acrobot_torque(params, float(state[0]), float(state[1]), float(state[2]), float(state[3]),
+                                    c[0], c[1], c[2], c[3], self.inv_two_s_sq, self.gain, self._scratch))
+
+
+def _check_bounds(bounds):
+    lower, upper = (float(v) for v in bounds)
+    if not (math.isfinite(lower) and math.isfinite(upper) and lower < upper):
+        raise ValueError(f"parameter bounds must be finite with lower < upper, got {bounds!r}")
+    return lower, upper

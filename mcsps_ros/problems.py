@@ -1,0 +1,275 @@
+"""Benchmarks as optimisation problems: plant + policy + fitness + metric.
+
+``make_problem(name, **options)`` builds one of ``"pendulum"``,
+``"mountain_car"`` and ``"acrobot"``. A :class:`Problem` runs batches of
+episodes through the compiled kernels (:meth:`Problem.rollout`), turns them
+into the Monte-Carlo fitness of equation (4) (:meth:`Problem.fitness`) and
+into the paper's reported metric (:meth:`Problem.metric`), and can replay
+one episode step by step in plain Python (:meth:`Problem.reference_episode`),
+which is how the tests check the kernels.
+"""
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from . import plants, policies
+from .rng import PURPOSE_ACTION, PURPOSE_NOISE, uniform01
+from .rollout import MOUNTAIN_CAR_ID, PENDULUM_ID, acrobot_batch, gibbs_batch
+
+PENDULUM_FITNESS_MODES = ("per_step", "sum")
+
+
+@dataclass
+class Rollouts:
+    """Result of a batch: arrays of shape (P, M) and, if recorded, per-step arrays.
+
+    ``states[p, m, t]`` for t = 0..steps[p, m] (start first; rows past the
+    end are zero), ``applied[p, m, t]`` and ``rewards[p, m, t]`` for
+    t < steps[p, m].
+    """
+
+    totals: np.ndarray
+    steps: np.ndarray
+    states: Optional[np.ndarray] = None
+    applied: Optional[np.ndarray] = None
+    rewards: Optional[np.ndarray] = None
+
+
+class Problem:
+    """Base class; see :func:`make_problem`."""
+
+    name = ""
+    metric_name = ""
+
+    def __init__(self, plant, policy):
+        self.plant = plant
+        self.policy = policy
+        self.max_steps = plant.max_steps
+        self.noisy = plant.noisy
+        self.n_parameters = policy.n_parameters
+        self.bounds = policy.bounds
+
+    def check_parameters(self, params):
+        """``params`` as a (P, D) float64 array; ``ValueError`` on a wrong length or non-finite entry."""
+        p = np.asarray(params, dtype=np.float64)
+        if p.ndim == 1:
+            p = p[None, :]
+        if p.ndim != 2:
+            raise ValueError(f"{self.name}: parameters must be a vector or a (P, D) array, got shape {p.shape}")
+        for row in p:
+            policies.check_parameters(row, self.n_parameters, f"{self.name} policy")
+        return np.ascontiguousarray(p)
+
+    def rollout(self, params, episodes, key, record=False, starts=None):
+        """Run episode ``episodes[p, m]`` with policy ``params[p]`` under rollout ``key``."""
+        raise NotImplementedError
+
+    def trajectory_fitness(self, rollouts):
+        """Per-trajectory fitness, shape (P, M)."""
+        return rollouts.totals
+
+    def fitness(self, rollouts):
+        """Equation (4): the mean over the M trajectories of each policy, shape (P,)."""
+        return self.trajectory_fitness(rollouts).mean(axis=1)
+
+    def trajectory_metric(self, rollouts):
+        """The paper's reported quantity per trajectory, shape (P, M)."""
+        return rollouts.steps.astype(np.float64)
+
+    def metric(self, rollouts):
+        """Mean reported metric per policy, shape (P,)."""
+        return self.trajectory_metric(rollouts).mean(axis=1)
+
+    def _buffers(self, n_episodes, record):
+        dim = len(self.plant.state_names)
+        rows = n_episodes if record else 1
+        steps = self.max_steps if record else 1
+        return (np.zeros((rows, steps + 1, dim)), np.zeros((rows, steps)), np.zeros((rows, steps)))
+
+    @staticmethod
+    def _episodes(episodes, n_policies):
+        e = np.asarray(episodes)
+        if e.ndim == 1:
+            e = e[None, :]
+        if e.ndim != 2 or e.shape[0] != n_policies or e.shape[1] < 1:
+            raise ValueError(f"episodes must have shape ({n_policies}, M >= 1), got {e.shape}")
+        if np.any(e < 0):
+            raise ValueError("episode indices must be non-negative")
+        return np.ascontiguousarray(e, dtype=np.int64)
+
+
+class _GibbsProblem(Problem):
+    plant_id = -1
+
+    def rollout(self, params, episodes, key, record=False, starts=None):
+        params = self.check_parameters(params)
+        episodes = self._episodes(episodes, params.shape[0])
+        n = episodes.size
+        if starts is None:
+            starts = np.zeros((0, 2))
+        else:
+            starts = np.ascontiguousarray(starts, dtype=np.float64)
+            if starts.shape != (n, 2) or not np.all(np.isfinite(starts)):
+                raise ValueError(f"starts must be a finite ({n}, 2) array, got shape {starts.shape}")
+        totals = np.zeros(episodes.shape)
+        steps = np.zeros(episodes.shape, dtype=np.int64)
+        states, applied, rewards = self._buffers(n, record)
+        pol = self.policy
+        gibbs_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1], pol.inv_two_sigma_sq,
+                    pol.state_low, pol.state_span, np.uint64(key), self.max_steps, record, totals, steps, states,
+                    applied, rewards)
+        return _result(totals, steps, states, applied, rewards, record)
+
+    def reference_episode(self, params, key, episode, start=None):
+        """Plain-Python replay of one episode with the ``.py_func`` of every compiled piece.
+
+        Returns ``(states (T+1, 2), applied (T,), rewards (T,))``.
+        """
+        params = self.check_parameters(params)[0]
+        pol = self.policy
+        init = (plants.pendulum_initial_state if self.plant_id == PENDULUM_ID
+                else plants.mountain_car_initial_state)
+        with np.errstate(over="ignore"):
+            s = init.py_func(key, episode) if start is None else tuple(start)
+            states, applied, rewards = [s], [], []
+            scratch = np.empty(pol.centres[1].size)
+            for t in range(self.max_steps):
+                u = uniform01.py_func(key, episode, t, PURPOSE_ACTION)
+                a = policies.gibbs_rbf_action.py_func(params, s[0], s[1], pol.centres[0], pol.centres[1],
+                                                      pol.inv_two_sigma_sq, pol.state_low, pol.state_span, u,
+                                                      scratch)
+                if self.plant_id == PENDULUM_ID:
+                    f = plants.pendulum_force.py_func(a, uniform01.py_func(key, episode, t, PURPOSE_NOISE))
+                    *s, r, done = plants.pendulum_step.py_func(s[0], s[1], f)
+                else:
+                    f = plants.CAR_THRUST * a
+                    *s, r, done = plants.mountain_car_step.py_func(s[0], s[1], a)
+                states.append(tuple(s))
+                applied.append(f)
+                rewards.append(r)
+                if done:
+                    break
+        return np.array(states), np.array(applied), np.array(rewards)
+
+
+class PendulumProblem(_GibbsProblem):
+    """Inverted pendulum with the Gibbs RBF policy on the raw state (30 parameters).
+
+    ``fitness="per_step"`` (default, the authors' code): a trajectory scores
+    (sum of rewards) / (steps), -1/T for a fall at step T, 0 for surviving
+    3000 steps. ``fitness="sum"``: the paper's equation (4), -1 or 0.
+    Metric: balancing steps.
+    """
+
+    name = "pendulum"
+    metric_name = "balancing_steps"
+    plant_id = PENDULUM_ID
+
+    def __init__(self, fitness="per_step", centres=None, sigma=1.0, bounds=(-100.0, 100.0)):
+        if fitness not in PENDULUM_FITNESS_MODES:
+            raise ValueError(f"unknown pendulum fitness {fitness!r}; choose one of {PENDULUM_FITNESS_MODES}")
+        kwargs = {} if centres is None else {"centres": centres}
+        super().__init__(plants.InvertedPendulum(),
+                         policies.GibbsRBFPolicy.for_pendulum(sigma=sigma, bounds=bounds, **kwargs))
+        self.fitness_mode = fitness
+
+    def trajectory_fitness(self, rollouts):
+        if self.fitness_mode == "per_step":
+            return rollouts.totals / rollouts.steps
+        return rollouts.totals
+
+
+class MountainCarProblem(_GibbsProblem):
+    """Mountain car with the Gibbs RBF policy on the state scaled to [0, 1] (30 parameters).
+
+    Fitness: the sum of rewards, -(T - 1) for the goal at step T. Metric: steps to goal.
+    """
+
+    name = "mountain_car"
+    metric_name = "steps_to_goal"
+    plant_id = MOUNTAIN_CAR_ID
+
+    def __init__(self, centres=None, sigma=0.3, bounds=(-100.0, 100.0)):
+        kwargs = {} if centres is None else {"centres": centres}
+        super().__init__(plants.MountainCar(),
+                         policies.GibbsRBFPolicy.for_mountain_car(sigma=sigma, bounds=bounds, **kwargs))
+
+
+class AcrobotProblem(Problem):
+    """Swing-up acrobot with the RBF/LQR controller (257 parameters); deterministic.
+
+    Fitness = metric = steps in the goal box (0..2000). ``episodes`` and
+    ``key`` are accepted for a uniform interface and do not change anything.
+    """
+
+    name = "acrobot"
+    metric_name = "steps_in_goal"
+
+    def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0)):
+        super().__init__(plants.Acrobot(), policies.AcrobotRBFLQRPolicy(centres=centres, widths=widths,
+                                                                         bounds=bounds))
+
+    def rollout(self, params, episodes, key=0, record=False, starts=None):
+        if starts is not None:
+            raise ValueError("acrobot episodes always start at (3pi/2, 0, 0, 0); starts are not supported")
+        params = self.check_parameters(params)
+        episodes = self._episodes(episodes, params.shape[0])
+        n_pol = params.shape[0]
+        totals = np.zeros(n_pol)
+        steps = np.zeros(n_pol, dtype=np.int64)
+        states, applied, rewards = self._buffers(n_pol, record)
+        c = self.policy.centres
+        acrobot_batch(params, c[0], c[1], c[2], c[3], self.policy.inv_two_s_sq, self.policy.gain, self.max_steps,
+                      record, totals, steps, states, applied, rewards)
+        # Deterministic: all M trajectories of a policy are the same one.
+        m = episodes.shape[1]
+        result = _result(totals[:, None], steps[:, None], states, applied, rewards, record)
+        result.totals = np.repeat(result.totals, m, axis=1)
+        result.steps = np.repeat(result.steps, m, axis=1)
+        return result
+
+    def trajectory_metric(self, rollouts):
+        return rollouts.totals
+
+    def reference_episode(self, params, key=0, episode=0, start=None):
+        """Plain-Python replay with ``.py_func``; returns ``(states, applied, rewards)``."""
+        params = self.check_parameters(params)[0]
+        pol = self.policy
+        c = pol.centres
+        s = plants.ACRO_INITIAL_STATE
+        states, applied, rewards = [s], [], []
+        scratch = np.empty(sum(a.size for a in c[1:]))
+        for _ in range(self.max_steps):
+            tau = policies.acrobot_torque.py_func(params, *s, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain,
+                                                  scratch)
+            *s, r, _done = plants.acrobot_step.py_func(*s, tau)
+            states.append(tuple(s))
+            applied.append(tau)
+            rewards.append(r)
+        return np.array(states), np.array(applied), np.array(rewards)
+
+
+def _result(totals, steps, states, applied, rewards, record):
+    if not record:
+        return Rollouts(totals, steps)
+    shape = totals.shape
+    return Rollouts(totals, steps, states.reshape(shape + states.shape[1:]),
+                    applied.reshape(shape + applied.shape[1:]), rewards.reshape(shape + rewards.shape[1:]))
+
+
+PROBLEMS = {cls.name: cls for cls in (PendulumProblem, MountainCarProblem, AcrobotProblem)}
+
+
+def make_problem(name, **options):
+    """The benchmark ``name`` with ``options`` passed to its class; ``ValueError`` if either is unknown."""
+    try:
+        cls = PROBLEMS[name]
+    except KeyError:
+        raise ValueError(f"unknown benchmark {name!r}; choose one of {sorted(PROBLEMS)}") from None
+    try:
+        return cls(**options)
+    except TypeError as exc:
+        raise ValueError(f"bad option for benchmark {name!r}: {exc}") from None

@@ -1,0 +1,60 @@
+"""Counter-based random numbers for reproducible, batch-independent rollouts.
+
+Every draw inside a rollout is a pure function of four integers,
+``(key, episode, step, purpose)``: the run's 64-bit key (from a numpy
+``SeedSequence``), the global episode index, the step index within the
+episode and a small integer naming what the number is for. No generator
+state is carried between draws, so an episode gives the same trajectory
+whether it runs alone, inside a batch of 10,000, on another thread or in
+another process.
+
+The hash is SplitMix64's finaliser (Steele, Lea & Flood 2014) applied to a
+Weyl-sequence combination of the four counters; its 53 high bits give a
+double in [0, 1).
+"""
+
+import numpy as np
+from numba import njit
+
+# What a draw is for; part of the counter so that streams never overlap.
+PURPOSE_INIT = 0       # initial state, component index added: 0, 1, ...
+PURPOSE_ACTION = 16    # the policy's action toss
+PURPOSE_NOISE = 17     # actuator noise
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_EPISODE_STRIDE = np.uint64(0xD1B54A32D192ED03)
+_STEP_STRIDE = np.uint64(0xAEF17502108EF2D9)
+_S30 = np.uint64(30)
+_S27 = np.uint64(27)
+_S31 = np.uint64(31)
+_S11 = np.uint64(11)
+_TO_UNIT = 1.0 / 9007199254740992.0  # 2**-53
+
+
+@njit(cache=True)
+def mix64(z):
+    """SplitMix64 finaliser: a bijective avalanche of a uint64."""
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    return z ^ (z >> _S31)
+
+
+@njit(cache=True)
+def uniform01(key, episode, step, purpose):
+    """The double in [0, 1) for draw ``(key, episode, step, purpose)``.
+
+    All four arguments are non-negative integers below 2**64. Plain Python
+    may call ``uniform01.py_func`` under ``np.errstate(over="ignore")`` (uint64
+    products wrap by design) and gets the same bits.
+    """
+    z = mix64(np.uint64(key) ^ (np.uint64(purpose) * _GOLDEN))
+    z = mix64(z + np.uint64(episode) * _EPISODE_STRIDE)
+    z = mix64(z + np.uint64(step) * _STEP_STRIDE)
+    return np.float64(z >> _S11) * _TO_UNIT
+
+
+def rollout_key(seed_sequence):
+    """A 64-bit rollout key drawn from a ``numpy.random.SeedSequence``."""
+    return int(seed_sequence.generate_state(1, dtype=np.uint64)[0])

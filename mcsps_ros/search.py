@@ -1,0 +1,134 @@
+"""Monte-Carlo Swarm Policy Search: a swarm, an evaluator and the re-test of the best.
+
+:class:`MonteCarloEvaluator` estimates equation (4) with M fresh
+trajectories per parameter vector through the compiled kernels and counts
+the trajectories it uses. :class:`MonteCarloSwarmPolicySearch` drives a
+:class:`~mcsps_ros.swarm.ParticleSwarm` with any evaluator of that shape
+(``evaluate(positions) -> fitness`` plus ``trajectories_used``) and, after
+each sweep, re-tests the swarm's best on fresh trajectories of its own
+stream, for reporting only.
+
+Seeds: the run seed feeds a ``numpy.random.SeedSequence`` whose three
+children give the swarm's generator, the training rollout key and the
+re-test rollout key.
+"""
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .rng import rollout_key
+from .swarm import ParticleSwarm
+
+
+def _at_least_one(value, name):
+    if int(value) != value or int(value) < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+class MonteCarloEvaluator:
+    """Fitness of parameter vectors as the mean over ``trajectories`` fresh episodes (equation 4).
+
+    Episodes are numbered globally from ``first_episode`` in the order they
+    are requested, so the same sequence of requests with the same ``key``
+    gives the same estimates however it is batched.
+    """
+
+    def __init__(self, problem, trajectories=1, key=0, first_episode=0):
+        self.problem = problem
+        self.trajectories = _at_least_one(trajectories, "trajectories per estimate (M)")
+        self.key = int(key)
+        self.next_episode = int(first_episode)
+        self.trajectories_used = 0
+
+    def _next_episodes(self, n_policies, per_policy):
+        count = n_policies * per_policy
+        episodes = np.arange(self.next_episode, self.next_episode + count, dtype=np.int64)
+        self.next_episode += count
+        return episodes.reshape(n_policies, per_policy)
+
+    def rollouts(self, positions, per_policy=None):
+        """Rollouts of ``per_policy`` (default M) fresh episodes for each row of ``positions``."""
+        params = self.problem.check_parameters(positions)
+        per_policy = self.trajectories if per_policy is None else per_policy
+        # A deterministic problem needs one trajectory whatever M says.
+        used = per_policy if self.problem.noisy else 1
+        result = self.problem.rollout(params, self._next_episodes(params.shape[0], used), self.key)
+        self.trajectories_used += params.shape[0] * used
+        return result
+
+    def __call__(self, positions):
+        return self.problem.fitness(self.rollouts(positions))
+
+
+@dataclass
+class IterationRecord:
+    """One line of a run's history (``iteration`` 0 is the initial swarm)."""
+
+    iteration: int
+    best_estimate: float      # stored fitness estimate of the swarm's best
+    best_metric: float        # mean metric of the best over the re-test trajectories
+    trajectories_used: int    # cumulative, training only (re-tests not counted)
+    best_index: int
+    seconds: float            # wall time of this iteration, re-test included
+
+    def as_dict(self):
+        return asdict(self)
+
+
+class MonteCarloSwarmPolicySearch:
+    """MCSPS on one problem: ``run(iterations)`` returns the history.
+
+    ``swarm_options`` go to :class:`ParticleSwarm` (size, topology, update,
+    personal_best, ...). ``evaluator`` replaces the in-process
+    :class:`MonteCarloEvaluator` (the ROS evaluator uses this).
+    """
+
+    def __init__(self, problem, seed=0, trajectories=1, retest_trajectories=500, evaluator=None,
+                 **swarm_options):
+        self.problem = problem
+        self.seed = seed
+        self.retest_trajectories = _at_least_one(retest_trajectories, "retest trajectories")
+        swarm_seq, train_seq, retest_seq = np.random.SeedSequence(seed).spawn(3)
+        self.evaluator = evaluator or MonteCarloEvaluator(problem, trajectories, rollout_key(train_seq))
+        self.retester = MonteCarloEvaluator(problem, self.retest_trajectories, rollout_key(retest_seq))
+        self.swarm = ParticleSwarm(problem.n_parameters, problem.bounds, seed=np.random.default_rng(swarm_seq),
+                                   noisy=problem.noisy, **swarm_options)
+        self.history = []
+        self._retested = None  # (position, metric) of the last re-test, reused while the best is unchanged
+
+    def best(self):
+        """``(position, stored estimate)`` of the swarm's best."""
+        _, position, estimate = self.swarm.best()
+        return position, estimate
+
+    def retest(self, position):
+        """Mean metric of ``position`` over the re-test trajectories (a separate random stream)."""
+        if self._retested is not None and np.array_equal(self._retested[0], position):
+            return self._retested[1]
+        metric = float(self.problem.metric(self.retester.rollouts(position))[0])
+        self._retested = (position.copy(), metric)
+        return metric
+
+    def step(self):
+        """Initialise (first call) or run one sweep; re-test the best; return its record."""
+        start = time.perf_counter()
+        self.swarm.run_iteration(self.evaluator)
+        index, position, estimate = self.swarm.best()
+        record = IterationRecord(self.swarm.iteration, estimate, self.retest(position),
+                                 self.evaluator.trajectories_used, index, time.perf_counter() - start)
+        self.history.append(record)
+        return record
+
+    def run(self, iterations, callback=None):
+        """Initialise and run ``iterations`` sweeps; ``callback(record)`` after each (stop by returning False)."""
+        if int(iterations) < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations}")
+        target = int(iterations)
+        while not self.swarm.initialised or self.swarm.iteration < target:
+            record = self.step()
+            if callback is not None and callback(record) is False:
+                break
+        return self.history

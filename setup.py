@@ -1,0 +1,45 @@
+"""mcsps_ros: ament_python package, also installable with pip."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "mcsps_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="Monte-Carlo Swarm Policy Search for ROS 2: simulator, controller and optimizer nodes",
+    license="MIT",
+    python_requires=">=3.10",
+    packages=find_packages(exclude=["tests", "tests.*", "benchmarks"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/msg_docs", glob("msg_docs/*.md")),
+    ],
+    # ROS itself (rclpy, messages) comes from the ROS install on the colcon route and
+    # from the `ros` extra (PyPI wheels) on the pip route.
+    install_requires=["setuptools", "numpy>=1.24", "scipy>=1.10", "numba>=0.59", "PyYAML>=6"],
+    extras_require={
+        "ros": ["ros-jazzy-rclpy", "ros-jazzy-common-interfaces", "ros-jazzy-rmw-fastrtps-cpp",
+                "mcap>=1.1", "mcap-ros2-support>=0.5"],
+        "plots": ["matplotlib>=3.7"],
+        "test": ["pytest>=7", "psutil>=5", "rosbags>=0.9", "matplotlib>=3.7", "mcap>=1.1",
+                 "mcap-ros2-support>=0.5"],
+    },
+    zip_safe=True,
+    entry_points={
+        "console_scripts": [
+            f"train = {PACKAGE}.train:main",
+            f"optimizer = {PACKAGE}.nodes.optimizer:main",
+            f"simulator = {PACKAGE}.nodes.simulator:main",
+            f"controller = {PACKAGE}.nodes.controller:main",
+            f"monitor = {PACKAGE}.nodes.monitor:main",
+            f"replay = {PACKAGE}.replay:main",
+            f"experiment = {PACKAGE}.experiment:main",
+            f"report = {PACKAGE}.report:main",
+        ],
+    },
+)
