@@ -48,47 +48,67 @@ def _positive(value, name):
 # Gibbs (softmax) RBF policy over three actions
 # --------------------------------------------------------------------------
 @njit(cache=True)
-def gibbs_rbf_action(params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, u, scratch):
-    """Draw an action in {-1, 0, +1} from the Gibbs RBF policy (paper 3.1, 3.2).
+def gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, phi):
+    """Fill ``phi[0..n0 n1 - 1]`` with the RBF features of state ``(s0, s1)``.
 
-    The state is first scaled, s_k <- (s_k - low[k]) / span[k]. For action i,
-    logit_i = c_i + sum_j a_ij phi_j with phi_j = exp(-|s - mu_j|^2 / (2 sigma^2))
-    over the grid ``centres0 x centres1`` (first axis outer), computed as a
-    product of per-axis exponentials. Layout: ``params[i * (1 + n) ]`` is c_i,
-    the next n entries a_ij. P = softmax(logits) with the maximum subtracted
-    (logits reach several hundred). With u in [0, 1): a = -1 if u <= P0,
-    0 if u <= P0 + P1, else +1. ``scratch`` holds >= len(centres1) floats.
+    The state is first scaled, s_k <- (s_k - low[k]) / span[k]; then
+    phi_j = exp(-|s - mu_j|^2 / (2 sigma^2)) over the grid ``centres0 x centres1``
+    (first axis outer), computed as a product of per-axis exponentials.
+    ``phi`` needs n0 n1 + n1 floats (the tail is scratch).
     """
     x0 = (s0 - low[0]) / span[0]
     x1 = (s1 - low[1]) / span[1]
     n0 = centres0.shape[0]
     n1 = centres1.shape[0]
+    tail = n0 * n1
     for k in range(n1):
         d = x1 - centres1[k]
-        scratch[k] = math.exp(-d * d * inv_two_sigma_sq)
-    stride = 1 + n0 * n1
-    l0 = params[0]
-    l1 = params[stride]
-    l2 = params[2 * stride]
-    j = 1
+        phi[tail + k] = math.exp(-d * d * inv_two_sigma_sq)
+    j = 0
     for a in range(n0):
         d = x0 - centres0[a]
         e0 = math.exp(-d * d * inv_two_sigma_sq)
         for k in range(n1):
-            phi = e0 * scratch[k]
-            l0 += params[j] * phi
-            l1 += params[stride + j] * phi
-            l2 += params[2 * stride + j] * phi
+            phi[j] = e0 * phi[tail + k]
             j += 1
+
+
+@njit(cache=True)
+def gibbs_probabilities(params, phi, n_features):
+    """(P0, P1, P2): softmax of logit_i = c_i + sum_j a_ij phi_j, maximum subtracted.
+
+    Layout: ``params[i * (1 + n)]`` is c_i and the next n entries are a_ij
+    (paper 3.1; logits reach several hundred, hence the max subtraction).
+    """
+    stride = 1 + n_features
+    l0 = params[0]
+    l1 = params[stride]
+    l2 = params[2 * stride]
+    for j in range(n_features):
+        l0 += params[1 + j] * phi[j]
+        l1 += params[stride + 1 + j] * phi[j]
+        l2 += params[2 * stride + 1 + j] * phi[j]
     top = max(l0, max(l1, l2))
     e0 = math.exp(l0 - top)
     e1 = math.exp(l1 - top)
     e2 = math.exp(l2 - top)
     total = e0 + e1 + e2
-    p0 = e0 / total
+    return e0 / total, e1 / total, e2 / total
+
+
+@njit(cache=True)
+def gibbs_rbf_action(params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, u, scratch):
+    """Draw an action in {-1, 0, +1} from the Gibbs RBF policy (paper 3.1, 3.2).
+
+    With u in [0, 1): a = -1 if u <= P0, 0 if u <= P0 + P1, else +1, where P
+    comes from :func:`gibbs_probabilities` on :func:`gibbs_rbf_features`.
+    ``scratch`` holds n0 n1 + n1 floats.
+    """
+    gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, scratch)
+    p0, p1, _ = gibbs_probabilities(params, scratch, centres0.shape[0] * centres1.shape[0])
     if u <= p0:
         return -1
-    if u <= p0 + e1 / total:
+    if u <= p0 + p1:
         return 0
     return 1
 
@@ -114,7 +134,8 @@ class GibbsRBFPolicy:
         self.state_span = np.array([_positive(s, "state_span") for s in state_span])
         self.bounds = _check_bounds(bounds)
         self.n_parameters = self.n_actions * (1 + self.centres[0].size * self.centres[1].size)
-        self._scratch = np.empty(self.centres[1].size)
+        self.n_features = self.centres[0].size * self.centres[1].size
+        self._scratch = np.empty(self.n_features + self.centres[1].size)
 
     @classmethod
     def for_pendulum(cls, centres=((-math.pi / 4, 0.0, math.pi / 4), (-1.0, 0.0, 1.0)), sigma=1.0,

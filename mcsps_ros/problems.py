@@ -135,7 +135,7 @@ class _GibbsProblem(Problem):
         with np.errstate(over="ignore"):
             s = init.py_func(key, episode) if start is None else tuple(start)
             states, applied, rewards = [s], [], []
-            scratch = np.empty(pol.centres[1].size)
+            scratch = np.empty(pol.n_features + pol.centres[1].size)
             for t in range(self.max_steps):
                 u = uniform01.py_func(key, episode, t, PURPOSE_ACTION)
                 a = policies.gibbs_rbf_action.py_func(params, s[0], s[1], pol.centres[0], pol.centres[1],

@@ -113,7 +113,7 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
         else:
             s0, s1 = mountain_car_initial_state(key, episode)
         r = idx if record else 0
-        scratch = np.empty(centres1.shape[0])
+        scratch = np.empty(centres0.shape[0] * centres1.shape[0] + centres1.shape[0])
         totals[p, m], steps[p, m] = gibbs_episode(
             plant_id, params[p], s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, key, episode,
             max_steps, record, states[r], applied[r], rewards[r], scratch)
