@@ -27,13 +27,15 @@ class Rollouts:
     """Result of a batch: arrays of shape (P, M) and, if recorded, per-step arrays.
 
     ``states[p, m, t]`` for t = 0..steps[p, m] (start first; rows past the
-    end are zero), ``applied[p, m, t]`` and ``rewards[p, m, t]`` for
-    t < steps[p, m].
+    end are zero); ``commands[p, m, t]`` (the policy's action or torque),
+    ``applied[p, m, t]`` (force in N with noise, thrust, or torque in N m)
+    and ``rewards[p, m, t]`` for t < steps[p, m].
     """
 
     totals: np.ndarray
     steps: np.ndarray
     states: Optional[np.ndarray] = None
+    commands: Optional[np.ndarray] = None
     applied: Optional[np.ndarray] = None
     rewards: Optional[np.ndarray] = None
 
@@ -87,7 +89,7 @@ class Problem:
         dim = len(self.plant.state_names)
         rows = n_episodes if record else 1
         steps = self.max_steps if record else 1
-        return (np.zeros((rows, steps + 1, dim)), np.zeros((rows, steps)), np.zeros((rows, steps)))
+        return np.zeros((rows, steps + 1, dim)), np.zeros((rows, steps)), np.zeros((rows, steps)), np.zeros((rows, steps))
 
     @staticmethod
     def _episodes(episodes, n_policies):
@@ -116,17 +118,17 @@ class _GibbsProblem(Problem):
                 raise ValueError(f"starts must be a finite ({n}, 2) array, got shape {starts.shape}")
         totals = np.zeros(episodes.shape)
         steps = np.zeros(episodes.shape, dtype=np.int64)
-        states, applied, rewards = self._buffers(n, record)
+        states, commands, applied, rewards = self._buffers(n, record)
         pol = self.policy
         gibbs_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1], pol.inv_two_sigma_sq,
                     pol.state_low, pol.state_span, np.uint64(key), self.max_steps, record, totals, steps, states,
-                    applied, rewards)
-        return _result(totals, steps, states, applied, rewards, record)
+                    commands, applied, rewards)
+        return _result(totals, steps, record, states, commands, applied, rewards)
 
     def reference_episode(self, params, key, episode, start=None):
         """Plain-Python replay of one episode with the ``.py_func`` of every compiled piece.
 
-        Returns ``(states (T+1, 2), applied (T,), rewards (T,))``.
+        Returns ``(states (T+1, 2), commands (T,), applied (T,), rewards (T,))``.
         """
         params = self.check_parameters(params)[0]
         pol = self.policy
@@ -134,7 +136,7 @@ class _GibbsProblem(Problem):
                 else plants.mountain_car_initial_state)
         with np.errstate(over="ignore"):
             s = init.py_func(key, episode) if start is None else tuple(start)
-            states, applied, rewards = [s], [], []
+            states, commands, applied, rewards = [s], [], [], []
             scratch = np.empty(pol.n_features + pol.centres[1].size)
             for t in range(self.max_steps):
                 u = uniform01.py_func(key, episode, t, PURPOSE_ACTION)
@@ -148,11 +150,12 @@ class _GibbsProblem(Problem):
                     f = plants.CAR_THRUST * a
                     *s, r, done = plants.mountain_car_step.py_func(s[0], s[1], a)
                 states.append(tuple(s))
+                commands.append(a)
                 applied.append(f)
                 rewards.append(r)
                 if done:
                     break
-        return np.array(states), np.array(applied), np.array(rewards)
+        return np.array(states), np.array(commands, dtype=np.float64), np.array(applied), np.array(rewards)
 
 
 class PendulumProblem(_GibbsProblem):
@@ -220,13 +223,13 @@ class AcrobotProblem(Problem):
         n_pol = params.shape[0]
         totals = np.zeros(n_pol)
         steps = np.zeros(n_pol, dtype=np.int64)
-        states, applied, rewards = self._buffers(n_pol, record)
+        states, commands, applied, rewards = self._buffers(n_pol, record)
         c = self.policy.centres
         acrobot_batch(params, c[0], c[1], c[2], c[3], self.policy.inv_two_s_sq, self.policy.gain, self.max_steps,
-                      record, totals, steps, states, applied, rewards)
-        # Deterministic: all M trajectories of a policy are the same one.
+                      record, totals, steps, states, commands, applied, rewards)
+        # Deterministic: all M trajectories of a policy are the same one; recorded arrays keep M = 1.
         m = episodes.shape[1]
-        result = _result(totals[:, None], steps[:, None], states, applied, rewards, record)
+        result = _result(totals[:, None], steps[:, None], record, states, commands, applied, rewards)
         result.totals = np.repeat(result.totals, m, axis=1)
         result.steps = np.repeat(result.steps, m, axis=1)
         return result
@@ -235,7 +238,7 @@ class AcrobotProblem(Problem):
         return rollouts.totals
 
     def reference_episode(self, params, key=0, episode=0, start=None):
-        """Plain-Python replay with ``.py_func``; returns ``(states, applied, rewards)``."""
+        """Plain-Python replay with ``.py_func``; returns ``(states, commands, applied, rewards)``."""
         params = self.check_parameters(params)[0]
         pol = self.policy
         c = pol.centres
@@ -249,15 +252,15 @@ class AcrobotProblem(Problem):
             states.append(tuple(s))
             applied.append(tau)
             rewards.append(r)
-        return np.array(states), np.array(applied), np.array(rewards)
+        torques = np.array(applied)
+        return np.array(states), torques, torques.copy(), np.array(rewards)
 
 
-def _result(totals, steps, states, applied, rewards, record):
+def _result(totals, steps, record, *per_step):
     if not record:
         return Rollouts(totals, steps)
     shape = totals.shape
-    return Rollouts(totals, steps, states.reshape(shape + states.shape[1:]),
-                    applied.reshape(shape + applied.shape[1:]), rewards.reshape(shape + rewards.shape[1:]))
+    return Rollouts(totals, steps, *(a.reshape(shape + a.shape[1:]) for a in per_step))
 
 
 PROBLEMS = {cls.name: cls for cls in (PendulumProblem, MountainCarProblem, AcrobotProblem)}

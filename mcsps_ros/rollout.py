@@ -8,8 +8,8 @@ it runs in or the thread that runs it.
 
 An episode returns its total reward and its number of steps (the terminal
 step included); fitness and metrics are derived from those in
-:mod:`mcsps_ros.problems`. Recording (states, applied force or torque,
-rewards per step) is optional and costs memory of
+:mod:`mcsps_ros.problems`. Recording (states, commands, applied force
+or torque, rewards per step) is optional and costs memory of
 ``episodes x (max_steps + 1) x state_dim`` floats.
 """
 
@@ -27,12 +27,13 @@ MOUNTAIN_CAR_ID = 1
 
 @njit(cache=True)
 def gibbs_episode(plant_id, params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, key, episode,
-                  max_steps, record, states, applied, rewards, scratch):
+                  max_steps, record, states, commands, applied, rewards, scratch):
     """One pendulum (``plant_id`` 0) or mountain-car (1) episode from ``(s0, s1)`` under the Gibbs RBF policy.
 
     Returns ``(total_reward, steps)``. With ``record`` it fills
-    ``states[0..steps]`` (start state first), ``applied[0..steps-1]`` (N for
-    the pendulum, thrust for the car) and ``rewards[0..steps-1]``.
+    ``states[0..steps]`` (start state first), ``commands[0..steps-1]`` (the
+    action), ``applied[0..steps-1]`` (N for the pendulum, thrust for the car)
+    and ``rewards[0..steps-1]``.
     """
     if record:
         states[0, 0] = s0
@@ -52,6 +53,7 @@ def gibbs_episode(plant_id, params, s0, s1, centres0, centres1, inv_two_sigma_sq
         if record:
             states[steps + 1, 0] = s0
             states[steps + 1, 1] = s1
+            commands[steps] = action
             applied[steps] = force
             rewards[steps] = reward
         steps += 1
@@ -61,8 +63,8 @@ def gibbs_episode(plant_id, params, s0, s1, centres0, centres1, inv_two_sigma_sq
 
 
 @njit(cache=True)
-def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, states, applied, rewards,
-                    scratch):
+def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, states, commands, applied,
+                    rewards, scratch):
     """One acrobot episode from (3pi/2, 0, 0, 0); deterministic. Returns ``(total_reward, steps)``."""
     th1, th2, dth1, dth2 = ACRO_INITIAL_STATE
     if record:
@@ -81,6 +83,7 @@ def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, recor
             states[steps + 1, 1] = th2
             states[steps + 1, 2] = dth1
             states[steps + 1, 3] = dth2
+            commands[steps] = torque
             applied[steps] = torque
             rewards[steps] = reward
         steps += 1
@@ -91,12 +94,12 @@ def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, recor
 
 @njit(cache=True, parallel=True)
 def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
-                max_steps, record, totals, steps, states, applied, rewards):
+                max_steps, record, totals, steps, states, commands, applied, rewards):
     """Episodes ``episodes[p, m]`` of policy ``params[p]``, in parallel; fills ``totals`` and ``steps``.
 
     Start states are drawn from the counters unless ``starts`` has one row
     per episode (row p * M + m). With ``record``, episode p * M + m is
-    recorded in row p * M + m of ``states``, ``applied`` and ``rewards``;
+    recorded in row p * M + m of ``states``, ``commands``, ``applied`` and ``rewards``;
     otherwise those are 1-row placeholders.
     """
     n_pol, n_traj = episodes.shape
@@ -116,16 +119,16 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
         scratch = np.empty(centres0.shape[0] * centres1.shape[0] + centres1.shape[0])
         totals[p, m], steps[p, m] = gibbs_episode(
             plant_id, params[p], s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, key, episode,
-            max_steps, record, states[r], applied[r], rewards[r], scratch)
+            max_steps, record, states[r], commands[r], applied[r], rewards[r], scratch)
 
 
 @njit(cache=True, parallel=True)
-def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states, applied,
-                  rewards):
+def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states, commands,
+                  applied, rewards):
     """One (deterministic) acrobot episode per row of ``params``, in parallel (recording as in gibbs_batch)."""
     for i in prange(params.shape[0]):
         p = np.int64(i)
         r = p if record else 0
         scratch = np.empty(m2.shape[0] + m3.shape[0] + m4.shape[0])
         totals[p], steps[p] = acrobot_episode(params[p], m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
-                                              states[r], applied[r], rewards[r], scratch)
+                                              states[r], commands[r], applied[r], rewards[r], scratch)
