@@ -45,7 +45,8 @@ def mix64(z):
 def uniform01(key, episode, step, purpose):
     """The double in [0, 1) for draw ``(key, episode, step, purpose)``.
 
-    All four arguments are non-negative integers below 2**64. Plain Python
+    All four arguments are non-negative integers below 2**63 (numba passes
+    Python ints as int64). Plain Python
     may call ``uniform01.py_func`` under ``np.errstate(over="ignore")`` (uint64
     products wrap by design) and gets the same bits.
     """
@@ -56,5 +57,5 @@ def uniform01(key, episode, step, purpose):
 
 
 def rollout_key(seed_sequence):
-    """A 64-bit rollout key drawn from a ``numpy.random.SeedSequence``."""
-    return int(seed_sequence.generate_state(1, dtype=np.uint64)[0])
+    """A 63-bit rollout key drawn from a ``numpy.random.SeedSequence``."""
+    return int(seed_sequence.generate_state(1, dtype=np.uint64)[0]) >> 1

@@ -7,6 +7,20 @@ process a test starts inherits them (tests may run side by side).
 import os
 import tempfile
 
+import pytest
+
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("MCSPS_TEST_DOMAIN_ID", str(1 + os.getpid() % 100))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="mcsps_ros_log_"))
+
+
+@pytest.fixture(scope="session")
+def balancing_policy():
+    """Pendulum parameters that balance for thousands of steps, from a short seeded search."""
+    from mcsps_ros.problems import make_problem
+    from mcsps_ros.search import MonteCarloSwarmPolicySearch
+
+    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0, retest_trajectories=20)
+    search.run(60)
+    position, _ = search.best()
+    return position

@@ -1,0 +1,35 @@
+"""The counter-based generator: pure function of its counters, compiled and plain Python agree."""
+
+import numpy as np
+
+from mcsps_ros.rng import rollout_key, uniform01
+
+
+def test_compiled_and_python_agree_bit_for_bit():
+    with np.errstate(over="ignore"):
+        for args in [(0, 0, 0, 0), (2**63 - 1, 123456789, 2999, 17), (42, 7, 3, 16)]:
+            assert uniform01(*args) == uniform01.py_func(*args)
+
+
+def test_each_counter_changes_the_draw():
+    base = uniform01(1, 2, 3, 16)
+    assert len({base, uniform01(2, 2, 3, 16), uniform01(1, 3, 3, 16), uniform01(1, 2, 4, 16),
+                uniform01(1, 2, 3, 17)}) == 5
+    assert uniform01(1, 2, 3, 16) == base  # no hidden state
+
+
+def test_draws_look_uniform():
+    u = np.array([uniform01(9, e, s, 16) for e in range(200) for s in range(100)])
+    assert u.min() >= 0.0 and u.max() < 1.0
+    assert abs(u.mean() - 0.5) < 0.01
+    assert abs(u.var() - 1 / 12) < 0.002
+    hist, _ = np.histogram(u, bins=10, range=(0, 1))
+    assert hist.min() > 1800 and hist.max() < 2200
+
+
+def test_rollout_key_comes_from_the_seed_sequence():
+    key = rollout_key(np.random.SeedSequence(5))
+    assert key == rollout_key(np.random.SeedSequence(5))
+    assert 0 <= key < 2**63
+    uniform01(key, 0, 0, 0)  # accepted by the compiled function
+    assert rollout_key(np.random.SeedSequence(5)) != rollout_key(np.random.SeedSequence(6))
