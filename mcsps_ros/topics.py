@@ -39,3 +39,32 @@ def state_to_joints(benchmark, state):
 def joints_to_state(positions, velocities):
     """Inverse of :func:`state_to_joints`: the plant state as a flat list."""
     return [float(v) for v in positions] + [float(v) for v in velocities]
+
+
+# Anyone -> simulator: start a seeded episode (std_msgs/msg/UInt64MultiArray, data = [key, episode]).
+RESET = "reset"
+# Parameter of the controller that holds the policy (double array); set it with SetParameters.
+POLICY_PARAMETER = "policy_parameters"
+
+# A state carries the seed and step it belongs to in its header.frame_id, so a
+# controller in another process draws its action toss for exactly that
+# (key, episode, step) whatever the delivery timing: "mcsps:<key>:<episode>:<step>"
+# with ":final" appended on the last state of an episode (no command is expected).
+STATE_TAG_PREFIX = "mcsps"
+
+
+def state_tag(key, episode, step, final=False):
+    """The ``header.frame_id`` of the state at ``step`` of ``episode`` under rollout ``key``."""
+    tag = f"{STATE_TAG_PREFIX}:{int(key)}:{int(episode)}:{int(step)}"
+    return tag + ":final" if final else tag
+
+
+def parse_state_tag(frame_id):
+    """``(key, episode, step, final)`` from a :func:`state_tag`, or ``None`` for a foreign frame_id."""
+    parts = frame_id.split(":")
+    if len(parts) not in (4, 5) or parts[0] != STATE_TAG_PREFIX or (len(parts) == 5 and parts[4] != "final"):
+        return None
+    try:
+        return int(parts[1]), int(parts[2]), int(parts[3]), len(parts) == 5
+    except ValueError:
+        return None

@@ -1,0 +1,35 @@
+# Swing-up acrobot, the paper's protocol (section 3.3, figure 3b).
+# Use:  optimizer --ros-args --params-file config/acrobot.yaml
+#       simulator --ros-args --params-file config/acrobot.yaml   (and controller, monitor likewise)
+# Every key is documented in msg_docs/ (optimizer.md, simulator.md, controller.md).
+/**:
+  ros__parameters:
+    benchmark: acrobot             # plant + policy: acrobot, 2 tanh(RBF) swing-up with LQR in the goal box (257 parameters)
+
+/**/optimizer:
+  ros__parameters:
+    seed: 0                        # run seed: swarm, training and re-test random streams
+    iterations: 4000               # swarm sweeps (paper: 4000)
+    trajectories: 1                # M; the acrobot is deterministic, one trajectory per estimate (paper: 1)
+    retest_trajectories: 1        # its one trajectory is the re-test (paper: 1)
+    swarm:
+      size: 25                     # particles S (paper: 25, a 5 x 5 grid)
+      topology: von_neumann        # informants: the 4 grid neighbours on a torus (paper)
+      update: asynchronous         # particles move and are scored one at a time (paper)
+      personal_best: reestimate    # (no effect: deterministic problems are never re-estimated)
+    evaluator: batch               # batch: compiled rollouts in-process; ros: through simulator + controller
+    episode_timeout: 5.0           # ros evaluator: s without a message before an episode fails
+    startup_timeout: 30.0          # ros evaluator: s to wait for the simulator and controller
+    bag_path: ""                   # MCAP of the final best; "" = bags/acrobot_best_<seed>.mcap, "none" = no file
+    bag_episodes: 3                # episodes of the final best policy in the MCAP
+    display_controller: controller # controller node that gets each new best ("" = none)
+    log_every: 10                  # log a progress line every N iterations
+
+/**/simulator:
+  ros__parameters:
+    mode: realtime                 # realtime: timer at dt = 0.01 s (paper); lockstep: one step per command
+    key: 0                         # realtime: rollout key of the episodes played
+    first_episode: 0               # realtime: index of the first episode
+    speed: 1.0                     # realtime: simulated seconds per wall-clock second
+    loop: true                     # realtime: start the next episode when one ends (2000 steps, 20 s)
+    record_path: ""                # MCAP the simulator records every step to ("" = none)

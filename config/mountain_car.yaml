@@ -1,0 +1,35 @@
+# Mountain car, the paper's protocol (section 3.2, figure 2a).
+# Use:  optimizer --ros-args --params-file config/mountain_car.yaml
+#       simulator --ros-args --params-file config/mountain_car.yaml   (and controller, monitor likewise)
+# Every key is documented in msg_docs/ (optimizer.md, simulator.md, controller.md).
+/**:
+  ros__parameters:
+    benchmark: mountain_car        # plant + policy: mountain car, Gibbs RBF policy on the scaled state (30 parameters)
+
+/**/optimizer:
+  ros__parameters:
+    seed: 0                        # run seed: swarm, training and re-test random streams
+    iterations: 50                 # swarm sweeps (paper: 50 epochs)
+    trajectories: 30               # M, fresh trajectories per fitness estimate (paper: 30)
+    retest_trajectories: 1000      # fresh trajectories the best is re-tested on, reporting only (paper: 1000)
+    swarm:
+      size: 25                     # particles S (paper: 25, a 5 x 5 grid)
+      topology: von_neumann        # informants: the 4 grid neighbours on a torus (paper)
+      update: asynchronous         # particles move and are scored one at a time (paper)
+      personal_best: reestimate    # re-estimate a personal best each time it is challenged (paper)
+    evaluator: batch               # batch: compiled rollouts in-process; ros: through simulator + controller
+    episode_timeout: 5.0           # ros evaluator: s without a message before an episode fails
+    startup_timeout: 30.0          # ros evaluator: s to wait for the simulator and controller
+    bag_path: ""                   # MCAP of the final best; "" = bags/mountain_car_best_<seed>.mcap, "none" = no file
+    bag_episodes: 3                # episodes of the final best policy in the MCAP
+    display_controller: controller # controller node that gets each new best ("" = none)
+    log_every: 10                  # log a progress line every N iterations
+
+/**/simulator:
+  ros__parameters:
+    mode: realtime                 # realtime: timer at dt = 0.05 s (a display default: the paper gives none); lockstep: one step per command
+    key: 0                         # realtime: rollout key of the episodes played
+    first_episode: 0               # realtime: index of the first episode
+    speed: 1.0                     # realtime: simulated seconds per wall-clock second
+    loop: true                     # realtime: start the next episode when one ends (goal or 1500 steps)
+    record_path: ""                # MCAP the simulator records every step to ("" = none)

@@ -1,0 +1,261 @@
+"""Node parameters: one schema for the YAML files in ``config/`` and for the nodes (no ROS import).
+
+Each node (``optimizer``, ``simulator``, ``controller``) declares exactly the
+parameters listed in :data:`SCHEMA` under its name, plus the shared ones in
+:data:`SHARED`. Params files use the standard ROS 2 layout::
+
+    /**:                      # every node
+      ros__parameters:
+        benchmark: pendulum
+    /**/optimizer:            # one node, in any namespace
+      ros__parameters:
+        iterations: 200
+
+:func:`check_params_file` validates such a file before rclpy reads it, so a
+malformed file, an unknown key or an out-of-range value stops the node with a
+message that names the file, the key and the value; :func:`check_value`
+applies the same rules to the values the node finally holds (``-p`` overrides
+included). Nodes call :func:`params_files` on their command line to find the
+files.
+"""
+
+import math
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import yaml
+
+from .problems import PROBLEMS
+from .swarm import PERSONAL_BEST_MODES, UPDATES
+from .train import PROTOCOL
+
+TOPOLOGIES = ("von_neumann", "ring", "global")
+EVALUATORS = ("batch", "ros")
+SIMULATOR_MODES = ("realtime", "lockstep")
+# ROS parameters every rclpy node understands; allowed in any block.
+ROS_BUILTIN = ("use_sim_time",)
+INT64_MAX = 2 ** 63 - 1
+
+
+class ConfigError(ValueError):
+    """A params file or parameter value the nodes refuse; the message names file, key and value."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: ``kind`` in int/float/str/bool/float_list, a check, a default and its meaning.
+
+    ``default`` may be a callable of the benchmark name (protocol values differ per benchmark).
+    ``dynamic`` parameters may change while the node runs; the others are read-only.
+    """
+
+    kind: str
+    default: Any
+    doc: str
+    low: Optional[float] = None
+    high: Optional[float] = None
+    choices: Optional[tuple] = None
+    dynamic: bool = False
+
+    def default_for(self, benchmark):
+        return self.default(benchmark) if callable(self.default) else self.default
+
+    def problem(self, value):
+        """Why ``value`` is not acceptable, or ``None``."""
+        if self.kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                return "must be an integer"
+        elif self.kind == "float":
+            if isinstance(value, bool) or not isinstance(value, float):
+                # rclpy types the value from the YAML text: 1 is an integer, 1.0 a double.
+                return "must be a floating-point number (write 1.0, not 1)"
+            if not math.isfinite(value):
+                return "must be finite"
+        elif self.kind == "str":
+            if not isinstance(value, str):
+                return "must be a string"
+        elif self.kind == "bool":
+            if not isinstance(value, bool):
+                return "must be true or false"
+        elif self.kind == "float_list":
+            if not isinstance(value, (list, tuple)) or not value:
+                return "must be a non-empty list of floating-point numbers"
+            for i, v in enumerate(value):
+                if isinstance(v, bool) or not isinstance(v, float):
+                    return f"must be a list of floating-point numbers (entry {i} is {v!r}; write 1.0, not 1)"
+                if not math.isfinite(v):
+                    return f"must be finite (entry {i} is {v!r})"
+        if self.choices is not None and value not in self.choices:
+            return f"must be one of {', '.join(self.choices)}"
+        if self.low is not None and value < self.low:
+            return f"must be >= {self.low}"
+        if self.high is not None and value > self.high:
+            return f"must be <= {self.high}"
+        return None
+
+
+def _protocol(index):
+    return lambda benchmark: PROTOCOL[benchmark][index]
+
+
+SHARED = {
+    "benchmark": Param("str", "pendulum", "benchmark: pendulum, mountain_car or acrobot", choices=tuple(sorted(PROBLEMS))),
+}
+
+SCHEMA = {
+    "optimizer": {
+        "seed": Param("int", 0, "run seed (swarm, training and re-test streams)", low=0, high=INT64_MAX),
+        "iterations": Param("int", _protocol(0), "swarm sweeps (paper: pendulum 200, mountain car 50, acrobot 4000)",
+                            low=0, high=10 ** 7),
+        "trajectories": Param("int", _protocol(1), "M, fresh trajectories per fitness estimate (paper: 1 / 30 / 1)",
+                              low=1, high=10 ** 6),
+        "retest_trajectories": Param("int", _protocol(2), "fresh trajectories for re-testing the best, reporting "
+                                     "only (paper: 500 / 1000 / 1)", low=1, high=10 ** 7),
+        "swarm.size": Param("int", 25, "particles S (paper: 25 on a 5 x 5 grid)", low=1, high=10 ** 5),
+        "swarm.topology": Param("str", "von_neumann", "informants: von_neumann (paper), ring or global",
+                                choices=TOPOLOGIES),
+        "swarm.update": Param("str", "asynchronous", "asynchronous (paper) or synchronous sweeps", choices=UPDATES),
+        "swarm.personal_best": Param("str", "reestimate", "noisy problems: reestimate (paper), keep or average the "
+                                     "personal best's estimate", choices=PERSONAL_BEST_MODES),
+        "evaluator": Param("str", "batch", "batch: compiled rollouts in-process; ros: episodes through the "
+                           "simulator and controller nodes in lockstep", choices=EVALUATORS),
+        "episode_timeout": Param("float", 5.0, "ros evaluator: seconds without any message from the simulator "
+                                 "before the episode is declared failed (s)", low=0.01, high=3600.0),
+        "startup_timeout": Param("float", 30.0, "ros evaluator: seconds to wait for the simulator and controller "
+                                 "to appear (s)", low=0.1, high=3600.0),
+        "bag_path": Param("str", "", "MCAP of the final best policy; empty: bags/<benchmark>_best_<seed>.mcap; "
+                          "'none': no file"),
+        "bag_episodes": Param("int", 3, "episodes of the final best policy recorded in the MCAP", low=1,
+                              high=10 ** 4),
+        "display_controller": Param("str", "controller", "controller node that gets each new best (relative names "
+                                    "resolve in this namespace; empty: none); skipped when it is the ros "
+                                    "evaluator's own controller"),
+        "log_every": Param("int", 10, "log progress every N iterations (every progress message is published)",
+                           low=1, high=10 ** 7),
+    },
+    "simulator": {
+        "mode": Param("str", "realtime", "realtime: wall-clock timer at the plant's dt, holds the last command; "
+                      "lockstep: one step per command, publishes /clock", choices=SIMULATOR_MODES),
+        "key": Param("int", 0, "realtime: rollout key of the episodes it plays (lockstep episodes come from the "
+                     "reset topic)", low=0, high=INT64_MAX),
+        "first_episode": Param("int", 0, "realtime: index of the first episode", low=0, high=INT64_MAX),
+        "speed": Param("float", 1.0, "realtime: simulated seconds per wall-clock second", low=1e-3, high=1e3),
+        "loop": Param("bool", True, "realtime: start the next episode when one ends"),
+        "record_path": Param("str", "", "MCAP file the simulator records every step to (empty: none)"),
+    },
+    "controller": {
+        "policy_parameters": Param("float_list", None, "policy parameters (pendulum and mountain car: 30, "
+                                   "acrobot: 257); default all zeros; may be swapped at any time", dynamic=True),
+    },
+}
+
+NODES = tuple(SCHEMA)
+
+
+def known(node):
+    """All parameters of ``node`` (shared ones included) as ``{name: Param}``."""
+    return {**SHARED, **SCHEMA[node]}
+
+
+def check_value(node, name, value, source):
+    """Raise :class:`ConfigError` unless ``value`` is acceptable for ``node``'s parameter ``name``."""
+    if name in ROS_BUILTIN:
+        return
+    spec = known(node).get(name)
+    if spec is None:
+        raise ConfigError(f"{source}: unknown parameter '{name}' = {value!r} for the {node} node; known: "
+                          f"{', '.join(sorted(known(node)))}")
+    why = spec.problem(value)
+    if why:
+        raise ConfigError(f"{source}: parameter '{name}' = {value!r} {why} ({spec.doc})")
+
+
+def _flatten(tree, prefix=""):
+    """Nested YAML dicts to ROS's dotted names: {"swarm": {"size": 5}} -> {"swarm.size": 5}."""
+    out = {}
+    for k, v in tree.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def _block_nodes(pattern):
+    """The node kinds a params-file block applies to: all for ``/**`` (or ``/**/*``), else the last name."""
+    name = pattern.rstrip("/").split("/")[-1]
+    if name in ("**", "*"):
+        return NODES
+    return (name,) if name in SCHEMA else ()
+
+
+def check_params_file(path):
+    """Validate a params file; return ``{node_kind: {name: value}}`` (blocks merged in file order).
+
+    Raises :class:`ConfigError` naming the file, and the key and value at fault.
+    """
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = yaml.safe_load(f)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read params file: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: malformed YAML: {' '.join(str(exc).split())}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a params file maps node names to 'ros__parameters' blocks, got "
+                          f"{type(data).__name__}")
+    values = {node: {} for node in NODES}
+    for pattern, block in data.items():
+        pattern = str(pattern)
+        nodes = _block_nodes(pattern)
+        if not nodes:
+            raise ConfigError(f"{path}: unknown node '{pattern}'; blocks are '/**' or '/**/<node>' with <node> one "
+                              f"of {', '.join(NODES)}")
+        if not isinstance(block, dict) or set(block) != {"ros__parameters"} or not isinstance(
+                block["ros__parameters"], dict):
+            raise ConfigError(f"{path}: block '{pattern}' must hold exactly one 'ros__parameters:' mapping, got "
+                              f"{block!r}")
+        for name, value in _flatten(block["ros__parameters"]).items():
+            source = f"{path} [{pattern}]"
+            if len(nodes) > 1:
+                # A '/**' block reaches every node: each key must belong to one of them.
+                owners = [n for n in nodes if name in known(n) or name in ROS_BUILTIN]
+                if not owners:
+                    raise ConfigError(f"{source}: unknown parameter '{name}' = {value!r}; known: "
+                                      f"{', '.join(sorted(set().union(*(known(n) for n in NODES))))}")
+                nodes_here = owners
+            else:
+                nodes_here = nodes
+            for node in nodes_here:
+                check_value(node, name, value, source)
+                values[node][name] = value
+    return values
+
+
+def params_files(argv):
+    """The ``--params-file`` arguments inside the ``--ros-args`` sections of ``argv``."""
+    files, in_ros, i = [], False, 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--ros-args":
+            in_ros = True
+        elif arg == "--":
+            in_ros = False
+        elif in_ros and arg == "--params-file" and i + 1 < len(argv):
+            files.append(argv[i + 1])
+            i += 1
+        i += 1
+    return files
+
+
+def check_params_files(argv):
+    """Validate every params file named on ``argv``; raise :class:`ConfigError` on the first fault."""
+    for path in params_files(argv):
+        check_params_file(path)
+
+
+def defaults(node, benchmark):
+    """``{name: default}`` of ``node``'s own parameters for ``benchmark`` (``None``: the node computes it)."""
+    return {name: spec.default_for(benchmark) for name, spec in SCHEMA[node].items()}
+

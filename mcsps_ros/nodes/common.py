@@ -1,0 +1,128 @@
+"""What the nodes share: QoS profiles, validated parameters, the spin loop and ``main``.
+
+rclpy on these machines (``../shared/reference/ros-from-wheels.md``): the
+``EventsExecutor`` driven by ``spin_once(timeout)`` loops is the fast and
+interruptible option; ``spin()``, ``spin_until_future_complete`` in loops and
+the ``MultiThreadedExecutor`` are not used anywhere.
+"""
+
+import sys
+import time
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from .. import config
+
+# Per-step streams (state, command, reward, applied, episode, reset): reliable so
+# lockstep never loses a step; the depth only matters in realtime mode.
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+# Latest value for late joiners (best policy, progress): "latched".
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Swarm fitnesses: one message per iteration, no history kept.
+UPDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+# /clock: only the latest time matters (compatible with rclpy's best-effort time source).
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+
+def declare_parameters(node, kind):
+    """Declare ``kind``'s parameters (:mod:`mcsps_ros.config`) on ``node``; return their checked values.
+
+    ``benchmark`` comes first because the protocol defaults depend on it.
+    Values from params files were checked before rclpy read them; this
+    checks the final values (``-p`` overrides included) the same way.
+    """
+    source = f"node {node.get_fully_qualified_name()}"
+    values = {}
+    for name, spec in {**config.SHARED, **config.SCHEMA[kind]}.items():
+        default = spec.default_for(values.get("benchmark", "pendulum"))
+        if default is None:
+            continue  # the node declares it itself (its default needs the problem)
+        descriptor = ParameterDescriptor(description=spec.doc, read_only=not spec.dynamic)
+        try:
+            value = node.declare_parameter(name, default, descriptor).value
+        except Exception as exc:  # rclpy's type errors name neither file nor key clearly
+            raise config.ConfigError(f"{source}: parameter '{name}': {exc}") from None
+        config.check_value(kind, name, value, source)
+        values[name] = value
+    return values
+
+
+def resolve(node, name):
+    """A node or topic name as the graph sees it: relative names sit under ``node``'s namespace."""
+    if name.startswith("/"):
+        return name
+    ns = node.get_namespace().rstrip("/")
+    return f"{ns}/{name}"
+
+
+def spin_until(executor, done, timeout, step=0.05):
+    """Spin ``executor`` until ``done()`` or ``timeout`` seconds pass; return ``done()``."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return False
+        executor.spin_once(timeout_sec=min(step, left))
+    return True
+
+
+def spin_forever(executor):
+    """Serve callbacks until the context shuts down (SIGINT / SIGTERM)."""
+    while rclpy.ok():
+        executor.spin_once(timeout_sec=0.1)
+
+
+def run_node(prog, make_node, argv=None, body=None):
+    """``main`` of a node executable: validate params files, init, build the node, spin, clean up.
+
+    ``body(node, executor) -> exit status`` replaces the plain spin loop
+    (the optimizer runs its search there). Returns the exit status: 0, 2 for
+    a configuration error (message on stderr), 130 when interrupted.
+    """
+    argv = sys.argv if argv is None else argv
+    try:
+        # Before rclpy.init: rclpy's own YAML errors name neither file nor key.
+        config.check_params_files(argv)
+    except config.ConfigError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        rclpy.init(args=argv)
+    except Exception as exc:  # rcl argument/params-file errors
+        print(f"{prog}: cannot start: {exc}", file=sys.stderr)
+        return 2
+    node = None
+    status = 0
+    try:
+        node = make_node()
+        executor = EventsExecutor()
+        executor.add_node(node)
+        if body is None:
+            spin_forever(executor)
+        else:
+            status = body(node, executor)
+    except config.ConfigError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        status = 130 if body is not None else 0
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status
+
+
+__all__ = ["STREAM_QOS", "LATCHED_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "resolve", "spin_until",
+           "spin_forever", "run_node"]

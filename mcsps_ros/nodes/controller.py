@@ -1,0 +1,89 @@
+"""``controller`` node: answers every state with the command of the current policy.
+
+The policy is the core's (Gibbs RBF for the pendulum and the mountain car,
+RBF/LQR for the acrobot); its parameters are the double-array ROS parameter
+``policy_parameters``, so they can be read and swapped like any parameter. A
+swap with the wrong length or a non-finite entry is refused with the core's
+reason (``SetParametersResult(successful=False)``) and the old policy keeps
+running.
+
+The Gibbs policy's toss for the state at ``step`` of ``episode`` is
+``uniform01(key, episode, step, PURPOSE_ACTION)``, read from the state's tag,
+exactly as in the batch engine. A state without a tag (a foreign publisher)
+uses key 0, episode 0 and a local step counter. The final state of an
+episode gets no command.
+"""
+
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+
+from .. import config, topics
+from ..problems import make_problem
+from ..rng import PURPOSE_ACTION, uniform01
+from .common import STREAM_QOS, declare_parameters, run_node
+
+
+def policy_command(problem, params, state, key, episode, step):
+    """The command for ``state``: the Gibbs action in {-1, 0, 1} or the acrobot torque (N m)."""
+    policy = problem.policy
+    if hasattr(policy, "torque"):
+        return policy.torque(params, state)
+    return float(policy.action(params, state, uniform01(key, episode, step, PURPOSE_ACTION)))
+
+
+class ControllerNode(Node):
+    """The policy under ``/mcsps`` (remap ``__ns`` for more); see ``msg_docs/controller.md``."""
+
+    def __init__(self, **kwargs):
+        super().__init__("controller", namespace=topics.DEFAULT_NAMESPACE, **kwargs)
+        p = declare_parameters(self, "controller")
+        self.benchmark = p["benchmark"]
+        self.problem = make_problem(self.benchmark)
+        spec = config.SCHEMA["controller"][topics.POLICY_PARAMETER]
+        value = self.declare_parameter(topics.POLICY_PARAMETER, [0.0] * self.problem.n_parameters,
+                                       ParameterDescriptor(description=spec.doc)).value
+        try:
+            self.params = self.problem.check_parameters(value)[0]
+        except ValueError as exc:
+            raise config.ConfigError(f"node {self.get_fully_qualified_name()}: parameter "
+                                     f"'{topics.POLICY_PARAMETER}': {exc}") from None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.command_pub = self.create_publisher(Float64, topics.COMMAND, STREAM_QOS)
+        self.create_subscription(JointState, topics.STATE, self._on_state, STREAM_QOS)
+        self.untagged_step = 0
+        self.get_logger().info(f"{self.benchmark} controller, {self.problem.n_parameters} policy parameters")
+
+    def _on_set_parameters(self, parameters):
+        for parameter in parameters:
+            if parameter.name != topics.POLICY_PARAMETER:
+                continue
+            try:
+                params = self.problem.check_parameters(parameter.value)[0]
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+            # Refusals happen before this line, so a refused swap leaves the old policy in place.
+            self.params = params.copy()
+        return SetParametersResult(successful=True)
+
+    def _on_state(self, msg):
+        tag = topics.parse_state_tag(msg.header.frame_id)
+        if tag is None:
+            key, episode, step, final = 0, 0, self.untagged_step, False
+            self.untagged_step += 1
+        else:
+            key, episode, step, final = tag
+        if final:
+            return
+        state = topics.joints_to_state(msg.position, msg.velocity)
+        self.command_pub.publish(Float64(data=policy_command(self.problem, self.params, state, key, episode,
+                                                             step)))
+
+
+def main(argv=None):
+    return run_node("controller", ControllerNode, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,173 @@
+"""``optimizer`` node: runs the Monte-Carlo swarm policy search and publishes its progress.
+
+With no arguments it runs the paper's pendulum protocol (25 particles, 200
+iterations, M = 1, the best re-tested on 500 fresh trajectories) with the
+in-process ``batch`` evaluator, logs progress, writes an MCAP of the final
+best policy to ``bags/<benchmark>_best_<seed>.mcap`` and exits 0. With
+``evaluator: ros`` every fitness estimate runs through a lockstep
+simulator/controller pair in its namespace (:mod:`.ros_evaluator`).
+
+Published (see ``msg_docs/optimizer.md``): ``progress`` after every iteration,
+``swarm_fitness`` (the stored estimate of every personal best) and
+``best_policy`` (latched) whenever the best changes. Each new best is also
+pushed into ``display_controller`` when one is running, without waiting for
+it, so a realtime simulator shows the current best.
+
+Exit status: 0 done, 1 the ros evaluator failed (message logged), 2 bad
+configuration, 130 interrupted.
+"""
+
+import json
+import os
+
+import numpy as np
+from rcl_interfaces.srv import SetParameters
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from .. import config, topics
+from ..problems import make_problem
+from ..search import MonteCarloSwarmPolicySearch
+from .common import LATCHED_QOS, UPDATE_QOS, declare_parameters, resolve, run_node
+from .ros_evaluator import RosEvaluationError, RosRollouts, make_ros_evaluator
+
+EVALUATION_CONTROLLER = "controller"  # the ros evaluator's controller, in the optimizer's namespace
+
+
+def array_msg(values, label):
+    """A Float64MultiArray with one labelled dimension (``label`` says what the entries are)."""
+    data = [float(v) for v in values]
+    msg = Float64MultiArray(data=data)
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(data), stride=len(data))]
+    return msg
+
+
+class OptimizerNode(Node):
+    """The search under ``/mcsps``; its parameters are listed in :data:`mcsps_ros.config.SCHEMA`."""
+
+    def __init__(self, **kwargs):
+        super().__init__("optimizer", namespace=topics.DEFAULT_NAMESPACE, **kwargs)
+        self.p = p = declare_parameters(self, "optimizer")
+        self.problem = make_problem(p["benchmark"])
+        try:
+            self.search = MonteCarloSwarmPolicySearch(
+                self.problem, seed=p["seed"], trajectories=p["trajectories"],
+                retest_trajectories=p["retest_trajectories"], size=p["swarm.size"], topology=p["swarm.topology"],
+                update=p["swarm.update"], personal_best=p["swarm.personal_best"])
+        except ValueError as exc:
+            raise config.ConfigError(f"node {self.get_fully_qualified_name()}: {exc}") from None
+        self.progress_pub = self.create_publisher(Float64MultiArray, topics.PROGRESS, LATCHED_QOS)
+        self.fitness_pub = self.create_publisher(Float64MultiArray, topics.SWARM_FITNESS, UPDATE_QOS)
+        self.best_pub = self.create_publisher(Float64MultiArray, topics.BEST_POLICY, LATCHED_QOS)
+        self.display = self._display_client(p["display_controller"])
+        self.best_position = None
+
+    def _display_client(self, name):
+        if not name:
+            return None
+        target = resolve(self, name)
+        if self.p["evaluator"] == "ros" and target == resolve(self, EVALUATION_CONTROLLER):
+            # Pushing the best there would race with the evaluator's own swaps.
+            self.get_logger().info(f"not pushing bests into {target}: the ros evaluator uses it")
+            return None
+        return self.create_client(SetParameters, f"{target}/set_parameters")
+
+    # -- reporting ------------------------------------------------------------------------------
+    def report(self, record):
+        """Publish one iteration's progress, the swarm's fitnesses and (if changed) the best policy."""
+        self.progress_pub.publish(array_msg(
+            [record.iteration, record.best_estimate, record.best_metric, record.trajectories_used, record.seconds],
+            ",".join(topics.PROGRESS_FIELDS)))
+        self.fitness_pub.publish(array_msg(self.search.swarm.best_fitness, "personal_best_estimate"))
+        position, _ = self.search.best()
+        if self.best_position is None or not np.array_equal(position, self.best_position):
+            self.best_position = position
+            self.best_pub.publish(array_msg(position, topics.POLICY_PARAMETER))
+            self._push(position)
+        if record.iteration % self.p["log_every"] == 0 or record.iteration == self.p["iterations"]:
+            self.get_logger().info(
+                f"iteration {record.iteration:5d}  best estimate {record.best_estimate:10.4f}  "
+                f"{self.problem.metric_name} {record.best_metric:8.1f}  trajectories {record.trajectories_used}  "
+                f"{record.seconds:.3f} s")
+
+    def _push(self, position):
+        """Send the best to the display controller if one is up; never wait for it."""
+        if self.display is None or not self.display.service_is_ready():
+            return
+        request = SetParameters.Request()
+        request.parameters = [Parameter(topics.POLICY_PARAMETER, Parameter.Type.DOUBLE_ARRAY,
+                                        [float(v) for v in position]).to_parameter_msg()]
+        self.display.call_async(request)
+
+    # -- the run ----------------------------------------------------------------------------------
+    def run(self, executor):
+        """Run the search to the end; returns the exit status."""
+        p = self.p
+        if p["evaluator"] == "ros":
+            rollouts = RosRollouts(self.problem, self, executor, EVALUATION_CONTROLLER, p["episode_timeout"])
+            self.get_logger().info(f"ros evaluator: waiting up to {p['startup_timeout']:.0f} s for the simulator "
+                                   f"and {rollouts.controller}")
+            try:
+                rollouts.wait_ready(p["startup_timeout"])
+            except RosEvaluationError as exc:
+                self.get_logger().error(f"ros evaluator: {exc}; stopping")
+                return 1
+            self.search.evaluator = make_ros_evaluator(rollouts, like=self.search.evaluator)
+        self.get_logger().info(
+            f"MCSPS on {p['benchmark']}: {p['swarm.size']} particles, {p['iterations']} iterations, "
+            f"M = {p['trajectories']}, best re-tested on {p['retest_trajectories']} trajectories, seed {p['seed']}, "
+            f"{p['evaluator']} evaluator")
+
+        def after_iteration(record):
+            self.report(record)
+            executor.spin_once(timeout_sec=0)  # serve replies; raises once the node is shut down
+            return True
+
+        try:
+            history = self.search.run(p["iterations"], after_iteration)
+        except RosEvaluationError as exc:
+            self.get_logger().error(f"ros evaluator failed at iteration {self.search.swarm.iteration}: {exc}; "
+                                    f"stopping")
+            return 1
+        last = history[-1]
+        self.get_logger().info(
+            f"final best: {self.problem.metric_name} {last.best_metric:.1f} (mean over {p['retest_trajectories']} "
+            f"fresh trajectories), {last.trajectories_used} trajectories, {sum(r.seconds for r in history):.1f} s")
+        self.write_bag()
+        return 0
+
+    def bag_path(self):
+        """Where the final best policy's MCAP goes (``None``: not recorded)."""
+        path = self.p["bag_path"]
+        if path.lower() == "none":
+            return None
+        return path or os.path.join("bags", f"{self.p['benchmark']}_best_{self.p['seed']}.mcap")
+
+    def write_bag(self):
+        """Record ``bag_episodes`` re-test episodes of the final best policy to MCAP."""
+        path = self.bag_path()
+        if path is None:
+            return
+        try:
+            from ..recording import record_best_policy
+        except ImportError as exc:
+            self.get_logger().error(f"cannot write {path}: recording is not available ({exc})")
+            return
+        position, estimate = self.search.best()
+        last = self.search.history[-1]
+        metadata = {"seed": self.p["seed"], "best_estimate": estimate, "best_metric": last.best_metric,
+                    "iterations": last.iteration, "trajectories_used": last.trajectories_used,
+                    "configuration": json.dumps(self.p, sort_keys=True), "recorded_by": "optimizer"}
+        # Re-test stream: episodes the swarm never trained on.
+        record_best_policy(self.problem, position, path, self.search.retester.key, self.p["bag_episodes"],
+                           metadata, namespace=self.get_namespace())
+        self.get_logger().info(f"wrote {path} ({self.p['bag_episodes']} episodes of the final best policy)")
+
+
+def main(argv=None):
+    return run_node("optimizer", OptimizerNode, argv, body=lambda node, executor: node.run(executor))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

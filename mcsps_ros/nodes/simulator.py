@@ -1,0 +1,163 @@
+"""``simulator`` node: steps one plant of the core and publishes its state, reward and episode events.
+
+Modes (parameter ``mode``):
+
+* ``realtime``: a wall-clock timer at the plant's dt (divided by ``speed``)
+  steps the plant with the last command received, like a real plant; episodes
+  follow one another from ``first_episode`` under rollout ``key``.
+* ``lockstep``: nothing moves until a seeded episode is requested on the
+  ``reset`` topic; then every command advances the plant by exactly one step
+  and ``/clock`` advances by dt, so the graph can run on simulated time.
+
+The physics is the core's (``problem.plant.step``); this node only carries
+messages. Every state says which ``(key, episode, step)`` it is in its
+``header.frame_id`` (:func:`mcsps_ros.topics.state_tag`), which is what lets
+the controller draw the same action toss as the batch engine.
+"""
+
+import json
+import math
+
+from builtin_interfaces.msg import Time
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, String, UInt64MultiArray
+
+from .. import topics
+from ..problems import make_problem
+from .common import CLOCK_QOS, STREAM_QOS, declare_parameters, run_node
+
+
+def _time_msg(nanoseconds):
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+class SimulatorNode(Node):
+    """One plant under ``/mcsps`` (remap ``__ns`` for more); see ``msg_docs/simulator.md``."""
+
+    def __init__(self, **kwargs):
+        super().__init__("simulator", namespace=topics.DEFAULT_NAMESPACE, **kwargs)
+        p = declare_parameters(self, "simulator")
+        self.benchmark = p["benchmark"]
+        self.problem = make_problem(self.benchmark)
+        self.plant = self.problem.plant
+        self.lockstep = p["mode"] == "lockstep"
+        self.loop = p["loop"]
+        self.dt_ns = int(round(self.plant.dt * 1e9))
+        self.joints = list(topics.JOINTS[self.benchmark])
+
+        self.state_pub = self.create_publisher(JointState, topics.STATE, STREAM_QOS)
+        self.reward_pub = self.create_publisher(Float64, topics.REWARD, STREAM_QOS)
+        self.applied_pub = self.create_publisher(Float64, topics.APPLIED, STREAM_QOS)
+        self.episode_pub = self.create_publisher(String, topics.EPISODE, STREAM_QOS)
+        self.clock_pub = self.create_publisher(Clock, topics.CLOCK, CLOCK_QOS) if self.lockstep else None
+        self.create_subscription(Float64, topics.COMMAND, self._on_command, STREAM_QOS)
+        self.create_subscription(UInt64MultiArray, topics.RESET, self._on_reset, STREAM_QOS)
+
+        self.recorder = self._open_recorder(p["record_path"])
+        self.sim_ns = 0           # simulated time since start (lockstep: advanced by dt per step)
+        self.running = False      # an episode is in progress
+        self.command = 0.0        # realtime: the command held until the next one arrives
+        self.key = self.episode = self.step_index = 0
+        self.state = None
+        self.total = 0.0
+        if not self.lockstep:
+            self.create_timer(self.plant.dt / p["speed"], self._tick)
+            self.start_episode(p["key"], p["first_episode"])
+        self.get_logger().info(f"{self.benchmark} simulator in {p['mode']} mode, dt {self.plant.dt} s")
+
+    # -- episodes -------------------------------------------------------------
+    def start_episode(self, key, episode):
+        """Start episode ``episode`` of rollout ``key`` (any episode in progress is abandoned)."""
+        self.key, self.episode, self.step_index, self.total = int(key), int(episode), 0, 0.0
+        self.state = self.plant.initial_state(self.key, self.episode)
+        self.running = True
+        self._publish_event("start", state=[float(v) for v in self.state])
+        self._publish_state(final=False)
+
+    def _advance(self, command):
+        """One plant step under ``command`` (the action or torque) at the current (key, episode, step)."""
+        before, before_ns = self.state, self.sim_ns
+        self.state, reward, done, applied = self.plant.step(self.state, command, self.key, self.episode,
+                                                            self.step_index)
+        if self.recorder is not None:
+            self.recorder.write_step(before_ns, before, command, applied, reward)
+        self.step_index += 1
+        self.total += reward
+        self.sim_ns += self.dt_ns
+        final = done or self.step_index >= self.problem.max_steps
+        if self.clock_pub is not None:
+            self.clock_pub.publish(Clock(clock=_time_msg(self.sim_ns)))
+        self.applied_pub.publish(Float64(data=float(applied)))
+        self.reward_pub.publish(Float64(data=float(reward)))
+        self._publish_state(final)
+        if final:
+            self.running = False
+            if self.recorder is not None:
+                self.recorder.write_step(self.sim_ns, self.state)
+            self._publish_event("end", steps=self.step_index, terminated=bool(done), **{"return": self.total})
+            if not self.lockstep and self.loop:
+                self.start_episode(self.key, self.episode + 1)
+
+    # -- ROS side ---------------------------------------------------------------
+    def _publish_state(self, final):
+        msg = JointState()
+        msg.header.stamp = _time_msg(self.sim_ns) if self.lockstep else self.get_clock().now().to_msg()
+        msg.header.frame_id = topics.state_tag(self.key, self.episode, self.step_index, final)
+        msg.name = self.joints
+        msg.position, msg.velocity = topics.state_to_joints(self.benchmark, self.state)
+        self.state_pub.publish(msg)
+
+    def _publish_event(self, event, **fields):
+        body = {"event": event, "benchmark": self.benchmark, "key": self.key, "episode": self.episode, **fields}
+        self.episode_pub.publish(String(data=json.dumps(body)))
+        if self.recorder is not None:
+            self.recorder.write_episode_event(self.sim_ns, body)
+
+    def _on_command(self, msg):
+        command = msg.data
+        if not math.isfinite(command):
+            self.get_logger().warning(f"ignoring non-finite command {command}")
+            return
+        if not self.lockstep:
+            self.command = command
+        elif self.running:
+            self._advance(command)
+        # Lockstep between episodes: no state is waiting for this command, so it is dropped.
+
+    def _on_reset(self, msg):
+        if len(msg.data) != 2:
+            self.get_logger().error(f"reset needs data = [key, episode], got {list(msg.data)}")
+            return
+        self.start_episode(msg.data[0], msg.data[1])
+
+    def _tick(self):
+        if self.running:
+            self._advance(self.command)
+
+    def _open_recorder(self, path):
+        if not path:
+            return None
+        try:
+            from ..recording import McapRecorder
+        except ImportError as exc:
+            self.get_logger().error(f"cannot record to {path}: {exc}")
+            return None
+        self.get_logger().info(f"recording every step to {path}")
+        return McapRecorder(path, self.benchmark, namespace=self.get_namespace(),
+                            metadata={"recorded_by": self.get_fully_qualified_name()}, dt=self.plant.dt)
+
+    def close(self):
+        """Close the live recording, if any (called on shutdown, SIGINT and SIGTERM included)."""
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+
+
+def main(argv=None):
+    return run_node("simulator", SimulatorNode, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
