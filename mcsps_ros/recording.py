@@ -1,0 +1,518 @@
+"""MCAP recordings of policy rollouts: writing (:class:`McapRecorder`) and reading (:func:`read_recording`).
+
+A recording is one ``.mcap`` file in the ``ros2`` profile: ``cdr`` messages of
+standard types whose schemas carry the full message definitions, so
+``ros2 bag play``, Foxglove and ``rosbags`` read it as it is. No ROS import:
+the core and scripts record without rclpy.
+
+Timeline (``log_time`` = ``publish_time`` = simulated time in ns, also used for
+header stamps and ``/clock``): step ``t`` of an episode is at
+``start + t * dt``. At that time the recorder writes ``/clock``, the state
+``s_t`` and, except after the last step, the command chosen in ``s_t``, the
+force/torque applied during the step ``s_t -> s_{t+1}`` and the reward of that
+step. Each episode is framed by ``start``/``end`` events at the times of its
+first and last state; the next episode starts one ``dt`` after the last state.
+
+Topics under the namespace (default ``/mcsps``), see :mod:`mcsps_ros.topics`:
+``state`` (JointState), ``command``, ``applied``, ``reward`` (Float64),
+``episode`` (String, JSON), ``best_policy`` (Float64MultiArray, latched), and
+the global ``/clock``. The ``mcsps`` metadata record holds the benchmark,
+namespace, time step, package version and the caller's metadata (seed, key,
+configuration); JSON-encoded values are listed under ``json_keys``.
+
+Stopping: a process that records should use ``with McapRecorder(...)`` and
+let ``KeyboardInterrupt`` / rclpy's ``ExternalShutdownException`` unwind it;
+:func:`install_signal_close` makes SIGINT/SIGTERM close the file in a process
+without rclpy. Writes are atomic with respect to those handlers, and the file
+only appears under its name once closed (``<name>.part`` while writing).
+"""
+
+import json
+import os
+import signal
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, DEFAULT_NAMESPACE, EPISODE, JOINTS, REWARD, STATE,
+                     joints_to_state, state_to_joints)
+
+FORMAT = "mcsps_ros/recording/1"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+METADATA_NAME = "mcsps"
+RESERVED_METADATA = ("format", "benchmark", "namespace", "package_version", "dt", "state_names", "json_keys")
+
+_SEPARATOR = "\n" + "=" * 80 + "\n"
+_TIME = "int32 sec\nuint32 nanosec\n"
+_HEADER = "builtin_interfaces/Time stamp\nstring frame_id\n"
+_DIMENSION = "string label\nuint32 size\nuint32 stride\n"
+_LAYOUT = "MultiArrayDimension[] dim\nuint32 data_offset\n"
+
+
+def _definition(main, *dependencies):
+    """Full definition text as rosbag2 writes it: the type, then each dependency after a separator."""
+    return main + "".join(f"{_SEPARATOR}MSG: {name}\n{text}" for name, text in dependencies)
+
+
+# Message definitions (the fields of the Jazzy .msg files), so recording needs no ROS install.
+DEFINITIONS = {
+    "sensor_msgs/msg/JointState": _definition(
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n",
+        ("std_msgs/Header", _HEADER), ("builtin_interfaces/Time", _TIME)),
+    "std_msgs/msg/Float64": "float64 data\n",
+    "std_msgs/msg/String": "string data\n",
+    "std_msgs/msg/Float64MultiArray": _definition(
+        "MultiArrayLayout layout\nfloat64[] data\n",
+        ("std_msgs/MultiArrayLayout", _LAYOUT), ("std_msgs/MultiArrayDimension", _DIMENSION)),
+    "rosgraph_msgs/msg/Clock": _definition("builtin_interfaces/Time clock\n", ("builtin_interfaces/Time", _TIME)),
+}
+
+
+def _qos_yaml(depth, durability):
+    """rosbag2's ``offered_qos_profiles`` text with integer enums (read by every distro since Humble).
+
+    ``durability``: 1 transient_local, 2 volatile; history keep_last (1), reliable (1),
+    liveliness automatic (1), durations 0 = unspecified.
+    """
+    zero = "\n    sec: 0\n    nsec: 0"
+    return (f"- history: 1\n  depth: {depth}\n  reliability: 1\n  durability: {durability}\n"
+            f"  deadline:{zero}\n  lifespan:{zero}\n  liveliness: 1\n  liveliness_lease_duration:{zero}\n"
+            "  avoid_ros_namespace_conventions: false")
+
+
+STREAM_QOS = _qos_yaml(10, 2)
+LATCHED_QOS = _qos_yaml(1, 1)
+
+# Relative topic name -> (type, offered QoS).
+CHANNELS = {
+    CLOCK: ("rosgraph_msgs/msg/Clock", STREAM_QOS),
+    STATE: ("sensor_msgs/msg/JointState", STREAM_QOS),
+    COMMAND: ("std_msgs/msg/Float64", STREAM_QOS),
+    APPLIED: ("std_msgs/msg/Float64", STREAM_QOS),
+    REWARD: ("std_msgs/msg/Float64", STREAM_QOS),
+    EPISODE: ("std_msgs/msg/String", STREAM_QOS),
+    BEST_POLICY: ("std_msgs/msg/Float64MultiArray", LATCHED_QOS),
+}
+
+
+class RecordingError(ValueError):
+    """A file that is missing, incomplete, corrupt or not an mcsps_ros recording (the message names it)."""
+
+
+def normalise_namespace(namespace):
+    """``"mcsps"``, ``"/mcsps/"`` -> ``"/mcsps"``; ``""`` or ``"/"`` -> ``""`` (the root)."""
+    parts = [p for p in str(namespace).split("/") if p]
+    return "/" + "/".join(parts) if parts else ""
+
+
+def topic_name(namespace, name):
+    """Absolute topic of the relative ``name`` under ``namespace``; absolute names stay as they are."""
+    return name if name.startswith("/") else f"{normalise_namespace(namespace)}/{name}"
+
+
+def _stamp(t_ns):
+    return {"sec": int(t_ns) // 1_000_000_000, "nanosec": int(t_ns) % 1_000_000_000}
+
+
+def dt_ns(dt):
+    """A time step in seconds as whole nanoseconds (step times are then exact integers)."""
+    return int(round(float(dt) * 1e9))
+
+
+class McapRecorder:
+    """Writes one recording; use as a context manager.
+
+    ``path``: the ``.mcap`` file (parent folders are created); ``benchmark``:
+    one of :data:`mcsps_ros.topics.JOINTS` (sets the JointState layout);
+    ``metadata``: extra entries for the ``mcsps`` record (strings as they are,
+    anything else JSON-encoded). ``compression``: ``"zstd"``, ``"lz4"`` or
+    ``"none"`` for the chunks.
+    """
+
+    def __init__(self, path, benchmark, namespace=DEFAULT_NAMESPACE, metadata=None, dt=None,
+                 compression="zstd", chunk_size=1 << 20):
+        from mcap.writer import CompressionType, Writer
+        from mcap_ros2._dynamic import serialize_dynamic
+
+        if benchmark not in JOINTS:
+            raise ValueError(f"unknown benchmark {benchmark!r}; choose one of {sorted(JOINTS)}")
+        clash = sorted(set(metadata or {}) & set(RESERVED_METADATA))
+        if clash:
+            raise ValueError(f"metadata keys {clash} are reserved for the recorder")
+        self.path = Path(path)
+        self.benchmark = benchmark
+        self.namespace = normalise_namespace(namespace)
+        self.joint_names = list(JOINTS[benchmark])
+        self.closed = False
+        self.stopped_by_signal = False
+        self._lock = threading.Lock()
+        self._local = threading.local()   # per thread: writes in progress, signal action deferred
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._part = self.path.with_name(self.path.name + ".part")
+        self._file = open(self._part, "wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType[compression.upper()],
+                              enable_data_crcs=True)
+        self._writer.start(profile="ros2", library=f"mcsps_ros/{__version__}")
+        self._channels = {}
+        for name, (type_name, qos) in CHANNELS.items():
+            text = DEFINITIONS[type_name]
+            schema_id = self._writer.register_schema(type_name, "ros2msg", text.encode())
+            topic = topic_name(self.namespace, name)
+            channel_id = self._writer.register_channel(topic, "cdr", schema_id, {"offered_qos_profiles": qos})
+            self._channels[name] = (channel_id, serialize_dynamic(type_name, text)[type_name])
+        # A 'rosbag2' record without serialized_metadata makes rosbag2 read the integer QoS enums.
+        self._writer.add_metadata("rosbag2", {"ROS_DISTRO": "jazzy"})
+        self._writer.add_metadata(METADATA_NAME, self._metadata_record(metadata or {}, dt))
+
+    def _metadata_record(self, extra, dt):
+        from .problems import make_problem
+
+        plant = make_problem(self.benchmark).plant
+        values = {"format": FORMAT, "benchmark": self.benchmark, "namespace": self.namespace,
+                  "package_version": __version__, "dt": plant.dt if dt is None else float(dt),
+                  "state_names": list(plant.state_names), **extra}
+        record = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
+        record["json_keys"] = json.dumps(sorted(k for k, v in values.items() if not isinstance(v, str)))
+        return record
+
+    # -- writing ---------------------------------------------------------------------------------------------
+    def _acquire(self):
+        # Count this thread in before taking the lock: a signal handler running in between defers to _release.
+        self._local.depth = getattr(self._local, "depth", 0) + 1
+        self._lock.acquire()
+
+    def _release(self):
+        self._lock.release()
+        self._local.depth -= 1
+        pending = getattr(self._local, "pending", None)
+        if self._local.depth == 0 and pending is not None:
+            self._local.pending = None
+            pending()
+
+    def _write(self, items):
+        """Write ``(relative topic, t_ns, message dict)`` items as one step no signal handler can split."""
+        encoded = [(self._channels[name][0], int(t_ns), self._channels[name][1](message))
+                   for name, t_ns, message in items]
+        self._acquire()
+        try:
+            if self.closed:
+                if self.stopped_by_signal:
+                    return  # stopping: the file is already whole, later writes are dropped
+                raise ValueError(f"{self.path}: recorder is closed")
+            for channel_id, t_ns, data in encoded:
+                self._writer.add_message(channel_id=channel_id, log_time=t_ns, publish_time=t_ns, data=data)
+        finally:
+            self._release()
+
+    def write_step(self, t_ns, state, command=None, applied=None, reward=None):
+        """Write ``/clock`` and the state at ``t_ns`` (ns), then the step's command, applied force/torque
+        (N or N m) and reward, each if given (leave them out for an episode's last state)."""
+        positions, velocities = state_to_joints(self.benchmark, state)
+        stamp = _stamp(t_ns)
+        items = [(CLOCK, t_ns, {"clock": stamp}),
+                 (STATE, t_ns, {"header": {"stamp": stamp, "frame_id": ""}, "name": self.joint_names,
+                                "position": positions, "velocity": velocities, "effort": []})]
+        items += [(name, t_ns, {"data": float(value)})
+                  for name, value in ((COMMAND, command), (APPLIED, applied), (REWARD, reward)) if value is not None]
+        self._write(items)
+
+    def write_episode_event(self, t_ns, event):
+        """Write an episode event (a dict with ``event`` = ``"start"``/``"end"``, ``episode``, ``key``, ...) as JSON."""
+        self._write([(EPISODE, t_ns, {"data": json.dumps(event, sort_keys=True)})])
+
+    def write_policy(self, t_ns, params):
+        """Write the policy parameters (latched ``best_policy``); episodes that follow use them."""
+        data = [float(v) for v in np.ravel(params)]
+        self._write([(BEST_POLICY, t_ns, {"layout": {"dim": [{"label": "parameters", "size": len(data),
+                                                               "stride": len(data)}], "data_offset": 0},
+                                          "data": data})])
+
+    def write_episode(self, start_ns, dt, episode, key, states, commands, applied, rewards, total=None, **extra):
+        """Write a whole episode (arrays as in :class:`~mcsps_ros.problems.Rollouts`, ``T = len(rewards)``)
+        framed by its events, from ``start_ns`` with step ``dt`` (s). Returns the start time of the next one."""
+        step = dt_ns(dt)
+        n = len(rewards)
+        common = {"episode": int(episode), "key": int(key)}
+        self.write_episode_event(start_ns, {"event": "start", **common})
+        for t in range(n):
+            self.write_step(start_ns + t * step, states[t], commands[t], applied[t], rewards[t])
+        end_ns = start_ns + n * step
+        self.write_step(end_ns, states[n])
+        total = float(np.sum(rewards[:n])) if total is None else float(total)
+        self.write_episode_event(end_ns, {"event": "end", **common, "steps": n, "return": total, **extra})
+        return end_ns + step
+
+    def close(self):
+        """Finish the file (summary, statistics, footer) and move it to its name; idempotent."""
+        self._acquire()
+        try:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+            os.replace(self._part, self.path)
+        finally:
+            self._release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- signals ---------------------------------------------------------------------------------------------
+    def _on_signal(self, action):
+        """Run ``action`` (close, then pass the signal on) now, or right after the write it interrupted."""
+        if getattr(self._local, "depth", 0):
+            self._local.pending = action  # this thread is inside a write or close: finish it first
+        else:
+            action()
+
+
+def install_signal_close(recorder, signals=(signal.SIGINT, signal.SIGTERM)):
+    """Make ``signals`` close ``recorder`` (the file stays whole), then act as before.
+
+    Afterwards the previous Python handler runs (SIGINT: ``KeyboardInterrupt``),
+    or, if there was none, the process dies of the signal as it would have.
+    Ignored signals stay ignored. Call from the main thread of a process without
+    rclpy (rclpy installs its own handlers; nodes close in a ``with`` block).
+    Returns a function that restores the previous handlers.
+    """
+    previous = {}
+
+    def handler(signum, frame):
+        def action():
+            recorder.stopped_by_signal = True
+            recorder.close()
+            before = previous[signum]
+            signal.signal(signum, before if before is not None else signal.SIG_DFL)
+            if callable(before):
+                before(signum, frame)
+            elif signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            else:
+                os.kill(os.getpid(), signum)
+        recorder._on_signal(action)
+
+    for sig in signals:
+        before = signal.getsignal(sig)
+        if before == signal.SIG_IGN:
+            continue
+        previous[sig] = before if before != signal.SIG_DFL else None
+        signal.signal(sig, handler)
+
+    def restore():
+        for sig, before in previous.items():
+            signal.signal(sig, before if before is not None else signal.SIG_DFL)
+    return restore
+
+
+def record_best_policy(problem, params, path, key, episodes=3, metadata=None, namespace=DEFAULT_NAMESPACE):
+    """Record ``episodes`` fresh rollouts (indices 0..n-1 under rollout ``key``) of policy ``params``.
+
+    The file holds the policy, then the episodes one after another (a
+    deterministic problem such as the acrobot records its single trajectory
+    once). ``metadata`` is added to the ``mcsps`` record with ``key`` and
+    ``episodes``. Returns ``path``.
+    """
+    params = problem.check_parameters(params)[0]
+    if int(episodes) < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes!r}")
+    result = problem.rollout(params[None, :], np.arange(int(episodes))[None, :], key, record=True)
+    recorded = result.states.shape[1]
+    info = {"key": int(key), "episodes": recorded, **(metadata or {})}
+    with McapRecorder(path, problem.name, namespace=namespace, metadata=info, dt=problem.plant.dt) as rec:
+        rec.write_policy(0, params)
+        t_ns = 0
+        for m in range(recorded):
+            n = int(result.steps[0, m])
+            t_ns = rec.write_episode(t_ns, problem.plant.dt, m, key, result.states[0, m, :n + 1],
+                                     result.commands[0, m, :n], result.applied[0, m, :n],
+                                     result.rewards[0, m, :n], total=result.totals[0, m])
+    return path
+
+
+# -- reading ---------------------------------------------------------------------------------------------------
+@dataclass
+class RawMessage:
+    """One message as stored: absolute ``topic``, schema ``type_name``, ``log_time`` (ns), cdr ``data``."""
+
+    topic: str
+    type_name: str
+    log_time: int
+    data: bytes
+    qos: str = ""
+
+
+@dataclass
+class Episode:
+    """One recorded episode: ``states`` (T+1, dim) or (T, dim) if cut short, per-step ``commands``,
+    ``applied`` (N / N m), ``rewards`` (T,), state times ``times_ns``, the policy ``params`` in force."""
+
+    episode: int
+    key: int
+    params: np.ndarray
+    states: np.ndarray
+    commands: np.ndarray
+    applied: np.ndarray
+    rewards: np.ndarray
+    times_ns: np.ndarray
+    steps: int
+    total: float
+    complete: bool
+    end_event: dict = field(default_factory=dict)
+
+
+@dataclass
+class Recording:
+    """A read recording: ``metadata`` (decoded ``mcsps`` record), ``episodes``, the ``policies`` written
+    (in order) and every message in file order (``messages``, for replay)."""
+
+    path: Path
+    metadata: dict
+    episodes: list
+    policies: list
+    messages: list
+
+    @property
+    def benchmark(self):
+        return self.metadata["benchmark"]
+
+    @property
+    def namespace(self):
+        return self.metadata["namespace"]
+
+
+def _records(path):
+    """All records of a whole, CRC-checked MCAP file, in file order; :class:`RecordingError` otherwise."""
+    from mcap.stream_reader import StreamReader
+
+    if not path.is_file():
+        hint = " (an unfinished '.part' file exists: the recorder was killed)" if path.with_name(
+            path.name + ".part").exists() else ""
+        raise RecordingError(f"{path}: no such recording{hint}")
+    with open(path, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise RecordingError(f"{path}: not an MCAP file")
+        f.seek(0)
+        try:
+            return list(StreamReader(f, validate_crcs=True).records)
+        except Exception as exc:  # any decoding failure means the file is not whole
+            detail = f"{type(exc).__name__}: {exc}" if str(exc) else f"{type(exc).__name__}: ends early"
+            raise RecordingError(f"{path}: truncated or corrupt MCAP file ({detail})") from None
+
+
+def _decode_metadata(record):
+    json_keys = set(json.loads(record.get("json_keys", "[]")))
+    return {k: json.loads(v) if k in json_keys else v for k, v in record.items() if k != "json_keys"}
+
+
+def read_messages(path):
+    """``(metadata, [RawMessage])`` of an mcsps_ros recording, messages in file order.
+
+    Raises :class:`RecordingError` naming the file if it is missing, not a
+    whole MCAP file, or a foreign one (no ``mcsps`` metadata or no state topic).
+    """
+    from mcap.records import Channel, Message, Metadata, Schema, Statistics
+
+    path = Path(path)
+    records = _records(path)
+    schemas, channels, messages, metadata, statistics = {}, {}, [], None, None
+    for r in records:
+        if isinstance(r, Schema):
+            schemas[r.id] = r
+        elif isinstance(r, Channel):
+            channels[r.id] = r
+        elif isinstance(r, Metadata) and r.name == METADATA_NAME and metadata is None:
+            metadata = r.metadata
+        elif isinstance(r, Statistics):
+            statistics = r
+        elif isinstance(r, Message):
+            c = channels.get(r.channel_id)
+            if c is None or c.schema_id not in schemas:
+                raise RecordingError(f"{path}: message on unknown channel {r.channel_id}")
+            messages.append(RawMessage(c.topic, schemas[c.schema_id].name, r.log_time, r.data,
+                                       c.metadata.get("offered_qos_profiles", "")))
+    if statistics is not None and statistics.message_count != len(messages):
+        raise RecordingError(f"{path}: corrupt MCAP file ({len(messages)} messages, statistics say "
+                             f"{statistics.message_count})")
+    if metadata is None or metadata.get("format") != FORMAT:
+        raise RecordingError(f"{path}: not an mcsps_ros recording (no '{METADATA_NAME}' metadata of format {FORMAT})")
+    metadata = _decode_metadata(metadata)
+    state_topic = topic_name(metadata["namespace"], STATE)
+    if not any(m.topic == state_topic for m in messages):
+        raise RecordingError(f"{path}: no messages on {state_topic}")
+    return metadata, messages
+
+
+def read_recording(path):
+    """Read an mcsps_ros recording back into arrays (:class:`Recording`); :class:`RecordingError` if it
+    is missing, truncated, corrupt, foreign or inconsistent (the message names the file)."""
+    from mcap_ros2.decoder import DecoderFactory
+    from mcap.records import Schema
+
+    path = Path(path)
+    metadata, messages = read_messages(path)
+    factory = DecoderFactory()
+    decoders = {}
+    for type_name in {m.type_name for m in messages}:
+        if type_name not in DEFINITIONS:
+            continue
+        schema = Schema(id=len(decoders) + 1, name=type_name, encoding="ros2msg", data=DEFINITIONS[type_name].encode())
+        decoders[type_name] = factory.decoder_for("cdr", schema)
+    relative = {topic_name(metadata["namespace"], name): name for name in CHANNELS}
+
+    episodes, policies, current, params = [], [], None, None
+    for m in messages:
+        name = relative.get(m.topic)
+        if name is None or m.type_name != CHANNELS[name][0]:
+            continue  # someone else's topic: not part of the recording
+        msg = decoders[m.type_name](m.data)
+        if name == BEST_POLICY:
+            params = np.array(msg.data, dtype=np.float64)
+            policies.append(params)
+        elif name == EPISODE:
+            event = json.loads(msg.data)
+            if event.get("event") == "start":
+                if current is not None:
+                    episodes.append(_finish(path, current, None))
+                current = {"event": event, "params": params, "states": [], "times": [], COMMAND: [],
+                           APPLIED: [], REWARD: []}
+            elif event.get("event") == "end" and current is not None:
+                episodes.append(_finish(path, current, event))
+                current = None
+        elif current is None or name == CLOCK:
+            continue
+        elif name == STATE:
+            current["states"].append(joints_to_state(msg.position, msg.velocity))
+            current["times"].append(m.log_time)
+        else:
+            current[name].append(msg.data)
+    if current is not None:
+        episodes.append(_finish(path, current, None))
+    return Recording(path, metadata, episodes, policies, messages)
+
+
+def _finish(path, raw, end):
+    """An :class:`Episode` from the collected lists; checks the step counts agree."""
+    start = raw["event"]
+    n = len(raw[REWARD])
+    states = np.array(raw["states"], dtype=np.float64)
+    counts = {len(raw[COMMAND]), len(raw[APPLIED]), n}
+    complete = end is not None
+    if len(counts) != 1 or len(states) not in ((n + 1,) if complete else (n, n + 1)) or (
+            complete and end.get("steps", n) != n):
+        raise RecordingError(f"{path}: episode {start.get('episode')} is inconsistent ({len(states)} states, "
+                             f"{len(raw[COMMAND])} commands, {len(raw[APPLIED])} applied, {n} rewards, end event "
+                             f"{end})")
+    rewards = np.array(raw[REWARD], dtype=np.float64)
+    total = float(end["return"]) if complete and "return" in end else float(rewards.sum())
+    return Episode(int(start.get("episode", -1)), int(start.get("key", -1)), raw["params"], states,
+                   np.array(raw[COMMAND], dtype=np.float64), np.array(raw[APPLIED], dtype=np.float64), rewards,
+                   np.array(raw["times"], dtype=np.int64), n, total, complete, dict(end or {}))

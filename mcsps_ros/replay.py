@@ -1,0 +1,184 @@
+"""``replay``: republish an mcsps_ros MCAP recording on its ROS topics, or render it to a PNG.
+
+    replay FILE [--speed X] [--namespace NS] [--wait-for-subscribers S]
+    replay FILE --png OUT.png
+
+Publishing sends every recorded message (the stored cdr bytes, unchanged) at
+its recorded time divided by ``--speed``, ``/clock`` included, on the
+recorded topics (or under ``--namespace``), with the recorded QoS (so
+``best_policy`` stays latched while replay runs), then exits 0. ``--png``
+draws one panel per quantity (state components, command, applied
+force/torque, reward) against simulated time, without ROS. A missing,
+truncated or foreign file prints one error line and exits 2.
+"""
+
+import argparse
+import importlib
+import sys
+import time
+
+import numpy as np
+
+from .recording import CLOCK, RecordingError, normalise_namespace, read_messages, read_recording, topic_name
+
+EXIT_BAD_FILE = 2
+FIGURE_WIDTH_PX = 1200     # PNG width, pixels
+PANEL_HEIGHT_PX = 200      # PNG height per panel, pixels
+DPI = 100
+
+
+def png_size(n_panels):
+    """(width, height) in pixels of the PNG for ``n_panels`` panels."""
+    return FIGURE_WIDTH_PX, PANEL_HEIGHT_PX * n_panels
+
+
+def render_png(recording, out):
+    """Plot ``recording`` (a :class:`~mcsps_ros.recording.Recording`) to the PNG ``out``; returns the panel count."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(recording.metadata.get("state_names") or [])
+    dim = max((e.states.shape[1] for e in recording.episodes if e.states.size), default=len(names))
+    names = (names + [f"state[{i}]" for i in range(len(names), dim)])[:dim]
+    panels = names + ["command", "applied (N, N m)", "reward"]
+    width, height = png_size(len(panels))
+    fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(width / DPI, height / DPI), dpi=DPI,
+                             squeeze=False)
+    axes = axes[:, 0]
+    for e in recording.episodes:
+        t = e.times_ns / 1e9                   # s of simulated time
+        label = f"episode {e.episode} ({e.steps} steps, return {e.total:g})"
+        for i in range(dim):
+            axes[i].plot(t, e.states[:, i], lw=0.8, label=label)
+        n = e.steps                            # per-step quantities are plotted at the start of their step
+        for ax, values in zip(axes[dim:], (e.commands, e.applied, e.rewards)):
+            ax.step(t[:n], values, where="post", lw=0.8)
+    for ax, name in zip(axes, panels):
+        ax.set_ylabel(name)
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("simulated time (s)")
+    if recording.episodes:
+        axes[0].legend(loc="upper right", fontsize="small")
+    fig.suptitle(f"{recording.metadata.get('benchmark')}: {recording.path.name}")
+    fig.tight_layout()
+    fig.savefig(out, dpi=DPI)            # no tight bbox: the size stays png_size(len(panels))
+    plt.close(fig)
+    return len(panels)
+
+
+def _message_class(type_name):
+    """The rclpy class of ``pkg/msg/Type``."""
+    pkg, _, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+def _qos(profile_yaml):
+    """An rclpy QoSProfile from recorded ``offered_qos_profiles`` (integer or string enums)."""
+    import yaml
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    try:
+        offered = (yaml.safe_load(profile_yaml) or [{}])[0]
+    except (yaml.YAMLError, IndexError, KeyError, TypeError):
+        offered = {}
+    latched = offered.get("durability") in (1, "transient_local")
+    best_effort = offered.get("reliability") in (2, "best_effort")
+    return QoSProfile(depth=max(int(offered.get("depth") or 10), 10),
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+                      reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
+
+
+def remap(topic, recorded_namespace, namespace):
+    """``topic`` moved from ``recorded_namespace`` to ``namespace`` (``None``: unchanged; global topics stay)."""
+    if namespace is None or topic == CLOCK:
+        return topic
+    old = normalise_namespace(recorded_namespace)
+    if old and not topic.startswith(old + "/"):
+        return topic
+    return topic_name(namespace, topic[len(old) + 1:])
+
+
+def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=2.0, args=None):
+    """Publish ``messages`` (:class:`~mcsps_ros.recording.RawMessage`, file order) at ``speed`` x the
+    recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to the state topic first."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    node = rclpy.create_node("replay")
+    try:
+        publishers = {}
+        for m in messages:
+            if m.topic not in publishers:
+                publishers[m.topic] = node.create_publisher(
+                    _message_class(m.type_name), remap(m.topic, metadata["namespace"], namespace), _qos(m.qos))
+        state = publishers[topic_name(metadata["namespace"], "state")]
+        deadline = time.monotonic() + wait_for_subscribers
+        while state.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        # Stable sort: messages written at the same time keep their recorded order.
+        ordered = sorted(messages, key=lambda m: m.log_time)
+        first = ordered[0].log_time
+        start = time.monotonic()
+        node.get_logger().info(f"replaying {len(ordered)} messages over "
+                               f"{(ordered[-1].log_time - first) / 1e9 / speed:.2f} s (speed {speed:g})")
+        for m in ordered:
+            delay = start + (m.log_time - first) / 1e9 / speed - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            if not rclpy.ok():
+                break
+            publishers[m.topic].publish(m.data)
+        # Give reliable subscribers the tail of the log before the publishers go away.
+        from rclpy.duration import Duration
+        for pub in publishers.values():
+            pub.wait_for_all_acked(Duration(seconds=2.0))
+        return len(ordered)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="replay", description=__doc__.split("\n\n")[0])
+    parser.add_argument("file", help="an mcsps_ros recording (.mcap)")
+    parser.add_argument("--speed", type=float, default=1.0, help="playback rate, x recorded (default 1)")
+    parser.add_argument("--namespace", default=None, help="publish under this namespace instead of the recorded one")
+    parser.add_argument("--wait-for-subscribers", type=float, default=2.0, metavar="S",
+                        help="wait up to S seconds for a state subscriber before starting (default 2)")
+    parser.add_argument("--png", metavar="OUT", help="render the trajectory to this PNG instead of publishing")
+    return parser
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # ROS arguments (--ros-args ...) go to rclpy, the rest to argparse.
+    ros_args = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
+    parser = build_parser()
+    opts = parser.parse_args(argv[:len(argv) - len(ros_args)])
+    if not np.isfinite(opts.speed) or opts.speed <= 0:
+        parser.error(f"--speed must be a positive number, got {opts.speed}")
+    try:
+        if opts.png:
+            recording = read_recording(opts.file)
+            try:
+                n = render_png(recording, opts.png)
+            except OSError as exc:
+                print(f"replay: error: cannot write {opts.png}: {exc}", file=sys.stderr)
+                return 1
+            print(f"replay: wrote {opts.png} ({n} panels, {len(recording.episodes)} episodes)")
+            return 0
+        metadata, messages = read_messages(opts.file)
+    except RecordingError as exc:
+        print(f"replay: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_FILE
+    publish(metadata, messages, opts.speed, opts.namespace, opts.wait_for_subscribers,
+            args=["replay"] + ros_args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
