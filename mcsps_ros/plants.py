@@ -55,9 +55,11 @@ def pendulum_step(theta, theta_dot, force):
     """
     ml = PENDULUM_POLE_MASS * PENDULUM_POLE_LENGTH
     cos_th = math.cos(theta)
+    sin_th = math.sin(theta)
+    # sin(2 th) / 2 = sin th cos th: one trigonometric call fewer on the hot path.
     theta_ddot = (
-        PENDULUM_GRAVITY * math.sin(theta)
-        - 0.5 * PENDULUM_ALPHA * ml * math.sin(2.0 * theta) * theta_dot * theta_dot
+        PENDULUM_GRAVITY * sin_th
+        - PENDULUM_ALPHA * ml * sin_th * cos_th * theta_dot * theta_dot
         - PENDULUM_ALPHA * cos_th * force
     ) / (4.0 * PENDULUM_POLE_LENGTH / 3.0 - PENDULUM_ALPHA * ml * cos_th * cos_th)
     new_theta = theta + PENDULUM_DT * theta_dot

@@ -74,8 +74,8 @@ def gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, 
 
 
 @njit(cache=True)
-def gibbs_probabilities(params, phi, n_features):
-    """(P0, P1, P2): softmax of logit_i = c_i + sum_j a_ij phi_j, maximum subtracted.
+def gibbs_weights(params, phi, n_features):
+    """Unnormalised action weights exp(logit_i - max_k logit_k), logit_i = c_i + sum_j a_ij phi_j.
 
     Layout: ``params[i * (1 + n)]`` is c_i and the next n entries are a_ij
     (paper 3.1; logits reach several hundred, hence the max subtraction).
@@ -89,9 +89,17 @@ def gibbs_probabilities(params, phi, n_features):
         l1 += params[stride + 1 + j] * phi[j]
         l2 += params[2 * stride + 1 + j] * phi[j]
     top = max(l0, max(l1, l2))
-    e0 = math.exp(l0 - top)
-    e1 = math.exp(l1 - top)
-    e2 = math.exp(l2 - top)
+    # The top weight is exp(0) = 1 exactly; skipping that call changes no bit.
+    e0 = 1.0 if l0 == top else math.exp(l0 - top)
+    e1 = 1.0 if l1 == top else math.exp(l1 - top)
+    e2 = 1.0 if l2 == top else math.exp(l2 - top)
+    return e0, e1, e2
+
+
+@njit(cache=True)
+def gibbs_probabilities(params, phi, n_features):
+    """(P0, P1, P2) of actions (-1, 0, +1): the normalised :func:`gibbs_weights`."""
+    e0, e1, e2 = gibbs_weights(params, phi, n_features)
     total = e0 + e1 + e2
     return e0 / total, e1 / total, e2 / total
 
@@ -100,15 +108,17 @@ def gibbs_probabilities(params, phi, n_features):
 def gibbs_rbf_action(params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, u, scratch):
     """Draw an action in {-1, 0, +1} from the Gibbs RBF policy (paper 3.1, 3.2).
 
-    With u in [0, 1): a = -1 if u <= P0, 0 if u <= P0 + P1, else +1, where P
-    comes from :func:`gibbs_probabilities` on :func:`gibbs_rbf_features`.
-    ``scratch`` holds n0 n1 + n1 floats.
+    With u in [0, 1): a = -1 if u <= P0, 0 if u <= P0 + P1, else +1, with P
+    from the features of :func:`gibbs_rbf_features` (compared as
+    u (w0 + w1 + w2) <= w0 ... on the unnormalised weights, saving the
+    divisions). ``scratch`` holds n0 n1 + n1 floats.
     """
     gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, scratch)
-    p0, p1, _ = gibbs_probabilities(params, scratch, centres0.shape[0] * centres1.shape[0])
-    if u <= p0:
+    e0, e1, e2 = gibbs_weights(params, scratch, centres0.shape[0] * centres1.shape[0])
+    t = u * (e0 + e1 + e2)
+    if t <= e0:
         return -1
-    if u <= p0 + p1:
+    if t <= e0 + e1:
         return 0
     return 1
 

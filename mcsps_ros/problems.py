@@ -56,13 +56,18 @@ class Problem:
 
     def check_parameters(self, params):
         """``params`` as a (P, D) float64 array; ``ValueError`` on a wrong length or non-finite entry."""
-        p = np.asarray(params, dtype=np.float64)
+        try:
+            p = np.asarray(params, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{self.name} policy parameters are not numbers: {exc}") from None
         if p.ndim == 1:
             p = p[None, :]
         if p.ndim != 2:
             raise ValueError(f"{self.name}: parameters must be a vector or a (P, D) array, got shape {p.shape}")
-        for row in p:
-            policies.check_parameters(row, self.n_parameters, f"{self.name} policy")
+        if p.shape[1] != self.n_parameters or not np.all(np.isfinite(p)):
+            # Name the first offending row with the policy's own message.
+            bad = 0 if p.shape[1] != self.n_parameters else int(np.flatnonzero(~np.isfinite(p).all(axis=1))[0])
+            policies.check_parameters(p[bad], self.n_parameters, f"{self.name} policy (row {bad})")
         return np.ascontiguousarray(p)
 
     def rollout(self, params, episodes, key, record=False, starts=None):

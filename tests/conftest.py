@@ -20,7 +20,7 @@ def balancing_policy():
     from mcsps_ros.problems import make_problem
     from mcsps_ros.search import MonteCarloSwarmPolicySearch
 
-    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0, retest_trajectories=20)
-    search.run(60)
+    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0, retest_trajectories=100)
+    search.run(200, callback=lambda record: record.best_metric < 2990)
     position, _ = search.best()
     return position
