@@ -1,0 +1,304 @@
+"""``experiment``: N independent trials of the paper's protocol, in parallel, into one results file.
+
+Protocol (``../shared/reference/swarm.md``, "Protocol of the paper's
+figures"): each trial runs MCSPS (or the policy gradient of
+:mod:`mcsps_ros.gradient`) from its own seed for a number of iterations and
+re-tests the best on fresh trajectories after every iteration. Defaults are
+the paper's, per benchmark:
+
+=============  ======  ==========  ===  =======
+benchmark      trials  iterations  M    re-test
+=============  ======  ==========  ===  =======
+pendulum       1000    200         1    500     (Fig. 1)
+mountain_car   1000    50          30   1000    (Fig. 2a)
+acrobot        300     4000        1    1       (Fig. 3b; deterministic)
+=============  ======  ==========  ===  =======
+
+The gradient method's defaults: 20,000 steps of N = 10 trajectories (the
+paper's 200,000-trajectory budget), re-tested every 10 steps.
+
+Seeds: trial k uses the k-th child of ``SeedSequence(seed)``, so a trial's
+result does not depend on how many trials run or in which order. Trials run
+in worker processes (one numba thread each); Ctrl-C stops the run, keeps
+every finished trial in the results file and exits with status 130.
+"""
+
+import argparse
+import contextlib
+import multiprocessing
+import os
+import signal
+import sys
+import time
+
+import numpy as np
+
+from .gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
+from .problems import PENDULUM_FITNESS_MODES, PROBLEMS, make_problem
+from .results import FILENAME, ResultsWriter, format_headline, headline, load_results
+from .search import MonteCarloSwarmPolicySearch
+from .swarm import PERSONAL_BEST_MODES, UPDATES
+from .train import PROTOCOL
+
+TRIALS = {"pendulum": 1000, "mountain_car": 1000, "acrobot": 300}
+GRADIENT_ITERATIONS = 20000
+METHODS = ("swarm", "gradient")
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="experiment", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--benchmark", default="pendulum", help=f"one of {sorted(PROBLEMS)}")
+    p.add_argument("--method", default="swarm", choices=METHODS)
+    p.add_argument("--trials", type=int, help="independent trials (paper: 1000 / 1000 / 300)")
+    p.add_argument("--iterations", type=int,
+                   help="swarm sweeps (paper: 200 / 50 / 4000) or gradient steps (default 20000)")
+    p.add_argument("--trajectories", type=int,
+                   help="M, trajectories per fitness estimate (paper: 1 / 30 / 1); gradient: batch N (10)")
+    p.add_argument("--retest", type=int, help="fresh trajectories to re-test the best (paper: 500 / 1000 / 1)")
+    p.add_argument("--seed", type=int, default=0, help="run seed; trial k uses SeedSequence(seed).spawn()[k]")
+    p.add_argument("--out", required=True, help=f"output directory (gets {FILENAME})")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing results file")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="parallel trials (default: all cores; 1 runs in this process)")
+    p.add_argument("--stop-at", type=float,
+                   help="end a trial once its re-test metric reaches this value (e.g. 3000 for the pendulum)")
+    p.add_argument("--fitness", choices=PENDULUM_FITNESS_MODES,
+                   help="pendulum fitness: per_step (authors' code, default) or sum (paper's eq. 4)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    s = p.add_argument_group("swarm")
+    s.add_argument("--swarm-size", type=int, default=25)
+    s.add_argument("--topology", default="von_neumann", choices=("von_neumann", "ring", "global"))
+    s.add_argument("--update", default="asynchronous", choices=UPDATES)
+    s.add_argument("--personal-best", default="reestimate", choices=PERSONAL_BEST_MODES)
+    g = p.add_argument_group("gradient")
+    g.add_argument("--learning-rate", type=float, default=DEFAULT_LEARNING_RATE)
+    g.add_argument("--discount", type=float, default=DEFAULT_DISCOUNT, help="forgetting factor gamma in (0, 1]")
+    g.add_argument("--retest-every", type=int, default=DEFAULT_RETEST_EVERY, help="gradient steps per re-test")
+    return p
+
+
+def make_config(args):
+    """The full configuration dict of a run from parsed arguments; ``ValueError`` on bad input."""
+    if args.benchmark not in PROBLEMS:
+        raise ValueError(f"unknown benchmark {args.benchmark!r}; choose one of {sorted(PROBLEMS)}")
+    iterations, m, retest = PROTOCOL[args.benchmark]
+    if args.method == "gradient":
+        if args.benchmark == "acrobot":
+            raise ValueError("the gradient method needs a Gibbs policy: use pendulum or mountain_car")
+        iterations, m = GRADIENT_ITERATIONS, DEFAULT_BATCH
+    config = {
+        "benchmark": args.benchmark, "method": args.method,
+        "trials": TRIALS[args.benchmark] if args.trials is None else args.trials,
+        "iterations": iterations if args.iterations is None else args.iterations,
+        "trajectories": m if args.trajectories is None else args.trajectories,
+        "retest": retest if args.retest is None else args.retest,
+        "stop_at": args.stop_at,
+        "problem": {} if args.fitness is None else {"fitness": args.fitness},
+        "swarm": {"size": args.swarm_size, "topology": args.topology, "update": args.update,
+                  "personal_best": args.personal_best},
+        "gradient": {"learning_rate": args.learning_rate, "discount": args.discount,
+                     "retest_every": args.retest_every},
+    }
+    if args.fitness is not None and args.benchmark != "pendulum":
+        raise ValueError("--fitness applies to the pendulum only")
+    for name in ("trials", "trajectories", "retest"):
+        if config[name] < 1:
+            raise ValueError(f"--{name} must be >= 1, got {config[name]}")
+    if config["iterations"] < 0:
+        raise ValueError(f"--iterations must be >= 0, got {config['iterations']}")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    # Build everything once here so that bad options fail before any worker starts.
+    build_method(config, trial_seeds(args.seed, 1)[0])
+    return config
+
+
+def trial_seeds(seed, n):
+    """Seed of each trial: 128 bits of the k-th child of ``SeedSequence(seed)``, as a list of ints.
+
+    (``MonteCarloSwarmPolicySearch`` feeds its seed to ``SeedSequence``, which
+    takes ints or lists of ints but not a ``SeedSequence`` object.)
+    """
+    return [[int(x) for x in child.generate_state(4)] for child in np.random.SeedSequence(seed).spawn(n)]
+
+
+def build_method(config, seed):
+    """The search object of one trial: an MCSPS swarm or a :class:`PolicyGradient`."""
+    problem = make_problem(config["benchmark"], **config["problem"])
+    if config["method"] == "gradient":
+        g = config["gradient"]
+        return PolicyGradient(problem, seed=seed, batch=config["trajectories"],
+                              retest_trajectories=config["retest"], learning_rate=g["learning_rate"],
+                              discount=g["discount"], retest_every=g["retest_every"])
+    return MonteCarloSwarmPolicySearch(problem, seed=seed, trajectories=config["trajectories"],
+                                       retest_trajectories=config["retest"], **config["swarm"])
+
+
+def run_trial(config, index, seed):
+    """Run one trial; return its results-file record (see :mod:`mcsps_ros.results`)."""
+    start = time.perf_counter()
+    method = build_method(config, seed)
+    initial = []
+    stop_at = config["stop_at"]
+
+    def callback(record):
+        if not initial:
+            initial.append(method.best()[0])
+        return not (stop_at is not None and record.best_metric >= stop_at)
+
+    history = method.run(config["iterations"], callback)
+    return {"trial": index, "seed": seed,
+            "iteration": [r.iteration for r in history], "estimate": [r.best_estimate for r in history],
+            "metric": [r.best_metric for r in history], "trajectories": [r.trajectories_used for r in history],
+            "seconds": [r.seconds for r in history], "stopped_early": history[-1].iteration < config["iterations"],
+            "initial_best": initial[0].tolist(), "final_best": method.best()[0].tolist(),
+            "wall_seconds": time.perf_counter() - start}
+
+
+def _one_thread():
+    import numba
+
+    numba.set_num_threads(1)  # one trial per core: no oversubscription
+
+
+def _worker_init():
+    # Ctrl-C reaches the whole process group; only the parent handles it, then ends the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _one_thread()
+
+
+def _run_indexed(job):
+    return run_trial(*job)
+
+
+class Progress:
+    """Trials done, elapsed time and a linear estimate of the time left, on stderr."""
+
+    def __init__(self, total, stream=sys.stderr, enabled=True):
+        self.total, self.stream, self.enabled = total, stream, enabled
+        self.start = time.perf_counter()
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self.update(0)
+
+    @staticmethod
+    def _clock(seconds):
+        seconds = int(round(seconds))
+        return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+    def update(self, done):
+        if not self.enabled:
+            return
+        elapsed = time.perf_counter() - self.start
+        width = 30
+        bar = "#" * (width * done // self.total) + "." * (width - width * done // self.total)
+        left = self._clock(elapsed / done * (self.total - done)) if done else "?"
+        line = f"experiment [{bar}] {done}/{self.total} trials, {self._clock(elapsed)} elapsed, ~{left} left"
+        self.stream.write(("\r" + line) if self.tty else (line + "\n"))
+        if self.tty and done == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+class _Interrupts:
+    """SIGINT/SIGTERM as KeyboardInterrupt, except while a trial is being written (then right after it).
+
+    Without this, an interrupt landing between writing a trial's line and
+    counting it would leave a footer that disagrees with the file.
+    """
+
+    signals = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.critical = self.pending = False
+        self.previous = {}
+
+    def _handler(self, signum, frame):
+        if self.critical:
+            self.pending = True
+        else:
+            raise KeyboardInterrupt
+
+    def __enter__(self):
+        self.previous = {s: signal.signal(s, self._handler) for s in self.signals}
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self.previous.items():
+            signal.signal(s, h)
+
+    @contextlib.contextmanager
+    def deferred(self):
+        self.critical = True
+        try:
+            yield
+        finally:
+            self.critical = False
+            if self.pending:
+                raise KeyboardInterrupt
+
+
+def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite=False):
+    """Run all trials of ``config``; return ``(path, interrupted)``. The results file is valid at every moment."""
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, FILENAME)
+    if os.path.exists(path) and not overwrite:
+        raise ValueError(f"{path} exists; pass --overwrite to replace it")
+    seeds = trial_seeds(seed, config["trials"])
+    jobs = [(config, k, s) for k, s in enumerate(seeds)]
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
+    writer = ResultsWriter(path, config, seed)
+    bar = Progress(len(jobs), enabled=progress)
+    interrupted = False
+    with _Interrupts() as interrupts:
+        try:
+            if workers == 1:
+                _one_thread()
+                trials = map(_run_indexed, jobs)
+                for trial in trials:
+                    with interrupts.deferred():
+                        writer.add_trial(trial)
+                    bar.update(writer.trials)
+            else:
+                # spawn, not fork: a forked child of a process that has started numba's threads can hang.
+                with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+                    for trial in pool.imap_unordered(_run_indexed, jobs):
+                        with interrupts.deferred():
+                            writer.add_trial(trial)
+                        bar.update(writer.trials)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            interrupts.critical = True  # the footer is written whatever arrives now
+            writer.close(interrupted)
+    return path, interrupted
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = make_config(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    cfg = config
+    if not args.quiet:
+        extra = (f"swarm {cfg['swarm']}" if cfg["method"] == "swarm" else f"gradient {cfg['gradient']}")
+        print(f"experiment: {cfg['benchmark']} / {cfg['method']}: {cfg['trials']} trials x {cfg['iterations']} "
+              f"iterations, M = {cfg['trajectories']}, re-test {cfg['retest']}, seed {args.seed}, {extra}, "
+              f"{min(args.workers, cfg['trials'])} workers", file=sys.stderr)
+    try:
+        path, interrupted = run_experiment(config, args.seed, args.out, args.workers, not args.quiet,
+                                           args.overwrite)
+    except ValueError as exc:
+        parser.error(str(exc))
+    results = load_results(path)
+    if interrupted:
+        print(f"\nexperiment: interrupted; {len(results.trials)} finished trials kept in {path}", file=sys.stderr)
+    print(format_headline(headline(results)))
+    print(f"results: {path}")
+    return 130 if interrupted else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""Likelihood-ratio policy gradient (GPOMDP with a baseline) on the Gibbs RBF policy.
+
+The paper (section 3.1) compares MCSPS with "a standard gradient ascent of
+the value function [1]" that needed about 200,000 pendulum trajectories, and
+names its meta-parameters: learning rate and forgetting factor. This module
+is that comparison method, on the same problem objects, policy and budget
+accounting as the swarm (every simulated trajectory counts; re-tests do not).
+
+Estimator (GPOMDP / REINFORCE with a baseline, Baxter & Bartlett 2001;
+Williams 1992). For a batch of N trajectories of the current policy pi_theta,
+
+    g = 1/N sum_n sum_t grad log pi(a_t^n | s_t^n) (G_t^n - b_t^n),
+    G_t = sum_{t' >= t} gamma^(t' - t) r_t'       (discounted reward to go)
+
+with the problem's own per-step rewards (pendulum: 0, and -1 at the fall;
+mountain car: -1 per step) and gamma the forgetting factor. With gamma < 1 a
+later fall is a smaller penalty, which is what makes the pendulum's
+one-reward signal informative. The baseline b_t^n is the leave-one-out mean
+of G_t over the other trajectories of the batch still running at step t (an
+unbiased, time-dependent baseline). For the Gibbs policy of paper 3.1,
+
+    d log P_a / d c_i = [i = a] - P_i,   d log P_a / d a_ij = ([i = a] - P_i) phi_j(s).
+
+Update: theta <- clip(theta + alpha g, bounds), plain gradient ascent with a
+constant learning rate alpha; the initial policy is theta = 0 (uniformly
+random actions) unless given.
+"""
+
+import time
+
+import numpy as np
+from numba import njit
+from scipy.signal import lfilter
+
+from .policies import gibbs_probabilities, gibbs_rbf_features
+from .problems import _GibbsProblem
+from .rng import rollout_key
+from .search import IterationRecord, MonteCarloEvaluator, _at_least_one
+
+# Settings used for the paper comparison unless overridden (chosen here; the paper gives none).
+DEFAULT_LEARNING_RATE = 2.0
+DEFAULT_DISCOUNT = 0.9        # forgetting factor: credit reaches about 10 steps (1 s) back from a fall
+DEFAULT_BATCH = 10            # trajectories per gradient estimate
+DEFAULT_RETEST_EVERY = 10     # gradient steps between re-tests of the current policy
+
+
+@njit(cache=True)
+def gibbs_weighted_score(params, states, commands, steps, weights, centres0, centres1, inv_two_sigma_sq, low,
+                         span, grad):
+    """Add sum_n sum_t weights[n, t] grad log pi(a_t^n | s_t^n) into ``grad`` (length 3 (1 + n_features)).
+
+    ``states[n, t]`` is the pre-step state of step t, ``commands[n, t]`` the
+    action in {-1, 0, 1} taken there, ``steps[n]`` the episode length (the
+    arrays of :meth:`Problem.rollout` with ``record=True``, flattened to N rows).
+    """
+    n_features = centres0.shape[0] * centres1.shape[0]
+    stride = 1 + n_features
+    phi = np.empty(n_features + centres1.shape[0])
+    for n in range(steps.shape[0]):
+        for t in range(steps[n]):
+            w = weights[n, t]
+            if w == 0.0:
+                continue
+            gibbs_rbf_features(states[n, t, 0], states[n, t, 1], centres0, centres1, inv_two_sigma_sq, low, span,
+                               phi)
+            p0, p1, p2 = gibbs_probabilities(params, phi, n_features)
+            a = int(commands[n, t]) + 1
+            for i in range(3):
+                p = p0 if i == 0 else (p1 if i == 1 else p2)
+                d = w * ((1.0 if i == a else 0.0) - p)
+                base = i * stride
+                grad[base] += d
+                for j in range(n_features):
+                    grad[base + 1 + j] += d * phi[j]
+
+
+def rewards_to_go(rewards, steps, discount):
+    """G_t = sum_{t' >= t} gamma^(t' - t) r_t' for each row of ``rewards`` (N, T); zero past the end."""
+    # lfilter runs the recursion G_t = r_t + gamma G_{t+1} along the reversed time axis.
+    r = np.where(np.arange(rewards.shape[1])[None, :] < steps[:, None], rewards, 0.0)
+    return lfilter([1.0], [1.0, -discount], r[:, ::-1], axis=1)[:, ::-1]
+
+
+def leave_one_out_baseline(returns, steps):
+    """b_t^n: mean of G_t over the batch's other trajectories still running at t (0 if there is none)."""
+    alive = np.arange(returns.shape[1])[None, :] < steps[:, None]
+    total = (returns * alive).sum(axis=0)[None, :]
+    count = alive.sum(axis=0)[None, :]
+    others = count - alive
+    with np.errstate(invalid="ignore", divide="ignore"):
+        b = np.where(others > 0, (total - returns * alive) / np.maximum(others, 1), 0.0)
+    return b * alive
+
+
+class PolicyGradient:
+    """GPOMDP gradient ascent on a Gibbs RBF problem (pendulum or mountain car).
+
+    ``run(iterations)`` makes ``iterations`` gradient steps of ``batch``
+    trajectories each and returns a history of :class:`IterationRecord` rows
+    (iteration 0 is the initial policy, then every ``retest_every`` steps and
+    the last one), in the same shape as the swarm's so the runner and report
+    treat both alike: ``best_estimate`` is the problem's fitness (equation 4)
+    of the current policy on its latest batch, ``best_metric`` the mean metric
+    over ``retest_trajectories`` fresh ones. Seeds as for
+    :class:`MonteCarloSwarmPolicySearch`: one ``SeedSequence(seed)`` spawns the
+    (unused here) swarm stream, the training key and the re-test key.
+    """
+
+    def __init__(self, problem, seed=0, batch=DEFAULT_BATCH, retest_trajectories=500,
+                 learning_rate=DEFAULT_LEARNING_RATE, discount=DEFAULT_DISCOUNT, retest_every=DEFAULT_RETEST_EVERY,
+                 initial=None):
+        if not isinstance(problem, _GibbsProblem):
+            raise ValueError(f"the policy gradient needs a Gibbs RBF problem (pendulum, mountain_car), "
+                             f"not {problem.name!r}")
+        if not (np.isfinite(learning_rate) and learning_rate > 0):
+            raise ValueError(f"learning rate must be positive, got {learning_rate!r}")
+        if not (0.0 < discount <= 1.0):
+            raise ValueError(f"discount (forgetting factor) must be in (0, 1], got {discount!r}")
+        self.problem = problem
+        self.batch = _at_least_one(batch, "gradient batch (trajectories per gradient)")
+        self.retest_every = _at_least_one(retest_every, "retest_every")
+        self.learning_rate, self.discount = float(learning_rate), float(discount)
+        _, train_seq, retest_seq = np.random.SeedSequence(seed).spawn(3)
+        self.trainer = MonteCarloEvaluator(problem, self.batch, rollout_key(train_seq))
+        self.retester = MonteCarloEvaluator(problem, _at_least_one(retest_trajectories, "retest trajectories"),
+                                            rollout_key(retest_seq))
+        theta = np.zeros(problem.n_parameters) if initial is None else initial
+        self.theta = problem.check_parameters(theta)[0].copy()
+        self.iteration = 0
+        self.estimate = float("nan")
+        self.history = []
+
+    # The runner asks every method for these two.
+    def best(self):
+        """``(position, estimate)``: the current policy and its latest batch fitness."""
+        return self.theta.copy(), self.estimate
+
+    def gradient(self, rollouts):
+        """The GPOMDP estimate g from a recorded batch (one policy, N trajectories)."""
+        pol = self.problem.policy
+        steps = rollouts.steps[0]
+        n, t_max = steps.size, rollouts.commands.shape[2]
+        states = rollouts.states[0]
+        rewards = rollouts.rewards[0].reshape(n, t_max)
+        returns = rewards_to_go(rewards, steps, self.discount)
+        weights = np.ascontiguousarray(returns - leave_one_out_baseline(returns, steps))
+        grad = np.zeros(self.problem.n_parameters)
+        gibbs_weighted_score(self.theta, states, rollouts.commands[0], steps, weights, pol.centres[0],
+                             pol.centres[1], pol.inv_two_sigma_sq, pol.state_low, pol.state_span, grad)
+        return grad / n
+
+    def step(self):
+        """One gradient step on a fresh batch; returns the batch's fitness estimate (before the step)."""
+        episodes = self.trainer._next_episodes(1, self.batch)
+        rollouts = self.problem.rollout(self.theta[None, :], episodes, self.trainer.key, record=True)
+        self.trainer.trajectories_used += self.batch
+        self.estimate = float(self.problem.fitness(rollouts)[0])
+        lower, upper = self.problem.bounds
+        self.theta = np.clip(self.theta + self.learning_rate * self.gradient(rollouts), lower, upper)
+        self.iteration += 1
+        return self.estimate
+
+    def _record(self, seconds):
+        metric = float(self.problem.metric(self.retester.rollouts(self.theta))[0])
+        record = IterationRecord(self.iteration, self.estimate, metric, self.trainer.trajectories_used, 0, seconds)
+        self.history.append(record)
+        return record
+
+    def run(self, iterations, callback=None):
+        """Make ``iterations`` gradient steps; ``callback(record)`` after each re-test (stop by returning False)."""
+        target = int(iterations)
+        if target < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations}")
+        start = time.perf_counter()
+        if not self.history:
+            record = self._record(0.0)
+            if callback is not None and callback(record) is False:
+                return self.history
+        while self.iteration < target:
+            self.step()
+            if self.iteration % self.retest_every == 0 or self.iteration == target:
+                now = time.perf_counter()
+                record = self._record(now - start)
+                start = now
+                if callback is not None and callback(record) is False:
+                    break
+        return self.history

@@ -1,0 +1,329 @@
+"""``report``: the paper's figures and tables from results files, without re-running any search.
+
+``report RESULTS [RESULTS ...] --out DIR`` draws, for each results file
+(a ``results.jsonl`` or the directory holding it):
+
+* pendulum: ``fig1.png`` (paper Fig. 1: mean +- one std over trials of the
+  best's balancing steps vs iteration; ``fig1_keep.png`` etc. for the other
+  personal-best modes, ``fig1_gradient.png`` for the policy gradient);
+* mountain car: ``fig2a.png`` (Fig. 2a: steps to goal vs epoch) and
+  ``fig2b.png`` / ``fig2c.png`` (Fig. 2b, 2c: mean steps to goal from a 50 x 50
+  grid of start states, colour clipped at 200, for the initial and the final
+  best of one typical trial: the trial whose final metric is the median);
+* acrobot: ``fig3b.png`` (Fig. 3b: mean steps in the goal box vs iteration)
+  and ``fig3c.png`` (Fig. 3c: angles, torque and tip height of the best final
+  policy over the 20 s episode);
+
+and across files: ``comparison.png`` (pendulum balancing steps vs training
+trajectories for the swarm and the gradient, with the table of trajectories
+to a 3000-step policy) when both methods are given, ``ablation.png``
+(personal best re-estimated / kept / averaged) when several swarm modes are
+given, and ``summary.md`` with every table. The heat maps and Fig. 3c
+simulate the stored parameter vectors (deterministic given the results
+file); nothing is optimised again.
+"""
+
+import argparse
+import math
+import os
+import sys
+
+import numpy as np
+
+from .plants import ACRO_DT, ACRO_L1
+from .problems import make_problem
+from .results import PENDULUM_TARGET, format_headline, headline, load_results
+from .rng import rollout_key
+
+DPI = 100
+# Figure sizes in inches; at DPI these are the PNG sizes in pixels (tests check them).
+SIZES = {"curve": (6.4, 4.0), "heatmap": (5.0, 4.0), "trajectory": (6.4, 6.0)}
+GRID = 50                  # Fig. 2b/2c: 50 x 50 start states
+HEATMAP_CLIP = 200.0       # Fig. 2b/2c colour scale, steps
+ACRO_L2 = 1.0              # m, paper 3.3 (the dynamics need only lc2, so plants.py has no l2)
+METRIC_LABEL = {"pendulum": "balancing steps", "mountain_car": "steps to goal", "acrobot": "steps in goal box"}
+
+
+def pixels(kind):
+    """(width, height) in pixels of a figure of ``kind`` ("curve", "heatmap", "trajectory")."""
+    w, h = SIZES[kind]
+    return int(round(w * DPI)), int(round(h * DPI))
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _figure(kind, **kwargs):
+    return _pyplot().subplots(figsize=SIZES[kind], dpi=DPI, layout="constrained", **kwargs)
+
+
+def _save(fig, path):
+    fig.savefig(path, dpi=DPI)
+    _pyplot().close(fig)
+    return path
+
+
+def _mean_std(ax, x, values, label=None, color=None, bars=20):
+    """Mean line over trials with +- one std as error bars (about ``bars`` of them, as in the paper)."""
+    mean, std = values.mean(axis=0), values.std(axis=0)
+    every = max(1, len(x) // bars)
+    ax.errorbar(x, mean, yerr=std, errorevery=every, capsize=2, lw=1.2, elinewidth=0.7, label=label, color=color)
+
+
+def _curve_figure(results, path, xlabel, title):
+    fig, ax = _figure("curve")
+    _mean_std(ax, results.iterations, results.matrix("metric"), label=f"mean +- std over {len(results.trials)} trials")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"{METRIC_LABEL[results.benchmark]} of the best")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def figure1(results, path):
+    """Fig. 1: mean +- std of the best's balancing steps (re-test mean) vs swarm iteration."""
+    cfg = results.config
+    what = "gradient step" if results.method == "gradient" else "iteration"
+    return _curve_figure(results, path, what,
+                         f"Pendulum, {results.label}: best re-tested on {cfg['retest']} trajectories")
+
+
+def figure2a(results, path):
+    """Fig. 2a: mean +- std of the best's steps to goal vs epoch."""
+    return _curve_figure(results, path, "epoch",
+                         f"Mountain car, {results.label}: best re-tested on {results.config['retest']} trajectories")
+
+
+def figure3b(results, path):
+    """Fig. 3b: mean (+- std) steps in the goal box vs iteration, with the best trial."""
+    fig, ax = _figure("curve")
+    metric = results.matrix("metric")
+    _mean_std(ax, results.iterations, metric, label=f"mean +- std over {len(results.trials)} trials")
+    ax.plot(results.iterations, metric[np.argmax(metric[:, -1])], lw=0.8, color="grey", label="best trial")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("steps in goal box (of 2000)")
+    ax.set_title(f"Acrobot, {results.label}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def typical_trial(results):
+    """Index (into ``results.trials``) of the trial whose final metric is the median one."""
+    final = results.matrix("metric")[:, -1]
+    return int(np.argsort(final)[(len(final) - 1) // 2])
+
+
+def steps_to_goal_grid(problem, params, trajectories=10, key=0):
+    """Fig. 2b/2c data: mean steps to goal from each of the 50 x 50 start states (x outer, x_dot inner).
+
+    Start states x_i = -1.2 + 1.7 i/49, x_dot_j = -0.07 + 0.14 j/49
+    (``benchmarks.md``), ``trajectories`` episodes from each; returns (50, 50).
+    """
+    xs = np.linspace(-1.2, 0.5, GRID)
+    vs = np.linspace(-0.07, 0.07, GRID)
+    starts = np.repeat(np.stack(np.meshgrid(xs, vs, indexing="ij"), axis=-1).reshape(-1, 2), trajectories, axis=0)
+    episodes = np.arange(starts.shape[0], dtype=np.int64)[None, :]
+    steps = problem.rollout(params, episodes, key, starts=starts).steps
+    return steps.reshape(GRID, GRID, trajectories).mean(axis=2)
+
+
+def heatmap(grid, path, title):
+    """One heat map of Fig. 2b/2c: position on x, velocity on y, colour clipped at 200 steps."""
+    fig, ax = _figure("heatmap")
+    image = ax.imshow(np.minimum(grid, HEATMAP_CLIP).T, origin="lower", aspect="auto", cmap="viridis",
+                      extent=(-1.2, 0.5, -0.07, 0.07), vmin=0, vmax=HEATMAP_CLIP)
+    fig.colorbar(image, ax=ax, label=f"mean steps to goal (clipped at {HEATMAP_CLIP:.0f})")
+    ax.set_xlabel("position x")
+    ax.set_ylabel("velocity dx/dt")
+    ax.set_title(title, fontsize=9)
+    return _save(fig, path)
+
+
+def figures2bc(results, out_dir, trajectories=10, trial=None):
+    """Fig. 2b and 2c for ``trial`` (default: the typical one); returns the two paths and the grids."""
+    k = typical_trial(results) if trial is None else trial
+    t = results.trials[k]
+    problem = make_problem("mountain_car", **results.config["problem"])
+    key = rollout_key(np.random.SeedSequence([*t["seed"], 2026]))
+    paths, grids = [], []
+    for name, params, when in (("fig2b.png", t["initial_best"], "initial best (epoch 0)"),
+                               ("fig2c.png", t["final_best"], f"best after {t['iteration'][-1]} epochs")):
+        grid = steps_to_goal_grid(problem, np.asarray(params), trajectories, key)
+        grids.append(grid)
+        paths.append(heatmap(grid, os.path.join(out_dir, name),
+                             f"Mountain car, trial {t['trial']}: {when}\nmean over start grid "
+                             f"{grid.mean():.0f} steps (max {grid.max():.0f})"))
+    return paths, grids
+
+
+def tip_height(th1, th2):
+    """Height of the acrobot's tip above the pivot in m: l1 sin(th1) + l2 sin(th1 + th2) (th1 = pi/2 upright)."""
+    return ACRO_L1 * np.sin(th1) + ACRO_L2 * np.sin(th1 + th2)
+
+
+def figure3c(results, path, trial=None):
+    """Fig. 3c: the best final acrobot policy's episode: angles, torque and tip height over 20 s."""
+    final = results.matrix("metric")[:, -1]
+    k = int(np.argmax(final)) if trial is None else trial
+    t = results.trials[k]
+    problem = make_problem("acrobot", **results.config["problem"])
+    r = problem.rollout(np.asarray(t["final_best"]), np.zeros((1, 1), dtype=np.int64), 0, record=True)
+    n = int(r.steps[0, 0])
+    states, torque = r.states[0, 0, :n + 1], r.commands[0, 0, :n]
+    time_s = np.arange(n + 1) * ACRO_DT
+    fig, axes = _figure("trajectory", nrows=3, sharex=True)
+    axes[0].plot(time_s, states[:, 0], label="theta1 (pi/2 = up)")
+    axes[0].plot(time_s, states[:, 1], label="theta2 (relative)")
+    axes[0].axhline(math.pi / 2, color="grey", lw=0.6, ls=":")
+    axes[0].set_ylabel("angle (rad)")
+    axes[0].legend(fontsize=7, loc="best")
+    axes[1].plot(time_s[:-1], torque, lw=0.8, color="C2")
+    axes[1].set_ylabel("torque (N m)")
+    axes[2].plot(time_s, tip_height(states[:, 0], states[:, 1]), color="C3")
+    axes[2].axhline(ACRO_L1 + ACRO_L2, color="grey", lw=0.6, ls=":")
+    axes[2].set_ylabel("tip height (m)")
+    axes[2].set_xlabel("time (s)")
+    axes[0].set_title(f"Acrobot, trial {t['trial']}: {final[k]:.0f} of 2000 steps in the goal box", fontsize=10)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def _trajectory_table(runs):
+    """Markdown table: trajectories to a 3000-step pendulum policy, per run (censored at the budget)."""
+    lines = ["| method | trials | reached 3000 | trajectories to 3000: mean | median | min | max | budget |",
+             "|---|---|---|---|---|---|---|---|"]
+    for res in runs:
+        _, traj = res.first_reaching(PENDULUM_TARGET)
+        reached = np.isfinite(traj)
+        budget = int(res.matrix("trajectories")[:, -1].max())
+        stats = ([f"{np.mean(traj[reached]):.0f}", f"{np.median(traj[reached]):.0f}", f"{np.min(traj[reached]):.0f}",
+                  f"{np.max(traj[reached]):.0f}"] if reached.any() else ["-"] * 4)
+        lines.append(f"| {res.label} | {len(res.trials)} | {reached.sum()} ({100 * reached.mean():.0f} %) | "
+                     + " | ".join(stats) + f" | {budget} |")
+    return "\n".join(lines)
+
+
+def comparison_figure(runs, path):
+    """Swarm vs gradient: mean +- std balancing steps against cumulative training trajectories (log axis)."""
+    fig, ax = _figure("curve")
+    for k, res in enumerate(runs):
+        x = res.matrix("trajectories").mean(axis=0)
+        _mean_std(ax, np.maximum(x, 1), res.matrix("metric"), label=f"{res.label}, {len(res.trials)} trials",
+                  color=f"C{k}")
+        _, traj = res.first_reaching(PENDULUM_TARGET)
+        if np.isfinite(traj).any():
+            ax.axvline(np.median(traj[np.isfinite(traj)]), color=f"C{k}", ls="--", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("training trajectories (dashed: median to a 3000-step policy)")
+    ax.set_ylabel("balancing steps of the best / current policy")
+    ax.set_title("Pendulum: MCSPS vs likelihood-ratio policy gradient", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    return _save(fig, path)
+
+
+def _ablation_table(runs):
+    lines = ["| personal best | trials | final balancing steps (mean +- std) | at 3000 at the end | "
+             "reached 3000 | mean iteration to 3000 | training trajectories |", "|---|---|---|---|---|---|---|"]
+    for res in runs:
+        h = headline(res)
+        lines.append(f"| {res.config['swarm']['personal_best']} | {h['trials']} | {h['final_metric_mean']:.0f} +- "
+                     f"{h['final_metric_std']:.0f} | {100 * h['share_final_at_3000']:.0f} % | "
+                     f"{100 * h['share_reached_3000']:.0f} % | {h['mean_iteration_to_3000']:.1f} | "
+                     f"{h['trajectories_final_mean']:.0f} |")
+    return "\n".join(lines)
+
+
+def ablation_figure(runs, path):
+    """Personal best re-estimated / kept / averaged: mean +- std balancing steps vs iteration."""
+    fig, ax = _figure("curve")
+    for k, res in enumerate(runs):
+        _mean_std(ax, res.iterations, res.matrix("metric"), color=f"C{k}",
+                  label=f"{res.config['swarm']['personal_best']} ({len(res.trials)} trials)")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("balancing steps of the best")
+    ax.set_title("Pendulum: what the swarm does with a personal best's estimate", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return _save(fig, path)
+
+
+def draw(paths, out_dir, grid_trajectories=10):
+    """Every figure and table that the results files at ``paths`` support; returns the files written."""
+    os.makedirs(out_dir, exist_ok=True)
+    runs = [load_results(p) for p in paths]
+    empty = [r.path for r in runs if not r.trials]
+    if empty:
+        raise ValueError(f"no finished trial in {', '.join(empty)}")
+    written, summary = [], ["# Results", ""]
+    for res in runs:
+        summary += ["```", format_headline(headline(res)), "```", ""]
+        if res.benchmark == "pendulum":
+            if res.method == "gradient":
+                name = "fig1_gradient.png"
+            else:
+                mode = res.config["swarm"]["personal_best"]
+                name = "fig1.png" if mode == "reestimate" else f"fig1_{mode}.png"
+            written.append(figure1(res, os.path.join(out_dir, name)))
+        elif res.benchmark == "mountain_car":
+            written.append(figure2a(res, os.path.join(out_dir, "fig2a.png")))
+            written += figures2bc(res, out_dir, grid_trajectories)[0]
+        elif res.benchmark == "acrobot":
+            written.append(figure3b(res, os.path.join(out_dir, "fig3b.png")))
+            written.append(figure3c(res, os.path.join(out_dir, "fig3c.png")))
+    pendulum = [r for r in runs if r.benchmark == "pendulum"]
+    swarms = [r for r in pendulum if r.method == "swarm"]
+    if swarms and any(r.method == "gradient" for r in pendulum):
+        compared = [r for r in pendulum if r.method == "gradient"] + [
+            r for r in swarms if r.config["swarm"]["personal_best"] == "reestimate"][:1]
+        written.append(comparison_figure(compared, os.path.join(out_dir, "comparison.png")))
+        summary += ["## Trajectories to a 3000-step pendulum policy", "", _trajectory_table(compared), ""]
+    if len({r.config["swarm"]["personal_best"] for r in swarms}) > 1:
+        order = {"reestimate": 0, "keep": 1, "average": 2}
+        ablation = sorted(swarms, key=lambda r: order[r.config["swarm"]["personal_best"]])
+        written.append(ablation_figure(ablation, os.path.join(out_dir, "ablation.png")))
+        summary += ["## Personal best: re-estimated, kept or averaged", "", _ablation_table(ablation), ""]
+    summary_path = os.path.join(out_dir, "summary.md")
+    with open(summary_path, "w", encoding="utf-8") as f:
+        f.write("\n".join(summary))
+    written.append(summary_path)
+    return written
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="report", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("results", nargs="+", help="results.jsonl files or directories holding one")
+    p.add_argument("--out", required=True, help="directory for the PNG figures and summary.md")
+    p.add_argument("--grid-trajectories", type=int, default=10,
+                   help="episodes per start state in the Fig. 2b/2c heat maps (default 10)")
+    return p
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.grid_trajectories < 1:
+        parser.error("--grid-trajectories must be >= 1")
+    try:
+        written = draw(args.results, args.out, args.grid_trajectories)
+    except (OSError, ValueError, KeyError) as exc:
+        parser.error(str(exc))
+    for path in written:
+        print(path)
+    with open(written[-1], encoding="utf-8") as f:
+        print(f.read())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

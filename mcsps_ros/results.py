@@ -1,0 +1,251 @@
+"""Results files of ``experiment``: JSON Lines, self-describing, written one trial at a time.
+
+A results file is a text file of JSON objects, one per line:
+
+1. ``{"kind": "header", ...}``: format name and version, package version,
+   creation time, the full configuration (benchmark, method, trials,
+   iterations, M, re-test trajectories, swarm or gradient options, problem
+   options), the run seed and a description of every per-trial field.
+2. ``{"kind": "trial", ...}`` per finished trial, in the order they finish
+   (``trial`` gives the index): its seed, and per history row ``iteration``,
+   ``estimate`` (stored fitness estimate of the best particle, equation 4, or
+   the gradient policy's batch fitness), ``metric`` (mean re-test metric of
+   that policy: balancing steps, steps to goal or steps in the goal box),
+   ``trajectories`` (cumulative training trajectories, re-tests excluded) and
+   ``seconds``; plus the initial and final best parameter vectors (for the
+   heat maps of Fig. 2b/2c and the trajectory of Fig. 3c).
+3. ``{"kind": "footer", ...}`` when the run ends: completed or interrupted,
+   trials finished, wall time.
+
+Each line is appended with one ``write`` and flushed to disk, so the file is
+valid after every finished trial, including after Ctrl-C; a reader ignores a
+torn last line (a hard kill mid-write) and a missing footer.
+"""
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FORMAT = "mcsps_ros.results"
+FORMAT_VERSION = 1
+FILENAME = "results.jsonl"
+
+FIELDS = {
+    "iteration": "swarm sweep (0 = initial swarm) or gradient step (0 = initial policy)",
+    "estimate": "stored fitness estimate of the best (equation 4; gradient: latest batch fitness)",
+    "metric": "mean metric of that policy over the re-test trajectories (units: steps)",
+    "trajectories": "cumulative training trajectories (re-tests excluded)",
+    "seconds": "wall time of the history row in s",
+    "initial_best": "parameter vector of the best after initialisation",
+    "final_best": "parameter vector of the best at the end",
+}
+
+# Headline threshold: a pendulum policy "at 3000 steps" balances for the whole
+# episode on every one of its re-test trajectories.
+PENDULUM_TARGET = 3000.0
+# A softer line, 99 % of the cap, for policies that drop one re-test trajectory in a hundred.
+PENDULUM_NEAR = 2970.0
+
+
+def _clean(value):
+    """JSON-safe copy: numpy scalars/arrays to Python, non-finite floats to None (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_clean(v) for v in value]
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        return value if math.isfinite(value) else None
+    return value
+
+
+class ResultsWriter:
+    """Append-only writer of one results file (header now, trials as they come, footer at the end)."""
+
+    def __init__(self, path, config, seed):
+        from . import __version__
+
+        self.path = os.fspath(path)
+        self.started = time.time()
+        self.trials = 0
+        header = {"kind": "header", "format": FORMAT, "format_version": FORMAT_VERSION,
+                  "package_version": __version__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                  "seed": seed, "config": config, "fields": FIELDS}
+        # A fresh file, written whole before any trial line: a crash leaves either nothing or a header.
+        tmp = self.path + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(json.dumps(_clean(header)) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        self._file = open(self.path, "a", encoding="utf-8")
+
+    def _append(self, obj):
+        self._file.write(json.dumps(_clean(obj), separators=(",", ":")) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def add_trial(self, trial):
+        """Append one finished trial (a dict as made by ``experiment.run_trial``)."""
+        self._append({"kind": "trial", **trial})
+        self.trials += 1
+
+    def close(self, interrupted=False):
+        """Append the footer and close the file."""
+        if self._file.closed:
+            return
+        self._append({"kind": "footer", "interrupted": bool(interrupted), "trials_finished": self.trials,
+                      "wall_seconds": time.time() - self.started})
+        self._file.close()
+
+
+@dataclass
+class Results:
+    """A loaded results file: ``header``, ``trials`` (sorted by index) and ``footer`` (None if missing)."""
+
+    path: str
+    header: dict
+    trials: list
+    footer: dict = None
+    torn_lines: int = 0
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def config(self):
+        return self.header["config"]
+
+    @property
+    def benchmark(self):
+        return self.config["benchmark"]
+
+    @property
+    def method(self):
+        return self.config["method"]
+
+    @property
+    def label(self):
+        """Short name of the run for legends: method, and the personal-best mode of a swarm."""
+        if self.method == "swarm":
+            return f"swarm ({self.config['swarm']['personal_best']})"
+        g = self.config["gradient"]
+        return f"gradient (alpha={g['learning_rate']:g}, gamma={g['discount']:g}, N={self.config['trajectories']})"
+
+    def matrix(self, name):
+        """Per-trial field ``name`` as a (trials, rows) float array on the longest trial's rows.
+
+        A trial that stopped early (``--stop-at``) keeps its last value on the
+        remaining rows: its policy no longer changes and it uses no more trajectories.
+        """
+        if name not in self._cache:
+            rows = max(len(t["iteration"]) for t in self.trials)
+            out = np.empty((len(self.trials), rows))
+            for k, t in enumerate(self.trials):
+                v = np.array([np.nan if x is None else x for x in t[name]], dtype=np.float64)
+                out[k, :v.size] = v
+                out[k, v.size:] = v[-1]
+            self._cache[name] = out
+        return self._cache[name]
+
+    @property
+    def iterations(self):
+        """The iteration axis of :meth:`matrix` (from the longest trial)."""
+        return np.array(max((t["iteration"] for t in self.trials), key=len), dtype=np.float64)
+
+    def first_reaching(self, target):
+        """Per trial: (iteration, trajectories) of the first row with metric >= target, NaN if never."""
+        it = np.full(len(self.trials), np.nan)
+        traj = np.full(len(self.trials), np.nan)
+        for k, t in enumerate(self.trials):
+            hits = [i for i, m in enumerate(t["metric"]) if m is not None and m >= target]
+            if hits:
+                it[k], traj[k] = t["iteration"][hits[0]], t["trajectories"][hits[0]]
+        return it, traj
+
+
+def load_results(path):
+    """Read a results file (or the ``results.jsonl`` inside a directory); ``ValueError`` if it is not one."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        path = os.path.join(path, FILENAME)
+    with open(path, encoding="utf-8") as f:
+        lines = f.read().split("\n")
+    header, trials, footer, torn = None, {}, None, 0
+    for number, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError:
+            if number >= len(lines) - 2:  # only the last line may be torn by a hard kill
+                torn += 1
+                continue
+            raise ValueError(f"{path}: line {number + 1} is not JSON") from None
+        kind = obj.get("kind")
+        if kind == "header":
+            header = obj
+        elif kind == "trial":
+            trials[obj["trial"]] = obj
+        elif kind == "footer":
+            footer = obj
+    if header is None or header.get("format") != FORMAT:
+        raise ValueError(f"{path}: not an mcsps_ros results file (no {FORMAT} header)")
+    if header.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: results format version {header.get('format_version')} is not supported "
+                         f"(this package reads version {FORMAT_VERSION})")
+    return Results(path, header, [trials[k] for k in sorted(trials)], footer, torn)
+
+
+def headline(results):
+    """The paper's headline numbers for one results file, as a dict (see ``benchmarks/reproduce.py``)."""
+    cfg = results.config
+    out = {"benchmark": results.benchmark, "method": results.method, "label": results.label,
+           "trials": len(results.trials), "trials_requested": cfg["trials"],
+           "interrupted": bool(results.footer and results.footer["interrupted"]) or results.footer is None,
+           "wall_seconds": results.footer["wall_seconds"] if results.footer else float("nan"),
+           "trial_seconds_mean": float(np.mean([t["wall_seconds"] for t in results.trials]))
+           if results.trials else float("nan")}
+    if not results.trials:
+        return out
+    metric = results.matrix("metric")
+    trajectories = results.matrix("trajectories")
+    final = metric[:, -1]
+    out.update(final_metric_mean=float(np.mean(final)), final_metric_std=float(np.std(final)),
+               final_metric_median=float(np.median(final)), final_metric_best=float(np.max(final)),
+               final_metric_worst=float(np.min(final)), trajectories_final_mean=float(np.mean(trajectories[:, -1])),
+               iterations=int(results.iterations[-1]))
+    if results.benchmark == "pendulum":
+        it, traj = results.first_reaching(PENDULUM_TARGET)
+        reached = np.isfinite(it)
+        out.update(share_final_at_3000=float(np.mean(final >= PENDULUM_TARGET)),
+                   share_final_near_3000=float(np.mean(final >= PENDULUM_NEAR)),
+                   share_reached_3000=float(np.mean(reached)),
+                   mean_iteration_to_3000=float(np.mean(it[reached])) if reached.any() else float("nan"),
+                   median_iteration_to_3000=float(np.median(it[reached])) if reached.any() else float("nan"),
+                   mean_trajectories_to_3000=float(np.mean(traj[reached])) if reached.any() else float("nan"),
+                   median_trajectories_to_3000=float(np.median(traj[reached])) if reached.any() else float("nan"))
+    return out
+
+
+def format_headline(h):
+    """One or two lines of text for :func:`headline`'s dict."""
+    head = (f"{h['benchmark']} / {h['label']}: {h['trials']} of {h['trials_requested']} trials"
+            f"{' (interrupted)' if h['interrupted'] else ''}, wall {h['wall_seconds']:.0f} s")
+    if h["trials"] == 0:
+        return head
+    name = {"pendulum": "balancing steps", "mountain_car": "steps to goal", "acrobot": "steps in goal box"}
+    body = (f"  final {name[h['benchmark']]} (iteration {h['iterations']}): mean {h['final_metric_mean']:.1f} "
+            f"+- {h['final_metric_std']:.1f}, median {h['final_metric_median']:.1f}, best "
+            f"{h['final_metric_best']:.1f}; training trajectories per trial {h['trajectories_final_mean']:.0f}")
+    if h["benchmark"] == "pendulum":
+        body += (f"\n  at 3000 steps: {100 * h['share_final_at_3000']:.0f} % at the end "
+                 f"({100 * h['share_final_near_3000']:.0f} % at >= {PENDULUM_NEAR:.0f}), "
+                 f"{100 * h['share_reached_3000']:.0f} % at some point, first at iteration "
+                 f"{h['mean_iteration_to_3000']:.1f} on average (median {h['median_iteration_to_3000']:.0f}) = "
+                 f"{h['mean_trajectories_to_3000']:.0f} trajectories (median {h['median_trajectories_to_3000']:.0f})")
+    return head + "\n" + body

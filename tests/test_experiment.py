@@ -1,0 +1,134 @@
+"""The experiment runner and its results files (mcsps_ros.experiment, mcsps_ros.results)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import mcsps_ros
+from mcsps_ros import experiment
+from mcsps_ros.results import FILENAME, load_results
+
+
+def test_tiny_run_round_trips(tmp_path, capsys):
+    code = experiment.main(["--benchmark", "pendulum", "--trials", "2", "--iterations", "3", "--retest", "20",
+                            "--seed", "5", "--workers", "2", "--out", str(tmp_path), "--quiet"])
+    assert code == 0
+    assert "pendulum / swarm (reestimate): 2 of 2 trials" in capsys.readouterr().out
+    res = load_results(tmp_path)
+    assert res.header["package_version"] == mcsps_ros.__version__
+    assert res.header["seed"] == 5
+    cfg = res.config
+    assert (cfg["benchmark"], cfg["method"], cfg["trials"], cfg["iterations"], cfg["trajectories"], cfg["retest"]) \
+        == ("pendulum", "swarm", 2, 3, 1, 20)
+    assert cfg["swarm"] == {"size": 25, "topology": "von_neumann", "update": "asynchronous",
+                            "personal_best": "reestimate"}
+    assert res.footer["interrupted"] is False and res.footer["trials_finished"] == 2
+    assert [t["trial"] for t in res.trials] == [0, 1]
+    for t in res.trials:
+        assert t["iteration"] == [0, 1, 2, 3]
+        # noisy problem: 25 initial trajectories, then 2 x 25 per sweep (new position + re-estimated best)
+        assert t["trajectories"] == [25, 75, 125, 175]
+        assert all(1 <= m <= 3000 for m in t["metric"])
+        assert len(t["initial_best"]) == len(t["final_best"]) == 30
+    assert res.matrix("metric").shape == (2, 4)
+    # A trial depends on its seed only: re-running trial 1 alone gives the stored numbers.
+    again = experiment.run_trial(cfg, 1, res.trials[1]["seed"])
+    assert again["metric"] == res.trials[1]["metric"]
+    assert again["final_best"] == res.trials[1]["final_best"]
+    # strict JSON on every line (no NaN tokens)
+    for line in open(tmp_path / FILENAME):
+        json.loads(line, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+
+
+def test_paper_defaults_per_benchmark():
+    parser = experiment.build_parser()
+    for name, expected in {"pendulum": (1000, 200, 1, 500), "mountain_car": (1000, 50, 30, 1000),
+                           "acrobot": (300, 4000, 1, 1)}.items():
+        cfg = experiment.make_config(parser.parse_args(["--benchmark", name, "--out", "x"]))
+        assert (cfg["trials"], cfg["iterations"], cfg["trajectories"], cfg["retest"]) == expected
+    cfg = experiment.make_config(parser.parse_args(["--method", "gradient", "--out", "x"]))
+    assert (cfg["iterations"], cfg["trajectories"]) == (20000, 10)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--benchmark", "cartpole"], "unknown benchmark 'cartpole'"),
+    (["--trials", "0"], "--trials must be >= 1"),
+    (["--trajectories", "0"], "--trajectories must be >= 1"),
+    (["--iterations", "-1"], "--iterations must be >= 0"),
+    (["--benchmark", "acrobot", "--method", "gradient"], "gradient method needs a Gibbs policy"),
+    (["--swarm-size", "0"], "swarm size must be >= 1"),
+])
+def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as exc:
+        experiment.main(argv + ["--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / FILENAME).exists()
+
+
+def test_existing_results_are_not_overwritten(tmp_path, capsys):
+    args = ["--trials", "1", "--iterations", "0", "--retest", "5", "--workers", "1", "--out", str(tmp_path),
+            "--quiet"]
+    assert experiment.main(args) == 0
+    with pytest.raises(SystemExit):
+        experiment.main(args)
+    assert "exists" in capsys.readouterr().err
+    assert experiment.main(args + ["--overwrite"]) == 0
+
+
+def test_stop_at_ends_trials_early(tmp_path):
+    config = experiment.make_config(experiment.build_parser().parse_args(
+        ["--trials", "1", "--iterations", "50", "--retest", "5", "--stop-at", "1", "--out", "x"]))
+    trial = experiment.run_trial(config, 0, experiment.trial_seeds(0, 1)[0])
+    assert trial["iteration"] == [0] and trial["stopped_early"]
+
+
+def test_torn_last_line_is_ignored(tmp_path):
+    assert experiment.main(["--trials", "2", "--iterations", "1", "--retest", "5", "--workers", "1",
+                            "--out", str(tmp_path), "--quiet"]) == 0
+    path = tmp_path / FILENAME
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:2]) + "\n" + lines[2][:40])  # header, trial 0, half of trial 1
+    res = load_results(path)
+    assert len(res.trials) == 1 and res.torn_lines == 1 and res.footer is None
+    path.write_text('{"kind": "header", "format": "something else"}\n')
+    with pytest.raises(ValueError, match="not an mcsps_ros results file"):
+        load_results(path)
+
+
+def test_ctrl_c_keeps_finished_trials(tmp_path):
+    """SIGINT to the whole process group (as a terminal's Ctrl-C) mid-run: valid file, finished trials kept."""
+    cmd = [sys.executable, "-m", "mcsps_ros.experiment", "--benchmark", "pendulum", "--trials", "60",
+           "--iterations", "40", "--retest", "50", "--workers", "2", "--out", str(tmp_path)]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    path = tmp_path / FILENAME
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline:
+            if path.exists() and sum('"kind":"trial"' in line for line in path.read_text().splitlines()) >= 2:
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        else:
+            pytest.fail("no trial finished within 60 s")
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    res = load_results(path)
+    assert res.footer is not None and res.footer["interrupted"] is True
+    assert res.torn_lines == 0
+    assert 2 <= len(res.trials) < 60
+    assert res.footer["trials_finished"] == len(res.trials)
+    for t in res.trials:
+        assert t["iteration"] == list(range(41))
+    assert np.all(res.matrix("metric") >= 1)
