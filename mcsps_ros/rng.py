@@ -42,13 +42,29 @@ def mix64(z):
 
 
 @njit(cache=True)
+def stream_base(key, episode, purpose):
+    """The per-episode part of :func:`uniform01`, hashed once per episode and purpose."""
+    z = mix64(np.uint64(key) ^ (np.uint64(purpose) * _GOLDEN))
+    return mix64(z + np.uint64(episode) * _EPISODE_STRIDE)
+
+
+@njit(cache=True)
+def stream_uniform(base, step):
+    """``uniform01(key, episode, step, purpose)`` given ``base = stream_base(key, episode, purpose)``."""
+    # Cast: an int64 base mixed with uint64 would be promoted to float64.
+    z = mix64(np.uint64(base) + np.uint64(step) * _STEP_STRIDE)
+    return np.float64(z >> _S11) * _TO_UNIT
+
+
+@njit(cache=True)
 def uniform01(key, episode, step, purpose):
     """The double in [0, 1) for draw ``(key, episode, step, purpose)``.
 
     All four arguments are non-negative integers below 2**63 (numba passes
-    Python ints as int64). Plain Python
-    may call ``uniform01.py_func`` under ``np.errstate(over="ignore")`` (uint64
-    products wrap by design) and gets the same bits.
+    Python ints as int64). Plain Python may call ``uniform01.py_func`` under
+    ``np.errstate(over="ignore")`` (uint64 products wrap by design) and gets
+    the same bits. Hot loops hoist :func:`stream_base` out of the step loop;
+    this self-contained form is the reference they are tested against.
     """
     z = mix64(np.uint64(key) ^ (np.uint64(purpose) * _GOLDEN))
     z = mix64(z + np.uint64(episode) * _EPISODE_STRIDE)

@@ -2,7 +2,8 @@
 
 The kernels call the plants' and policies' scalar ``@njit`` functions, so
 the physics is defined once. Every random draw is
-``uniform01(key, episode, step, purpose)``: an episode's trajectory depends
+``uniform01(key, episode, step, purpose)`` (its per-episode part hoisted
+out of the step loop): an episode's trajectory depends
 only on the rollout key and its global episode index, never on the batch
 it runs in or the thread that runs it.
 
@@ -19,7 +20,7 @@ from numba import njit, prange
 from .plants import (ACRO_INITIAL_STATE, CAR_THRUST, acrobot_step, mountain_car_initial_state, mountain_car_step,
                      pendulum_force, pendulum_initial_state, pendulum_step)
 from .policies import acrobot_torque, gibbs_rbf_action
-from .rng import PURPOSE_ACTION, PURPOSE_NOISE, uniform01
+from .rng import PURPOSE_ACTION, PURPOSE_NOISE, stream_base, stream_uniform
 
 PENDULUM_ID = 0
 MOUNTAIN_CAR_ID = 1
@@ -38,13 +39,15 @@ def gibbs_episode(plant_id, params, s0, s1, centres0, centres1, inv_two_sigma_sq
     if record:
         states[0, 0] = s0
         states[0, 1] = s1
+    action_stream = stream_base(key, episode, PURPOSE_ACTION)
+    noise_stream = stream_base(key, episode, PURPOSE_NOISE)
     total = 0.0
     steps = 0
     while steps < max_steps:
-        u = uniform01(key, episode, steps, PURPOSE_ACTION)
+        u = stream_uniform(action_stream, steps)
         action = gibbs_rbf_action(params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, u, scratch)
         if plant_id == PENDULUM_ID:
-            force = pendulum_force(action, uniform01(key, episode, steps, PURPOSE_NOISE))
+            force = pendulum_force(action, stream_uniform(noise_stream, steps))
             s0, s1, reward, done = pendulum_step(s0, s1, force)
         else:
             force = CAR_THRUST * action

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from mcsps_ros.rng import rollout_key, uniform01
+from mcsps_ros.rng import rollout_key, stream_base, stream_uniform, uniform01
 
 
 def test_compiled_and_python_agree_bit_for_bit():
@@ -33,3 +33,10 @@ def test_rollout_key_comes_from_the_seed_sequence():
     assert 0 <= key < 2**63
     uniform01(key, 0, 0, 0)  # accepted by the compiled function
     assert rollout_key(np.random.SeedSequence(5)) != rollout_key(np.random.SeedSequence(6))
+
+
+def test_hoisted_streams_equal_the_reference_draw():
+    for key, episode, purpose in [(1, 2, 16), (2**63 - 1, 10**9, 17), (0, 0, 0)]:
+        base = np.uint64(stream_base(key, episode, purpose))  # numba returns a Python int
+        for step in (0, 1, 2999):
+            assert stream_uniform(base, step) == uniform01(key, episode, step, purpose)
