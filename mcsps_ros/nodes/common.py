@@ -17,9 +17,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from .. import config
 
-# Per-step streams (state, command, reward, applied, episode, reset): reliable so
-# lockstep never loses a step; the depth only matters in realtime mode.
-STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+# Per-step streams (state, command, reward, applied, episode, reset): reliable, and
+# deep enough for a whole episode (3000 steps at most): the lockstep pair does not
+# wait for a slower listener such as the ros evaluator, which reads the rewards of
+# an episode before it starts the next one, so nothing is ever overwritten unread.
+STREAM_DEPTH = 4096
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 # Latest value for late joiners (best policy, progress): "latched".
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,

@@ -37,7 +37,8 @@ class ControllerNode(Node):
     """The policy under ``/mcsps`` (remap ``__ns`` for more); see ``msg_docs/controller.md``."""
 
     def __init__(self, **kwargs):
-        super().__init__("controller", namespace=topics.DEFAULT_NAMESPACE, **kwargs)
+        kwargs.setdefault("namespace", topics.DEFAULT_NAMESPACE)
+        super().__init__("controller", **kwargs)
         p = declare_parameters(self, "controller")
         self.benchmark = p["benchmark"]
         self.problem = make_problem(self.benchmark)

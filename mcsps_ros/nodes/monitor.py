@@ -35,7 +35,8 @@ class MonitorNode(Node):
     """Subscribes to progress, swarm_fitness and best_policy; prints to ``out``."""
 
     def __init__(self, out=sys.stdout, **kwargs):
-        super().__init__("monitor", namespace=topics.DEFAULT_NAMESPACE, **kwargs)
+        kwargs.setdefault("namespace", topics.DEFAULT_NAMESPACE)
+        super().__init__("monitor", **kwargs)
         self.out = out
         self.lines = 0
         self.fitness = None

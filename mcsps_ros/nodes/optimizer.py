@@ -47,7 +47,8 @@ class OptimizerNode(Node):
     """The search under ``/mcsps``; its parameters are listed in :data:`mcsps_ros.config.SCHEMA`."""
 
     def __init__(self, **kwargs):
-        super().__init__("optimizer", namespace=topics.DEFAULT_NAMESPACE, **kwargs)
+        kwargs.setdefault("namespace", topics.DEFAULT_NAMESPACE)
+        super().__init__("optimizer", **kwargs)
         self.p = p = declare_parameters(self, "optimizer")
         self.problem = make_problem(p["benchmark"])
         try:

@@ -157,9 +157,12 @@ class RosRollouts:
             self.executor.spin_once(timeout_sec=0.05)
             silent = time.monotonic() - self.last_message
             if silent > self.episode_timeout:
+                ended = ("" if self.end is None else
+                         f"the simulator ended it after {self.end['steps']} steps but only {len(self.rewards)} "
+                         f"rewards arrived; ")
                 raise RosEvaluationError(
                     f"episode {episode} (key {key}) stalled at step {len(self.rewards)}: no message for "
-                    f"{silent:.1f} s; {self._missing()}")
+                    f"{silent:.1f} s; {ended}{self._missing()}")
         total = float(sum(self.rewards[:self.end["steps"]]))
         if abs(total - self.end["return"]) > 1e-9 * max(1.0, abs(total)):
             raise RosEvaluationError(f"episode {episode}: rewards sum to {total}, the simulator says "

@@ -37,7 +37,8 @@ class SimulatorNode(Node):
     """One plant under ``/mcsps`` (remap ``__ns`` for more); see ``msg_docs/simulator.md``."""
 
     def __init__(self, **kwargs):
-        super().__init__("simulator", namespace=topics.DEFAULT_NAMESPACE, **kwargs)
+        kwargs.setdefault("namespace", topics.DEFAULT_NAMESPACE)
+        super().__init__("simulator", **kwargs)
         p = declare_parameters(self, "simulator")
         self.benchmark = p["benchmark"]
         self.problem = make_problem(self.benchmark)
@@ -87,11 +88,12 @@ class SimulatorNode(Node):
         self.total += reward
         self.sim_ns += self.dt_ns
         final = done or self.step_index >= self.problem.max_steps
+        # The state first: it is the controller's cue, the rest is off the round trip's critical path.
+        self._publish_state(final)
         if self.clock_pub is not None:
             self.clock_pub.publish(Clock(clock=_time_msg(self.sim_ns)))
         self.applied_pub.publish(Float64(data=float(applied)))
         self.reward_pub.publish(Float64(data=float(reward)))
-        self._publish_state(final)
         if final:
             self.running = False
             if self.recorder is not None:

@@ -1,0 +1,132 @@
+"""Shared helpers for the node tests: node processes, a probe node, spinning with deadlines.
+
+Processes inherit ``os.environ`` unchanged (conftest.py has set the ROS
+domain, localhost-only discovery and the log folder) and run in their own
+session so a signal reaches only them. Every wait has a deadline.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+import rclpy
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+
+from mcsps_ros.nodes.common import STREAM_QOS, spin_until
+
+__all__ = ["ros", "unique_namespace", "start_node", "stop", "Probe", "spin_until", "STREAM_QOS", "run_node_cmd",
+           "output", "RosEnv"]
+
+
+class RosEnv:
+    """An rclpy context of the test's own and the EventsExecutor that spins its nodes."""
+
+    def __init__(self):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.executor = EventsExecutor(context=self.context)
+
+    def node(self, name, namespace, **kwargs):
+        node = Node(name, namespace=namespace, context=self.context, **kwargs)
+        self.executor.add_node(node)
+        return node
+
+    def drop(self, node):
+        self.executor.remove_node(node)
+        node.destroy_node()
+
+
+@pytest.fixture(scope="module")
+def ros():
+    """rclpy initialised for a test module (its own context); yields a :class:`RosEnv`."""
+    env = RosEnv()
+    try:
+        yield env
+    finally:
+        rclpy.try_shutdown(context=env.context)
+
+
+def unique_namespace():
+    """A fresh namespace, so tests sharing a ROS domain never see each other's nodes."""
+    return f"/t{uuid.uuid4().hex[:10]}"
+
+
+def node_command(name, namespace=None, *ros_args):
+    """Command line of node executable ``name`` (``python -m mcsps_ros.nodes.<name>``)."""
+    cmd = [sys.executable, "-m", f"mcsps_ros.nodes.{name}"]
+    args = (["-r", f"__ns:={namespace}"] if namespace else []) + list(ros_args)
+    return cmd + (["--ros-args", *args] if args else [])
+
+
+def start_node(name, namespace=None, *ros_args, log_dir=None, cwd=None):
+    """Start node ``name`` as its own process; stdout/stderr go to files in ``log_dir`` (or pipes)."""
+    cmd = node_command(name, namespace, *ros_args)
+    if log_dir is not None:
+        out = open(os.path.join(log_dir, f"{name}.out"), "w")
+        err = open(os.path.join(log_dir, f"{name}.err"), "w")
+    else:
+        out = err = subprocess.DEVNULL
+    proc = subprocess.Popen(cmd, env=os.environ.copy(), stdout=out, stderr=err, cwd=cwd, start_new_session=True)
+    proc.log_dir = log_dir
+    proc.node_name = name
+    return proc
+
+
+def output(proc):
+    """(stdout, stderr) text of a process started with ``log_dir``."""
+    texts = []
+    for ext in ("out", "err"):
+        with open(os.path.join(proc.log_dir, f"{proc.node_name}.{ext}")) as f:
+            texts.append(f.read())
+    return tuple(texts)
+
+
+def stop(*procs, sig=signal.SIGINT, timeout=10.0):
+    """Signal every process and wait for it (SIGKILL after ``timeout``); returns their exit codes."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(sig)
+    codes = []
+    for p in procs:
+        try:
+            codes.append(p.wait(timeout=timeout))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes.append(p.wait(timeout=5))
+    return codes
+
+
+def run_node_cmd(name, *ros_args, timeout=60.0, cwd=None):
+    """Run node ``name`` to completion; returns the CompletedProcess (text output)."""
+    return subprocess.run(node_command(name, None, *ros_args), env=os.environ.copy(), capture_output=True,
+                          text=True, timeout=timeout, cwd=cwd)
+
+
+class Probe:
+    """A node in the test process that records every message of some topics (with arrival times)."""
+
+    def __init__(self, env, namespace, topics, qos=STREAM_QOS):
+        self.env = env
+        self.executor = env.executor
+        self.node = env.node(f"probe_{uuid.uuid4().hex[:6]}", namespace)
+        self.messages = {name: [] for name in topics}
+        self.times = {name: [] for name in topics}
+        self.subs = [self.node.create_subscription(msg_type, name, self._callback(name), qos)
+                     for name, msg_type in topics.items()]
+
+    def _callback(self, name):
+        def record(msg):
+            self.times[name].append(time.monotonic())
+            self.messages[name].append(msg)
+        return record
+
+    def wait(self, done, timeout):
+        return spin_until(self.executor, done, timeout)
+
+    def close(self):
+        self.env.drop(self.node)

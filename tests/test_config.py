@@ -1,0 +1,134 @@
+"""Params files and values (mcsps_ros.config, no ROS): what is accepted, and what the refusals say."""
+
+import os
+import re
+
+import pytest
+
+from mcsps_ros import config
+from mcsps_ros.train import PROTOCOL
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONFIG = os.path.join(ROOT, "config")
+MSG_DOCS = os.path.join(ROOT, "msg_docs")
+
+
+def write(tmp_path, text, name="p.yaml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize("benchmark", sorted(PROTOCOL))
+def test_shipped_files_are_valid_and_hold_the_protocol(benchmark):
+    path = os.path.join(CONFIG, f"{benchmark}.yaml")
+    values = config.check_params_file(path)
+    iterations, m, retest = PROTOCOL[benchmark]
+    opt = values["optimizer"]
+    assert opt["benchmark"] == values["simulator"]["benchmark"] == values["controller"]["benchmark"] == benchmark
+    assert (opt["iterations"], opt["trajectories"], opt["retest_trajectories"]) == (iterations, m, retest)
+    # Every optimizer and simulator parameter is named in the file, each with a comment.
+    for node in ("optimizer", "simulator"):
+        assert set(values[node]) == set(config.known(node)), node
+    text = open(path).read()
+    for line in text.splitlines():
+        if re.match(r"^\s+\w+: \S", line):
+            assert "#" in line, f"{path}: value without a comment: {line!r}"
+
+
+def test_protocol_defaults_follow_the_benchmark():
+    for benchmark, (iterations, m, retest) in PROTOCOL.items():
+        d = config.defaults("optimizer", benchmark)
+        assert (d["iterations"], d["trajectories"], d["retest_trajectories"]) == (iterations, m, retest)
+
+
+def test_malformed_yaml_names_the_file(tmp_path):
+    path = write(tmp_path, "/**:\n  ros__parameters:\n    iterations: [1, 2\n")
+    with pytest.raises(config.ConfigError, match=re.escape(path) + ": malformed YAML"):
+        config.check_params_file(path)
+
+
+def test_unknown_key_names_file_key_and_value(tmp_path):
+    path = write(tmp_path, "/**/optimizer:\n  ros__parameters:\n    iteratons: 12\n")
+    with pytest.raises(config.ConfigError) as err:
+        config.check_params_file(path)
+    text = str(err.value)
+    assert path in text and "'iteratons'" in text and "12" in text and "unknown parameter" in text
+
+
+def test_unknown_key_in_a_shared_block(tmp_path):
+    path = write(tmp_path, "/**:\n  ros__parameters:\n    swarm:\n      sise: 5\n")
+    with pytest.raises(config.ConfigError, match=r"unknown parameter 'swarm.sise' = 5"):
+        config.check_params_file(path)
+
+
+@pytest.mark.parametrize("key, value, why", [
+    ("iterations", "-3", "must be >= 0"),
+    ("trajectories", "0", "must be >= 1"),
+    ("swarm.topology", "star", "must be one of"),
+    ("evaluator", "gpu", "must be one of"),
+    ("episode_timeout", "5", "floating-point"),
+    ("episode_timeout", "-1.0", "must be >= 0.01"),
+    ("seed", "1.5", "must be an integer"),
+    ("benchmark", "cartpole", "must be one of"),
+])
+def test_out_of_range_value_names_file_key_and_value(tmp_path, key, value, why):
+    path = write(tmp_path, f"/**/optimizer:\n  ros__parameters:\n    {key}: {value}\n")
+    with pytest.raises(config.ConfigError) as err:
+        config.check_params_file(path)
+    text = str(err.value)
+    assert path in text and f"'{key}'" in text and value in text and why in text
+
+
+def test_simulator_and_controller_values_are_checked(tmp_path):
+    path = write(tmp_path, "/**/simulator:\n  ros__parameters:\n    mode: fast\n")
+    with pytest.raises(config.ConfigError, match="'mode' = 'fast' must be one of realtime, lockstep"):
+        config.check_params_file(path)
+    path = write(tmp_path, "/**/controller:\n  ros__parameters:\n    policy_parameters: [1.0, .nan]\n")
+    with pytest.raises(config.ConfigError, match="must be finite"):
+        config.check_params_file(path)
+    # A key of one node in another node's block is unknown there.
+    path = write(tmp_path, "/**/controller:\n  ros__parameters:\n    mode: lockstep\n")
+    with pytest.raises(config.ConfigError, match="unknown parameter 'mode'"):
+        config.check_params_file(path)
+
+
+def test_bad_structure(tmp_path):
+    with pytest.raises(config.ConfigError, match="unknown node '/\\*\\*/optimiser'"):
+        config.check_params_file(write(tmp_path, "/**/optimiser:\n  ros__parameters:\n    seed: 1\n"))
+    with pytest.raises(config.ConfigError, match="ros__parameters"):
+        config.check_params_file(write(tmp_path, "/**:\n  parameters:\n    seed: 1\n"))
+    with pytest.raises(config.ConfigError, match="maps node names"):
+        config.check_params_file(write(tmp_path, "- 1\n- 2\n"))
+    with pytest.raises(config.ConfigError, match="cannot read"):
+        config.check_params_file(str(tmp_path / "missing.yaml"))
+
+
+def test_accepted_file_with_ros_builtins_and_nesting(tmp_path):
+    path = write(tmp_path, "/**:\n  ros__parameters:\n    use_sim_time: true\n    benchmark: acrobot\n"
+                           "/mcsps/optimizer:\n  ros__parameters:\n    swarm:\n      size: 9\n")
+    values = config.check_params_file(path)
+    assert values["optimizer"] == {"use_sim_time": True, "benchmark": "acrobot", "swarm.size": 9}
+    assert values["simulator"] == {"use_sim_time": True, "benchmark": "acrobot"}
+
+
+def test_params_files_from_the_command_line():
+    argv = ["optimizer", "--params-file", "not_ros.yaml", "--ros-args", "-p", "a:=1", "--params-file", "a.yaml",
+            "--", "--ros-args", "--params-file", "b.yaml"]
+    assert config.params_files(argv) == ["a.yaml", "b.yaml"]
+
+
+def test_check_value_for_overrides():
+    config.check_value("optimizer", "iterations", 5, "cmd")
+    with pytest.raises(config.ConfigError, match="cmd: parameter 'iterations' = -1 must be >= 0"):
+        config.check_value("optimizer", "iterations", -1, "cmd")
+    with pytest.raises(config.ConfigError, match="unknown parameter 'x'"):
+        config.check_value("simulator", "x", 1, "cmd")
+
+
+def test_every_parameter_is_documented():
+    for node in config.NODES:
+        with open(os.path.join(MSG_DOCS, f"{node}.md")) as f:
+            text = f.read()
+        for name in config.known(node):
+            assert f"`{name}`" in text, f"msg_docs/{node}.md does not document {name}"

@@ -1,0 +1,100 @@
+"""The simulator/controller loop as separate processes: lockstep equals the batch engine; realtime keeps dt."""
+
+import numpy as np
+import pytest
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from mcsps_ros import topics
+from mcsps_ros.nodes.ros_evaluator import RosRollouts
+from mcsps_ros.problems import make_problem
+from mcsps_ros.search import MonteCarloSwarmPolicySearch
+from ros_helpers import Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
+
+TIMEOUT = 30.0
+KEY = 0x5EED_1234_ABCD  # any 63-bit rollout key
+
+
+def policy(problem):
+    """A policy with varied episodes: a short batch search on the noisy problems, random for the acrobot."""
+    if problem.noisy:
+        search = MonteCarloSwarmPolicySearch(problem, seed=0, retest_trajectories=20)
+        # Middling policies: the pendulum falls after 30 to 300 steps, the car parks after 80 to 750.
+        search.run(30 if problem.name == "pendulum" else 5)
+        return search.best()[0]
+    return np.random.default_rng(1).uniform(*problem.bounds, problem.n_parameters) * 0.05
+
+
+@pytest.mark.parametrize("benchmark", ["pendulum", "mountain_car", "acrobot"])
+def test_seeded_episodes_through_ros_equal_the_batch_engine(ros, tmp_path, benchmark):
+    ns = unique_namespace()
+    problem = make_problem(benchmark)
+    params = policy(problem)
+    bench = ["-p", f"benchmark:={benchmark}"]
+    procs = [start_node("simulator", ns, "-p", "mode:=lockstep", *bench, log_dir=str(tmp_path)),
+             start_node("controller", ns, *bench, log_dir=str(tmp_path))]
+    probe = Probe(ros, ns, {topics.CLOCK: Clock})
+    try:
+        rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0, record=True)
+        rollouts.wait_ready(TIMEOUT)
+        if problem.noisy:
+            # The shortest, a middle and the longest of 40 seeded episodes (by the batch engine).
+            steps = problem.rollout(params[None, :], np.arange(40)[None, :], KEY).steps[0]
+            order = np.argsort(steps, kind="stable")
+            episodes = order[[0, 20, 39]][None, :]
+        else:
+            episodes = np.array([[0]])
+        via_ros = rollouts.rollout(params[None, :], episodes, KEY, record=True)
+        batch = problem.rollout(params[None, :], episodes, KEY, record=True)
+        np.testing.assert_array_equal(via_ros.steps, batch.steps)
+        np.testing.assert_allclose(via_ros.totals, batch.totals, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(problem.trajectory_fitness(via_ros), problem.trajectory_fitness(batch), atol=1e-12)
+        for name in ("states", "commands", "applied", "rewards"):
+            np.testing.assert_allclose(getattr(via_ros, name), getattr(batch, name), rtol=0, atol=1e-9,
+                                       err_msg=name)
+        assert via_ros.steps.min() > 5, via_ros.steps  # long enough episodes to mean something
+        if problem.noisy:
+            assert len(set(via_ros.steps.ravel())) > 1  # different seeds, different episodes
+        # Lockstep drives /clock: one dt per step, never backwards.
+        assert probe.wait(lambda: len(probe.messages[topics.CLOCK]) > 0, 5.0)
+        ns_times = [m.clock.sec * 10 ** 9 + m.clock.nanosec for m in probe.messages[topics.CLOCK]]
+        dt_ns = round(problem.plant.dt * 1e9)
+        assert all(b > a for a, b in zip(ns_times, ns_times[1:]))
+        assert all(t % dt_ns == 0 for t in ns_times)
+    finally:
+        probe.close()
+        codes = stop(*procs)
+    assert codes == [0, 0], [output(p) for p in procs]
+
+
+def test_realtime_mode_publishes_at_dt(ros, tmp_path):
+    # The acrobot never terminates, so every tick is one state; dt = 0.01 s is the hardest rate.
+    ns = unique_namespace()
+    problem = make_problem("acrobot")
+    sim = start_node("simulator", ns, "-p", "benchmark:=acrobot", "-p", "mode:=realtime", log_dir=str(tmp_path))
+    probe = Probe(ros, ns, {topics.STATE: JointState})
+    try:
+        n = 200
+        assert probe.wait(lambda: len(probe.messages[topics.STATE]) >= 20, TIMEOUT), output(sim)
+        first = len(probe.messages[topics.STATE])
+        assert probe.wait(lambda: len(probe.messages[topics.STATE]) > first + n, 10.0)
+        times = probe.times[topics.STATE][first:first + n + 1]
+        msgs = probe.messages[topics.STATE][first:first + n + 1]
+    finally:
+        probe.close()
+        code, = stop(sim)
+    period = (times[-1] - times[0]) / n
+    assert abs(period - problem.plant.dt) < 0.05 * problem.plant.dt, period
+    # Consecutive steps of one episode, stamped on the wall clock at dt apart on average.
+    tags = [topics.parse_state_tag(m.header.frame_id) for m in msgs]
+    assert [t[2] for t in tags] == list(range(tags[0][2], tags[0][2] + n + 1))
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in msgs]
+    assert abs((stamps[-1] - stamps[0]) / n - problem.plant.dt) < 0.05 * problem.plant.dt
+    # With no controller the plant holds the last command (none yet: zero torque), as a real one would.
+    start = problem.plant.initial_state()
+    state = start
+    for step in range(tags[0][2]):
+        state = problem.plant.step(state, 0.0, 0, 0, step)[0]
+    got = topics.joints_to_state(msgs[0].position, msgs[0].velocity)
+    np.testing.assert_allclose(got, state, atol=1e-9)
+    assert code == 0

@@ -1,0 +1,121 @@
+"""Controller parameter swaps (accepted and refused) and node start-up with bad parameters (real processes)."""
+
+import math
+
+import numpy as np
+import pytest
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64
+
+from mcsps_ros import topics
+from mcsps_ros.nodes.controller import policy_command
+from mcsps_ros.problems import make_problem
+from ros_helpers import (Probe, output, ros, run_node_cmd, spin_until, start_node, stop,  # noqa: F401 (ros: fixture)
+                         unique_namespace)
+
+TIMEOUT = 20.0
+
+
+def call(env, client, request):
+    future = client.call_async(request)
+    assert spin_until(env.executor, future.done, TIMEOUT), "no answer from the controller"
+    return future.result()
+
+
+def set_request(value, kind=Parameter.Type.DOUBLE_ARRAY):
+    request = SetParameters.Request()
+    request.parameters = [Parameter(topics.POLICY_PARAMETER, kind, value).to_parameter_msg()]
+    return request
+
+
+def test_controller_refuses_bad_swaps_and_keeps_the_old_policy(ros, tmp_path):
+    ns = unique_namespace()
+    problem = make_problem("pendulum")
+    proc = start_node("controller", ns, log_dir=str(tmp_path))
+    probe = Probe(ros, ns, {topics.COMMAND: Float64})
+    node = probe.node
+    try:
+        setter = node.create_client(SetParameters, f"{ns}/controller/set_parameters")
+        getter = node.create_client(GetParameters, f"{ns}/controller/get_parameters")
+        state_pub = node.create_publisher(JointState, topics.STATE, probe.subs[0].qos_profile)
+        assert probe.wait(lambda: setter.service_is_ready() and getter.service_is_ready()
+                          and state_pub.get_subscription_count() > 0, TIMEOUT), output(proc)
+
+        good = np.random.default_rng(3).uniform(-3.0, 3.0, problem.n_parameters)
+        assert call(ros, setter, set_request(good.tolist())).results[0].successful
+
+        refusals = {
+            "expects 30 parameters": set_request([1.0] * 29),
+            "must be finite": set_request([1.0] * 10 + [math.inf] + [0.0] * 19),
+        }
+        for why, request in refusals.items():
+            result = call(ros, setter, request).results[0]
+            assert not result.successful and why in result.reason, result.reason
+        # A different type is refused by rclpy itself (the parameter stays a double array).
+        wrong_type = call(ros, setter, set_request("fast", Parameter.Type.STRING)).results[0]
+        assert not wrong_type.successful
+
+        request = GetParameters.Request(names=[topics.POLICY_PARAMETER])
+        held = np.array(call(ros, getter, request).values[0].double_array_value)
+        np.testing.assert_array_equal(held, good)
+
+        # The policy that runs is still `good`: commands for tagged states match the core's.
+        key, episode = 77, 5
+        states = [(0.05 * k - 0.4, 0.3 - 0.07 * k) for k in range(12)]
+        for step, s in enumerate(states):
+            msg = JointState(name=["pole"], position=[s[0]], velocity=[s[1]])
+            msg.header.frame_id = topics.state_tag(key, episode, step)
+            state_pub.publish(msg)
+        assert probe.wait(lambda: len(probe.messages[topics.COMMAND]) >= len(states), TIMEOUT)
+        got = [m.data for m in probe.messages[topics.COMMAND]]
+        want = [policy_command(problem, good, s, key, episode, t) for t, s in enumerate(states)]
+        assert got == want
+        # The check can tell policies apart: the start-up policy (zeros) would answer differently.
+        zeros = np.zeros(problem.n_parameters)
+        assert want != [policy_command(problem, zeros, s, key, episode, t) for t, s in enumerate(states)]
+        # The final state of an episode gets no command.
+        msg = JointState(name=["pole"], position=[0.0], velocity=[0.0])
+        msg.header.frame_id = topics.state_tag(key, episode, 12, final=True)
+        state_pub.publish(msg)
+        probe.wait(lambda: False, 0.5)
+        assert len(probe.messages[topics.COMMAND]) == len(states)
+    finally:
+        probe.close()
+        stop(proc)
+
+
+def test_params_file_errors_stop_every_node_with_a_clear_message(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("/**:\n  ros__parameters:\n    benchmark: pendulum\n/**/optimizer:\n  ros__parameters:\n"
+                   "    trajectories: 0\n")
+    res = run_node_cmd("optimizer", "--params-file", str(bad), timeout=60)
+    assert res.returncode == 2
+    assert str(bad) in res.stderr and "'trajectories' = 0" in res.stderr and "must be >= 1" in res.stderr
+
+    malformed = tmp_path / "malformed.yaml"
+    malformed.write_text("/**:\n  ros__parameters:\n    benchmark: [pendulum\n")
+    for name in ("optimizer", "simulator", "controller"):
+        res = run_node_cmd(name, "--params-file", str(malformed), timeout=60)
+        assert res.returncode == 2, (name, res.stderr)
+        assert f"{malformed}: malformed YAML" in res.stderr, res.stderr
+
+    unknown = tmp_path / "unknown.yaml"
+    unknown.write_text("/**/simulator:\n  ros__parameters:\n    mode: lockstep\n    sped: 2.0\n")
+    res = run_node_cmd("simulator", "--params-file", str(unknown), timeout=60)
+    assert res.returncode == 2 and str(unknown) in res.stderr and "'sped' = 2.0" in res.stderr, res.stderr
+
+
+def test_bad_override_on_the_command_line(tmp_path):
+    res = run_node_cmd("simulator", "-p", "mode:=fast", timeout=60)
+    assert res.returncode == 2 and "'mode' = 'fast' must be one of realtime, lockstep" in res.stderr, res.stderr
+    res = run_node_cmd("controller", "-p", "policy_parameters:=[1.0, 2.0]", timeout=60)
+    assert res.returncode == 2 and "expects 30 parameters" in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize("name", ["optimizer", "simulator"])
+def test_wrong_type_override_is_reported(name):
+    key = "iterations:=2.5" if name == "optimizer" else "speed:=fast"
+    res = run_node_cmd(name, "-p", key, timeout=60)
+    assert res.returncode == 2 and key.split(":=")[0] in res.stderr, res.stderr
