@@ -20,11 +20,11 @@ the global ``/clock``. The ``mcsps`` metadata record holds the benchmark,
 namespace, time step, package version and the caller's metadata (seed, key,
 configuration); JSON-encoded values are listed under ``json_keys``.
 
-Stopping: a process that records should use ``with McapRecorder(...)`` and
-let ``KeyboardInterrupt`` / rclpy's ``ExternalShutdownException`` unwind it;
-:func:`install_signal_close` makes SIGINT/SIGTERM close the file in a process
-without rclpy. Writes are atomic with respect to those handlers, and the file
-only appears under its name once closed (``<name>.part`` while writing).
+Stopping: record in a ``with McapRecorder(...)`` block and call
+:func:`install_signal_close` on the recorder, so SIGINT/SIGTERM close the file
+between two writes and then stop the process as before (a bare
+``KeyboardInterrupt`` could land inside a write). The file only appears under
+its name once closed (``<name>.part`` while writing).
 """
 
 import json
@@ -83,12 +83,14 @@ def _qos_yaml(depth, durability):
             "  avoid_ros_namespace_conventions: false")
 
 
-STREAM_QOS = _qos_yaml(10, 2)
+# As the nodes offer them (mcsps_ros.nodes.common): per-step streams, /clock, latched best policy.
+STREAM_QOS = _qos_yaml(100, 2)
+CLOCK_QOS = _qos_yaml(1, 2)
 LATCHED_QOS = _qos_yaml(1, 1)
 
 # Relative topic name -> (type, offered QoS).
 CHANNELS = {
-    CLOCK: ("rosgraph_msgs/msg/Clock", STREAM_QOS),
+    CLOCK: ("rosgraph_msgs/msg/Clock", CLOCK_QOS),
     STATE: ("sensor_msgs/msg/JointState", STREAM_QOS),
     COMMAND: ("std_msgs/msg/Float64", STREAM_QOS),
     APPLIED: ("std_msgs/msg/Float64", STREAM_QOS),
@@ -276,13 +278,17 @@ class McapRecorder:
 
 
 def install_signal_close(recorder, signals=(signal.SIGINT, signal.SIGTERM)):
-    """Make ``signals`` close ``recorder`` (the file stays whole), then act as before.
+    """Make ``signals`` close ``recorder`` between two writes (the file stays whole), then stop as usual.
 
-    Afterwards the previous Python handler runs (SIGINT: ``KeyboardInterrupt``),
-    or, if there was none, the process dies of the signal as it would have.
-    Ignored signals stay ignored. Call from the main thread of a process without
-    rclpy (rclpy installs its own handlers; nodes close in a ``with`` block).
-    Returns a function that restores the previous handlers.
+    A plain ``KeyboardInterrupt`` can land in the middle of a write and leave
+    a torn step or a corrupt file; this handler waits for the write to finish,
+    closes the file, then runs the previous Python handler (SIGINT:
+    ``KeyboardInterrupt``) or, where there was none, raises
+    ``SystemExit(128 + signum)`` so ``finally`` blocks and rclpy shutdown still
+    run. Ignored signals stay ignored. Call from the main thread, after
+    ``rclpy.init`` in a node (the handler then replaces rclpy's: the node
+    unwinds through its ``KeyboardInterrupt``/``SystemExit`` path). Returns a
+    function that restores the previous handlers.
     """
     previous = {}
 
@@ -291,25 +297,22 @@ def install_signal_close(recorder, signals=(signal.SIGINT, signal.SIGTERM)):
             recorder.stopped_by_signal = True
             recorder.close()
             before = previous[signum]
-            signal.signal(signum, before if before is not None else signal.SIG_DFL)
+            signal.signal(signum, before)
             if callable(before):
                 before(signum, frame)
-            elif signum == signal.SIGINT:
-                raise KeyboardInterrupt
-            else:
-                os.kill(os.getpid(), signum)
+            raise SystemExit(128 + signum)
         recorder._on_signal(action)
 
     for sig in signals:
         before = signal.getsignal(sig)
-        if before == signal.SIG_IGN:
+        if before in (signal.SIG_IGN, None):  # ignored, or a handler Python cannot call again
             continue
-        previous[sig] = before if before != signal.SIG_DFL else None
+        previous[sig] = before
         signal.signal(sig, handler)
 
     def restore():
         for sig, before in previous.items():
-            signal.signal(sig, before if before is not None else signal.SIG_DFL)
+            signal.signal(sig, before)
     return restore
 
 
