@@ -50,6 +50,8 @@ class ControllerNode(Node):
         except ValueError as exc:
             raise config.ConfigError(f"node {self.get_fully_qualified_name()}: parameter "
                                      f"'{topics.POLICY_PARAMETER}': {exc}") from None
+        # Compile (or load) the policy kernel now, not on the first state of an episode.
+        policy_command(self.problem, self.params, self.problem.plant.initial_state(0, 0), 0, 0, 0)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.command_pub = self.create_publisher(Float64, topics.COMMAND, STREAM_QOS)
         self.create_subscription(JointState, topics.STATE, self._on_state, STREAM_QOS)

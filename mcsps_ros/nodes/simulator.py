@@ -47,6 +47,8 @@ class SimulatorNode(Node):
         self.loop = p["loop"]
         self.dt_ns = int(round(self.plant.dt * 1e9))
         self.joints = list(topics.JOINTS[self.benchmark])
+        # Compile (or load) the plant kernels now, not on the first command of an episode.
+        self.plant.step(self.plant.initial_state(0, 0), 0.0, 0, 0, 0)
 
         self.state_pub = self.create_publisher(JointState, topics.STATE, STREAM_QOS)
         self.reward_pub = self.create_publisher(Float64, topics.REWARD, STREAM_QOS)

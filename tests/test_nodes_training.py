@@ -1,0 +1,135 @@
+"""The optimizer as a process: training through the ros evaluator, the monitor, failures, the default run."""
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from std_msgs.msg import Float64, Float64MultiArray
+
+from mcsps_ros import topics
+from mcsps_ros.nodes.common import LATCHED_QOS
+from mcsps_ros.problems import make_problem
+from mcsps_ros.search import MonteCarloSwarmPolicySearch
+from ros_helpers import Probe, output, ros, run_node_cmd, start_node, stop, unique_namespace  # noqa: F401
+
+TINY = {"seed": 3, "iterations": 3, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1}
+
+
+def ros_args(values):
+    args = []
+    for k, v in values.items():
+        args += ["-p", f"{k}:={v}"]
+    return args
+
+
+def wait_exit(proc, timeout):
+    """The exit code, or ``None`` if the process is still running after ``timeout`` seconds."""
+    try:
+        return proc.wait(timeout=timeout)
+    except Exception:
+        return None
+
+
+def test_three_processes_train_through_the_ros_evaluator(tmp_path):
+    ns = unique_namespace()
+    bag = tmp_path / "tiny.mcap"
+    logs = str(tmp_path)
+    pair = [start_node("simulator", ns, "-p", "mode:=lockstep", log_dir=logs),
+            start_node("controller", ns, log_dir=logs)]
+    opt = start_node("optimizer", ns, *ros_args({**TINY, "evaluator": "ros", "bag_path": str(bag)}), log_dir=logs)
+    try:
+        status = wait_exit(opt, 90)
+    finally:
+        stop(opt)
+        codes = stop(*pair)
+    _, err = output(opt)
+    assert status == 0, err
+    assert "ros evaluator" in err
+    # The same run in-process with the batch evaluator: the identical history.
+    problem = make_problem("pendulum")
+    search = MonteCarloSwarmPolicySearch(problem, seed=3, trajectories=1, retest_trajectories=5, size=4)
+    for r in search.run(3):
+        assert (f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  balancing_steps "
+                f"{r.best_metric:8.1f}  trajectories {r.trajectories_used}  ") in err, err
+    assert bag.exists() and bag.stat().st_size > 0, err
+    assert codes == [0, 0], [output(p) for p in pair]
+
+
+def test_monitor_shows_live_progress(ros, tmp_path):
+    # The default run (200 iterations, a few seconds) outlasts discovery; progress is latched too.
+    ns = unique_namespace()
+    monitor = start_node("monitor", ns, log_dir=str(tmp_path))
+    probe = Probe(ros, ns, {topics.BEST_POLICY: Float64MultiArray}, qos=LATCHED_QOS)
+    opt = start_node("optimizer", ns, "-p", "bag_path:=none", log_dir=str(tmp_path))
+    try:
+        assert probe.wait(lambda: probe.messages[topics.BEST_POLICY] or opt.poll() is not None, 60.0)
+        assert wait_exit(opt, 60) == 0, output(opt)
+    finally:
+        probe.close()
+        stop(opt)
+        stop(monitor)
+    out, _ = output(monitor)
+    assert "re-test metric" in out and "s/iteration" in out, out
+    lines = [line.split() for line in out.splitlines() if line.strip() and line.split()[0].isdigit()]
+    assert lines, out
+    for fields in lines:
+        iteration, used = int(fields[0]), int(fields[3])
+        assert used == 25 + iteration * 2 * 25  # init, then 2 estimates per particle per sweep (noisy)
+        assert -1.0 <= float(fields[1]) <= 0.0 and 1.0 <= float(fields[2]) <= 3000.0
+    assert [int(f[0]) for f in lines] == sorted(int(f[0]) for f in lines)
+    assert len(probe.messages[topics.BEST_POLICY][-1].data) == 30
+
+
+def test_killing_the_controller_mid_episode_stops_the_optimizer_cleanly(ros, tmp_path):
+    # The acrobot's episodes last 2000 steps, so the kill lands inside one.
+    ns = unique_namespace()
+    logs = str(tmp_path)
+    bench = ["-p", "benchmark:=acrobot"]
+    sim = start_node("simulator", ns, "-p", "mode:=lockstep", *bench, log_dir=logs)
+    ctl = start_node("controller", ns, *bench, log_dir=logs)
+    opt = start_node("optimizer", ns, *bench, *ros_args({"evaluator": "ros", "iterations": 50, "swarm.size": 4,
+                                                         "episode_timeout": 2.0, "bag_path": "none"}),
+                     log_dir=logs)
+    probe = Probe(ros, ns, {topics.REWARD: Float64})
+    rewards = probe.messages[topics.REWARD]
+    try:
+        # Well inside the run and inside an episode: 300 steps into the 2000 of one.
+        assert probe.wait(lambda: len(rewards) >= 4 * 2000 + 300 or opt.poll() is not None, 90.0)
+        assert opt.poll() is None, output(opt)
+        stop(ctl, sig=signal.SIGKILL)
+        assert len(rewards) % 2000 not in (0, 1999)
+        killed = time.monotonic()
+        status = wait_exit(opt, 30)
+        took = time.monotonic() - killed
+    finally:
+        probe.close()
+        stop(opt, sim)
+    _, err = output(opt)
+    assert status == 1, err
+    assert "ros evaluator failed" in err and "stalled" in err and "stopping" in err, err
+    assert took < 20, took
+
+
+def test_optimizer_without_a_simulator_says_so(tmp_path):
+    res = run_node_cmd("optimizer", "-r", f"__ns:={unique_namespace()}", "-p", "evaluator:=ros", "-p",
+                       "startup_timeout:=1.0", "-p", "bag_path:=none", timeout=60)
+    assert res.returncode == 1, res.stderr
+    assert "no simulator/controller pair answered" in res.stderr and "simulator" in res.stderr
+
+
+def test_optimizer_with_no_arguments_runs_the_paper_protocol(tmp_path):
+    start = time.monotonic()
+    res = run_node_cmd("optimizer", "-r", f"__ns:={unique_namespace()}", timeout=60, cwd=str(tmp_path))
+    took = time.monotonic() - start
+    assert res.returncode == 0, res.stderr
+    assert "25 particles, 200 iterations, M = 1, best re-tested on 500 trajectories" in res.stderr
+    assert "iteration   200" in res.stderr and "final best: balancing_steps" in res.stderr
+    bag = tmp_path / "bags" / "pendulum_best_0.mcap"
+    try:
+        import mcsps_ros.recording  # noqa: F401
+    except ImportError:
+        pytest.skip("recording not available")
+    assert bag.exists() and bag.stat().st_size > 0
+    assert took < 45, took
