@@ -77,13 +77,16 @@ done
 )
 say "colcon route OK"
 
-# pip route: a regular (wheel) install puts the console scripts in <prefix>/bin.
-say "pip install --prefix (non-editable)"
-"$PYTHON" -m pip install -q --no-deps --prefix "$WORK/pip" "$WORK/src/mcsps_ros" >"$WORK/pip.log" 2>&1 \
-    || { tail -30 "$WORK/pip.log"; fail "pip install"; }
+# pip route: a regular (wheel) install puts the console scripts in <venv>/bin. A venv of its own: pip
+# install --prefix would uninstall the package from the running environment.
+say "pip install (non-editable) into a scratch venv"
+"$PYTHON" -m venv --without-pip "$WORK/pipvenv"
+"$PYTHON" -m pip --python "$WORK/pipvenv/bin/python" install -q --no-deps "$WORK/src/mcsps_ros" \
+    >"$WORK/pip.log" 2>&1 || { tail -30 "$WORK/pip.log"; fail "pip install"; }
 for exe in optimizer simulator controller monitor replay train; do
-    [ -x "$WORK/pip/bin/$exe" ] || fail "pip route: bin/$exe missing (install_scripts leaked into the wheel?)"
+    [ -x "$WORK/pipvenv/bin/$exe" ] || fail "pip route: bin/$exe missing (install_scripts leaked into the wheel?)"
 done
-[ ! -e "$WORK/pip/lib/mcsps_ros" ] || fail "pip route: executables went to lib/mcsps_ros"
-[ -f "$WORK/pip/share/mcsps_ros/config/pendulum.yaml" ] || fail "pip route: share/mcsps_ros/config missing"
+[ ! -e "$WORK/pipvenv/lib/mcsps_ros" ] || fail "pip route: executables went to lib/mcsps_ros"
+[ -f "$WORK/pipvenv/share/mcsps_ros/config/pendulum.yaml" ] || fail "pip route: share/mcsps_ros/config missing"
+(cd "$WORK" && "$PYTHON" -c "import mcsps_ros") || fail "the running environment lost mcsps_ros"
 say "pip route OK"

@@ -43,7 +43,8 @@ from .topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, DEFAULT_NAMESPACE, EP
 FORMAT = "mcsps_ros/recording/1"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 METADATA_NAME = "mcsps"
-RESERVED_METADATA = ("format", "benchmark", "namespace", "package_version", "dt", "state_names", "json_keys")
+RESERVED_METADATA = ("format", "benchmark", "namespace", "package_version", "dt", "state_names", "state_units",
+                     "json_keys")
 
 _SEPARATOR = "\n" + "=" * 80 + "\n"
 _TIME = "int32 sec\nuint32 nanosec\n"
@@ -175,7 +176,7 @@ class McapRecorder:
         plant = make_problem(self.benchmark).plant
         values = {"format": FORMAT, "benchmark": self.benchmark, "namespace": self.namespace,
                   "package_version": __version__, "dt": plant.dt if dt is None else float(dt),
-                  "state_names": list(plant.state_names), **extra}
+                  "state_names": list(plant.state_names), "state_units": list(plant.state_units), **extra}
         record = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
         record["json_keys"] = json.dumps(sorted(k for k, v in values.items() if not isinstance(v, str)))
         return record

@@ -39,9 +39,11 @@ def render_png(recording, out):
     import matplotlib.pyplot as plt
 
     names = list(recording.metadata.get("state_names") or [])
+    units = list(recording.metadata.get("state_units") or [])
     dim = max((e.states.shape[1] for e in recording.episodes if e.states.size), default=len(names))
-    names = (names + [f"state[{i}]" for i in range(len(names), dim)])[:dim]
-    panels = names + ["command", "applied (N, N m)", "reward"]
+    names = [f"{names[i]} ({units[i]})" if i < min(len(names), len(units)) else
+             names[i] if i < len(names) else f"state[{i}]" for i in range(dim)]
+    panels = names + ["command", "applied", "reward"]
     width, height = png_size(len(panels))
     fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(width / DPI, height / DPI), dpi=DPI,
                              squeeze=False)

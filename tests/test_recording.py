@@ -53,7 +53,8 @@ def test_read_recording_returns_exactly_what_was_recorded(recorded):
     rec = read_recording(path)
     assert rec.metadata == {"format": FORMAT, "benchmark": problem.name, "namespace": "/robot1",
                             "package_version": __version__, "dt": problem.plant.dt,
-                            "state_names": list(problem.plant.state_names), "key": KEY, "episodes": len(expected),
+                            "state_names": list(problem.plant.state_names),
+                            "state_units": list(problem.plant.state_units), "key": KEY, "episodes": len(expected),
                             "seed": 7, "configuration": {"swarm": 25, "M": 1}, "note": "test"}
     assert len(rec.episodes) == len(expected) == (1 if problem.name == "acrobot" else 3)
     assert len(rec.policies) == 1 and np.array_equal(rec.policies[0], params)
