@@ -9,7 +9,8 @@ recorded topics (or under ``--namespace``), with the recorded QoS (so
 ``best_policy`` stays latched while replay runs), then exits 0. ``--png``
 draws one panel per quantity (state components, command, applied
 force/torque, reward) against simulated time, without ROS. A missing,
-truncated or foreign file prints one error line and exits 2.
+truncated or foreign file prints one error line and exits 2; SIGINT or
+SIGTERM stops publishing and exits 130.
 """
 
 import argparse
@@ -22,6 +23,7 @@ import numpy as np
 from .recording import CLOCK, RecordingError, normalise_namespace, read_messages, read_recording, topic_name
 
 EXIT_BAD_FILE = 2
+EXIT_INTERRUPTED = 130
 FIGURE_WIDTH_PX = 1200     # PNG width, pixels
 PANEL_HEIGHT_PX = 200      # PNG height per panel, pixels
 DPI = 100
@@ -103,8 +105,10 @@ def remap(topic, recorded_namespace, namespace):
 
 def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=2.0, args=None):
     """Publish ``messages`` (:class:`~mcsps_ros.recording.RawMessage`, file order) at ``speed`` x the
-    recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to the state topic first."""
+    recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to the state topic first.
+    Returns ``False`` if interrupted (SIGINT / SIGTERM), ``True`` once everything was sent."""
     import rclpy
+    from rclpy.duration import Duration
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=args)
@@ -130,15 +134,14 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
             if delay > 0:
                 time.sleep(delay)
             if not rclpy.ok():
-                break
+                return False  # SIGINT / SIGTERM: rclpy has shut the context down
             publishers[m.topic].publish(m.data)
         # Give reliable subscribers the tail of the log before the publishers go away.
-        from rclpy.duration import Duration
         for pub in publishers.values():
             pub.wait_for_all_acked(Duration(seconds=2.0))
-        return len(ordered)
+        return True
     except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
+        return False
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -174,11 +177,16 @@ def main(argv=None):
             print(f"replay: wrote {opts.png} ({n} panels, {len(recording.episodes)} episodes)")
             return 0
         metadata, messages = read_messages(opts.file)
+        if not publish(metadata, messages, opts.speed, opts.namespace, opts.wait_for_subscribers,
+                       args=["replay"] + ros_args):
+            return EXIT_INTERRUPTED
     except RecordingError as exc:
         print(f"replay: error: {exc}", file=sys.stderr)
         return EXIT_BAD_FILE
-    publish(metadata, messages, opts.speed, opts.namespace, opts.wait_for_subscribers,
-            args=["replay"] + ros_args)
+    except ImportError as exc:  # the pip route without the `ros` / `plots` extras
+        print(f"replay: error: {exc.name or exc} is not installed (pip install 'mcsps_ros[ros,plots]')",
+              file=sys.stderr)
+        return 1
     return 0
 
 

@@ -1,6 +1,7 @@
 """The ``replay`` executable: republishes a recording over ROS at its recorded rate (with /clock and the
 latched policy), renders it to PNG, and refuses missing, truncated and foreign files cleanly."""
 
+import signal
 import struct
 import subprocess
 import sys
@@ -150,3 +151,19 @@ def test_bad_speed_is_refused(short_recording):
     result = subprocess.run(replay_command(str(short_recording[0]), "--speed", "0"), capture_output=True,
                             text=True, timeout=60)
     assert result.returncode == 2 and "--speed must be a positive number" in result.stderr
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_replay_stops_cleanly_on_a_signal(signum):
+    bag = Path(__file__).resolve().parent.parent / "bags" / "example_acrobot.mcap"   # 20 s of messages
+    child = subprocess.Popen(replay_command(str(bag), "--wait-for-subscribers", "0"), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(2.5)
+        assert child.poll() is None
+        child.send_signal(signum)
+        _, stderr = child.communicate(timeout=10)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 130 and "Traceback" not in stderr, stderr
