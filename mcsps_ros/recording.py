@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .plants import PLANTS
 from .topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, DEFAULT_NAMESPACE, EPISODE, JOINTS, REWARD, STATE,
                      joints_to_state, state_to_joints)
 
@@ -120,6 +121,13 @@ def _stamp(t_ns):
     return {"sec": int(t_ns) // 1_000_000_000, "nanosec": int(t_ns) % 1_000_000_000}
 
 
+def _plain(value):
+    """JSON fallback for numpy scalars and arrays."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"metadata value {value!r} is not JSON-serialisable")
+
+
 def dt_ns(dt):
     """A time step in seconds as whole nanoseconds (step times are then exact integers)."""
     return int(round(float(dt) * 1e9))
@@ -142,6 +150,10 @@ class McapRecorder:
 
         if benchmark not in JOINTS:
             raise ValueError(f"unknown benchmark {benchmark!r}; choose one of {sorted(JOINTS)}")
+        try:
+            compression = CompressionType[compression.upper()]
+        except KeyError:
+            raise ValueError(f"unknown compression {compression!r}; choose zstd, lz4 or none") from None
         clash = sorted(set(metadata or {}) & set(RESERVED_METADATA))
         if clash:
             raise ValueError(f"metadata keys {clash} are reserved for the recorder")
@@ -156,7 +168,7 @@ class McapRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._part = self.path.with_name(self.path.name + ".part")
         self._file = open(self._part, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType[compression.upper()],
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression,
                               enable_data_crcs=True)
         self._writer.start(profile="ros2", library=f"mcsps_ros/{__version__}")
         self._channels = {}
@@ -171,13 +183,12 @@ class McapRecorder:
         self._writer.add_metadata(METADATA_NAME, self._metadata_record(metadata or {}, dt))
 
     def _metadata_record(self, extra, dt):
-        from .problems import make_problem
-
-        plant = make_problem(self.benchmark).plant
+        plant = PLANTS[self.benchmark]
         values = {"format": FORMAT, "benchmark": self.benchmark, "namespace": self.namespace,
                   "package_version": __version__, "dt": plant.dt if dt is None else float(dt),
                   "state_names": list(plant.state_names), "state_units": list(plant.state_units), **extra}
-        record = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in values.items()}
+        record = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=_plain)
+                  for k, v in values.items()}
         record["json_keys"] = json.dumps(sorted(k for k, v in values.items() if not isinstance(v, str)))
         return record
 

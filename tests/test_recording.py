@@ -265,3 +265,18 @@ def test_recorder_stopped_by_a_signal_leaves_a_whole_file(tmp_path, signum, mode
     assert all(e.complete for e in rec.episodes[:-1])
     last = rec.episodes[-1]
     assert len(last.commands) == len(last.applied) == len(last.rewards) == last.steps
+
+
+def test_numpy_metadata_and_lz4_chunks_round_trip(tmp_path):
+    path = tmp_path / "lz4.mcap"
+    with McapRecorder(path, "mountain_car", metadata={"n": np.int64(4), "ids": np.arange(3), "x": np.float64(0.5)},
+                      compression="lz4") as rec:
+        rec.write_episode(0, 0.05, 0, 1, np.array([[-0.5, 0.0], [-0.49, 0.001]]), [1.0], [0.001], [-1.0])
+    rec = read_recording(path)
+    assert (rec.metadata["n"], rec.metadata["ids"], rec.metadata["x"]) == (4, [0, 1, 2], 0.5)
+    [episode] = rec.episodes
+    assert episode.steps == 1 and episode.total == -1.0 and np.array_equal(episode.applied, [0.001])
+    assert episode.params is None    # no policy was written
+    with pytest.raises(ValueError, match="unknown compression"):
+        McapRecorder(tmp_path / "x.mcap", "pendulum", compression="bz2")
+    assert not list(tmp_path.glob("x.mcap*"))
