@@ -19,8 +19,8 @@ fail() { echo "colcon_check: FAILED: $*" >&2; exit 1; }
 
 if ! "$PYTHON" -c "import colcon_core, colcon_ros, colcon_bash, ament_package" 2>/dev/null; then
     say "installing colcon-core colcon-ros colcon-bash ros-jazzy-ament-package"
-    "$PYTHON" -m pip install -q colcon-core colcon-ros colcon-bash ros-jazzy-ament-package >"$WORK/pip-colcon.log" 2>&1 \
-        || { tail -30 "$WORK/pip-colcon.log"; fail "pip install colcon"; }
+    "$PYTHON" -m pip install -q colcon-core colcon-ros colcon-bash ros-jazzy-ament-package \
+        >"$WORK/pip-colcon.log" 2>&1 || { tail -30 "$WORK/pip-colcon.log"; fail "pip install colcon"; }
 fi
 
 # Copy the package's files (tracked and new, not ignored): colcon must not crawl a venv's share/*/package.xml.
@@ -67,11 +67,22 @@ done
     LIB="$INSTALL/mcsps_ros/lib/mcsps_ros"
     say "running the installed optimizer (2 iterations)"
     # A second params file: `-p` would lose to the per-node block of pendulum.yaml.
-    printf '/**/optimizer:\n  ros__parameters:\n    iterations: 2\n    retest_trajectories: 5\n    bag_episodes: 1\n    bag_path: "%s"\n' \
-        "$WORK/optimizer.mcap" >"$WORK/tiny.yaml"
+    cat >"$WORK/tiny.yaml" <<YAML
+/**/optimizer:
+  ros__parameters:
+    iterations: 2
+    retest_trajectories: 5
+    bag_episodes: 1
+    bag_path: "$WORK/optimizer.mcap"
+YAML
+    status=0
     timeout 300 "$LIB/optimizer" --ros-args --params-file "$SHARE/config/pendulum.yaml" \
-        --params-file "$WORK/tiny.yaml" >"$WORK/optimizer.log" 2>&1 || { tail -30 "$WORK/optimizer.log"; fail "installed optimizer exited $?"; }
+        --params-file "$WORK/tiny.yaml" >"$WORK/optimizer.log" 2>&1 || status=$?
+    [ "$status" -eq 0 ] || { tail -30 "$WORK/optimizer.log"; fail "installed optimizer exited $status"; }
     [ -s "$WORK/optimizer.mcap" ] || { tail -30 "$WORK/optimizer.log"; fail "the optimizer wrote no MCAP"; }
+    python -c "import sys; from mcsps_ros.recording import read_recording as r; m = r(sys.argv[1]).metadata
+assert m['iterations'] == 2 and m['benchmark'] == 'pendulum', m" "$WORK/optimizer.mcap" \
+        || fail "the optimizer's MCAP is not the tiny run's"
     timeout 120 "$LIB/replay" "$WORK/optimizer.mcap" --png "$WORK/optimizer.png" >/dev/null \
         || fail "installed replay could not render the optimizer's MCAP"
 )
