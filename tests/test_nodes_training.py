@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+from rcl_interfaces.srv import GetParameters
 from std_msgs.msg import Float64, Float64MultiArray
 
 from mcsps_ros import topics
@@ -59,17 +60,28 @@ def test_three_processes_train_through_the_ros_evaluator(tmp_path):
 
 def test_monitor_shows_live_progress(ros, tmp_path):
     # The default run (200 iterations, a few seconds) outlasts discovery; progress is latched too.
+    # A controller in the namespace gets each new best pushed (the display pair of a realtime simulator).
     ns = unique_namespace()
     monitor = start_node("monitor", ns, log_dir=str(tmp_path))
+    ctl = start_node("controller", ns, log_dir=str(tmp_path))
     probe = Probe(ros, ns, {topics.BEST_POLICY: Float64MultiArray}, qos=LATCHED_QOS)
+    getter = probe.node.create_client(GetParameters, f"{ns}/controller/get_parameters")
+    assert probe.wait(getter.service_is_ready, 30.0)
     opt = start_node("optimizer", ns, "-p", "bag_path:=none", log_dir=str(tmp_path))
     try:
         assert probe.wait(lambda: probe.messages[topics.BEST_POLICY] or opt.poll() is not None, 60.0)
         assert wait_exit(opt, 60) == 0, output(opt)
+        assert probe.wait(lambda: len(probe.messages[topics.BEST_POLICY]) > 1, 5.0)
+        future = getter.call_async(GetParameters.Request(names=[topics.POLICY_PARAMETER]))
+        assert probe.wait(future.done, 10.0)
+        held = future.result().values[0].double_array_value
+        # The last best the probe saw is the final one (latched) and the one the controller holds.
+        np.testing.assert_array_equal(held, probe.messages[topics.BEST_POLICY][-1].data)
+        assert np.any(np.asarray(held) != 0.0)
     finally:
         probe.close()
         stop(opt)
-        stop(monitor)
+        stop(monitor, ctl)
     out, _ = output(monitor)
     assert "re-test metric" in out and "s/iteration" in out, out
     lines = [line.split() for line in out.splitlines() if line.strip() and line.split()[0].isdigit()]

@@ -77,10 +77,11 @@ class OptimizerNode(Node):
     # -- reporting ------------------------------------------------------------------------------
     def report(self, record):
         """Publish one iteration's progress, the swarm's fitnesses and (if changed) the best policy."""
+        # Fitnesses first, so a monitor shows them on this iteration's progress line.
+        self.fitness_pub.publish(array_msg(self.search.swarm.best_fitness, "personal_best_estimate"))
         self.progress_pub.publish(array_msg(
             [record.iteration, record.best_estimate, record.best_metric, record.trajectories_used, record.seconds],
             ",".join(topics.PROGRESS_FIELDS)))
-        self.fitness_pub.publish(array_msg(self.search.swarm.best_fitness, "personal_best_estimate"))
         position, _ = self.search.best()
         if self.best_position is None or not np.array_equal(position, self.best_position):
             self.best_position = position
