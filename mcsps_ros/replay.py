@@ -20,7 +20,8 @@ import time
 
 import numpy as np
 
-from .recording import CLOCK, RecordingError, normalise_namespace, read_messages, read_recording, topic_name
+from .recording import RecordingError, normalise_namespace, read_messages, read_recording, topic_name
+from .topics import CLOCK, STATE
 
 EXIT_BAD_FILE = 2
 EXIT_INTERRUPTED = 130
@@ -43,9 +44,10 @@ def render_png(recording, out):
     names = list(recording.metadata.get("state_names") or [])
     units = list(recording.metadata.get("state_units") or [])
     dim = max((e.states.shape[1] for e in recording.episodes if e.states.size), default=len(names))
-    names = [f"{names[i]} ({units[i]})" if i < min(len(names), len(units)) else
-             names[i] if i < len(names) else f"state[{i}]" for i in range(dim)]
-    panels = names + ["command", "applied", "reward"]
+    labels = [f"state[{i}]" for i in range(dim)]
+    for i, name in enumerate(names[:dim]):
+        labels[i] = f"{name} ({units[i]})" if i < len(units) else name
+    panels = labels + ["command", "applied", "reward"]
     width, height = png_size(len(panels))
     fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(width / DPI, height / DPI), dpi=DPI,
                              squeeze=False)
@@ -119,7 +121,7 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
             if m.topic not in publishers:
                 publishers[m.topic] = node.create_publisher(
                     _message_class(m.type_name), remap(m.topic, metadata["namespace"], namespace), _qos(m.qos))
-        state = publishers[topic_name(metadata["namespace"], "state")]
+        state = publishers[topic_name(metadata["namespace"], STATE)]
         deadline = time.monotonic() + wait_for_subscribers
         while state.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
