@@ -37,7 +37,9 @@ from .problems import _GibbsProblem
 from .rng import rollout_key
 from .search import IterationRecord, MonteCarloEvaluator, _at_least_one
 
-# Settings used for the paper comparison unless overridden (chosen here; the paper gives none).
+# Settings used for the paper comparison unless overridden. The paper gives none; these were picked
+# by a small sweep (alpha in 0.5..100, gamma in 0.9..0.99, N = 10) on two seeds of 20,000
+# trajectories each: larger alpha collapses to an always-push policy, gamma = 0.99 learns slowly.
 DEFAULT_LEARNING_RATE = 2.0
 DEFAULT_DISCOUNT = 0.9        # forgetting factor: credit reaches about 10 steps (1 s) back from a fall
 DEFAULT_BATCH = 10            # trajectories per gradient estimate

@@ -37,7 +37,7 @@ from .rng import rollout_key
 
 DPI = 100
 # Figure sizes in inches; at DPI these are the PNG sizes in pixels (tests check them).
-SIZES = {"curve": (6.4, 4.0), "heatmap": (5.0, 4.0), "trajectory": (6.4, 6.0)}
+SIZES = {"curve": (6.4, 4.0), "wide": (9.6, 4.0), "heatmap": (5.0, 4.0), "trajectory": (6.4, 6.0)}
 GRID = 50                  # Fig. 2b/2c: 50 x 50 start states
 HEATMAP_CLIP = 200.0       # Fig. 2b/2c colour scale, steps
 ACRO_L2 = 1.0              # m, paper 3.3 (the dynamics need only lc2, so plants.py has no l2)
@@ -45,7 +45,7 @@ METRIC_LABEL = {"pendulum": "balancing steps", "mountain_car": "steps to goal", 
 
 
 def pixels(kind):
-    """(width, height) in pixels of a figure of ``kind`` ("curve", "heatmap", "trajectory")."""
+    """(width, height) in pixels of a figure of ``kind`` ("curve", "wide", "heatmap", "trajectory")."""
     w, h = SIZES[kind]
     return int(round(w * DPI)), int(round(h * DPI))
 
@@ -212,22 +212,35 @@ def _trajectory_table(runs):
     return "\n".join(lines)
 
 
+def _nominal_trajectories(res):
+    """The trajectory axis of a run: the cumulative count of its longest trial (all trials pay the same per row)."""
+    t = res.matrix("trajectories")
+    return t[int(np.argmax(t[:, -1]))]
+
+
 def comparison_figure(runs, path):
-    """Swarm vs gradient: mean +- std balancing steps against cumulative training trajectories (log axis)."""
-    fig, ax = _figure("curve")
+    """Swarm vs gradient on the pendulum, against training trajectories (log axis).
+
+    Left: mean +- std over trials of the balancing steps of the best (swarm)
+    or current (gradient) policy. Right: share of trials whose policy has
+    reached 3000 steps on every re-test trajectory by then.
+    """
+    fig, (left, right) = _figure("wide", ncols=2)
     for k, res in enumerate(runs):
-        x = res.matrix("trajectories").mean(axis=0)
-        _mean_std(ax, np.maximum(x, 1), res.matrix("metric"), label=f"{res.label}, {len(res.trials)} trials",
-                  color=f"C{k}")
+        x = np.maximum(_nominal_trajectories(res), 1)
+        _mean_std(left, x, res.matrix("metric"), label=f"{res.label}, {len(res.trials)} trials", color=f"C{k}")
         _, traj = res.first_reaching(PENDULUM_TARGET)
-        if np.isfinite(traj).any():
-            ax.axvline(np.median(traj[np.isfinite(traj)]), color=f"C{k}", ls="--", lw=0.8)
-    ax.set_xscale("log")
-    ax.set_xlabel("training trajectories (dashed: median to a 3000-step policy)")
-    ax.set_ylabel("balancing steps of the best / current policy")
-    ax.set_title("Pendulum: MCSPS vs likelihood-ratio policy gradient", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
+        share = [(traj <= v).mean() for v in x]  # NaN (never) compares False
+        right.step(x, share, where="post", color=f"C{k}", label=res.label)
+    for ax in (left, right):
+        ax.set_xscale("log")
+        ax.set_xlabel("training trajectories")
+        ax.grid(alpha=0.3)
+    left.set_ylabel("balancing steps (mean +- std)")
+    right.set_ylabel("share of trials at 3000 steps")
+    right.set_ylim(-0.02, 1.02)
+    left.legend(fontsize=7, loc="upper left")
+    fig.suptitle("Pendulum: MCSPS vs likelihood-ratio policy gradient (GPOMDP)", fontsize=10)
     return _save(fig, path)
 
 
@@ -283,8 +296,8 @@ def draw(paths, out_dir, grid_trajectories=10):
     pendulum = [r for r in runs if r.benchmark == "pendulum"]
     swarms = [r for r in pendulum if r.method == "swarm"]
     if swarms and any(r.method == "gradient" for r in pendulum):
-        compared = [r for r in pendulum if r.method == "gradient"] + [
-            r for r in swarms if r.config["swarm"]["personal_best"] == "reestimate"][:1]
+        compared = [r for r in swarms if r.config["swarm"]["personal_best"] == "reestimate"][:1] + [
+            r for r in pendulum if r.method == "gradient"]
         written.append(comparison_figure(compared, os.path.join(out_dir, "comparison.png")))
         summary += ["## Trajectories to a 3000-step pendulum policy", "", _trajectory_table(compared), ""]
     if len({r.config["swarm"]["personal_best"] for r in swarms}) > 1:

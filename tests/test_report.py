@@ -33,7 +33,7 @@ def runs(tmp_path_factory):
 
 EXPECTED = {"fig1.png": "curve", "fig1_keep.png": "curve", "fig1_gradient.png": "curve", "fig2a.png": "curve",
             "fig2b.png": "heatmap", "fig2c.png": "heatmap", "fig3b.png": "curve", "fig3c.png": "trajectory",
-            "comparison.png": "curve", "ablation.png": "curve"}
+            "comparison.png": "wide", "ablation.png": "curve"}
 
 
 def test_report_draws_every_figure(runs, tmp_path, capsys):

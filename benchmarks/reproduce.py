@@ -1,0 +1,107 @@
+"""Reproduce the paper's experiments: reduced by default (minutes on 2 cores), paper scale with ``--full``.
+
+    python benchmarks/reproduce.py                      # reduced: about 10 min on 2 cores
+    python benchmarks/reproduce.py --full               # paper scale: days on 2 cores
+    python benchmarks/reproduce.py --only pendulum acrobot
+    python benchmarks/reproduce.py --report-only        # redraw from the results already there
+
+Each run is one ``experiment`` invocation (the equivalent command is printed)
+writing ``OUT/<run>/results.jsonl``; then ``report`` draws every figure into
+``OUT/figures`` (or ``--figures``) and this script prints the headline
+numbers: share of pendulum trials at 3000 balancing steps and the mean
+iteration at which they got there, mean steps to goal at epoch 50 for the
+mountain car, mean and best steps in the goal box for the acrobot, wall time
+and training trajectories, the swarm-vs-gradient table and the
+personal-best ablation table.
+"""
+
+import argparse
+import os
+import sys
+import time
+
+from mcsps_ros import experiment, report
+from mcsps_ros.results import FILENAME, format_headline, headline, load_results
+
+# (run name, experiment arguments). Reduced sizes follow issue 4's suggestion; the
+# gradient gets a 20,000-trajectory budget (the swarm's 200 iterations use 10,025).
+REDUCED = [
+    ("pendulum", ["--benchmark", "pendulum", "--trials", "20"]),
+    ("pendulum_keep", ["--benchmark", "pendulum", "--trials", "20", "--personal-best", "keep"]),
+    ("pendulum_average", ["--benchmark", "pendulum", "--trials", "20", "--personal-best", "average"]),
+    ("pendulum_gradient", ["--benchmark", "pendulum", "--method", "gradient", "--trials", "20",
+                           "--iterations", "2000", "--retest-every", "20", "--stop-at", "3000"]),
+    ("mountain_car", ["--benchmark", "mountain_car", "--trials", "20"]),
+    ("acrobot", ["--benchmark", "acrobot", "--trials", "4", "--iterations", "500"]),
+]
+# Paper scale (swarm.md, "Protocol of the paper's figures"); the gradient gets the
+# paper's 200,000-trajectory budget.
+FULL = [
+    ("pendulum", ["--benchmark", "pendulum"]),
+    ("pendulum_keep", ["--benchmark", "pendulum", "--personal-best", "keep"]),
+    ("pendulum_average", ["--benchmark", "pendulum", "--personal-best", "average"]),
+    ("pendulum_gradient", ["--benchmark", "pendulum", "--method", "gradient", "--iterations", "20000",
+                           "--retest-every", "20", "--stop-at", "3000"]),
+    ("mountain_car", ["--benchmark", "mountain_car"]),
+    ("acrobot", ["--benchmark", "acrobot"]),
+]
+
+
+def run(name, argv, out_dir, seed, workers, progress):
+    """One experiment; returns the results path and its wall time in s."""
+    target = os.path.join(out_dir, name)
+    argv = argv + ["--seed", str(seed), "--out", target]
+    print(f"\n== {name}: experiment {' '.join(argv)}", flush=True)
+    args = experiment.build_parser().parse_args(argv)
+    config = experiment.make_config(args)
+    start = time.perf_counter()
+    path, interrupted = experiment.run_experiment(config, seed, target, workers, progress, overwrite=True)
+    if interrupted:
+        raise KeyboardInterrupt
+    return path, time.perf_counter() - start
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--full", action="store_true", help="paper-scale trials (1000 / 1000 / 300)")
+    p.add_argument("--out", default="results/reproduce", help="directory for the results files")
+    p.add_argument("--figures", help="directory for the figures (default OUT/figures)")
+    p.add_argument("--seed", type=int, default=2009)
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--only", nargs="+", help="run only these runs (names as in the list above)")
+    p.add_argument("--report-only", action="store_true", help="do not run; redraw from OUT")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    runs = FULL if args.full else REDUCED
+    if args.only:
+        unknown = set(args.only) - {name for name, _ in runs}
+        if unknown:
+            p.error(f"unknown run(s) {sorted(unknown)}; choose from {[name for name, _ in runs]}")
+        runs = [(n, a) for n, a in runs if n in args.only]
+    total = time.perf_counter()
+    paths = []
+    try:
+        for name, run_argv in runs:
+            if args.report_only:
+                paths.append(os.path.join(args.out, name, FILENAME))
+                continue
+            path, seconds = run(name, run_argv, args.out, args.seed, args.workers, not args.quiet)
+            paths.append(path)
+            print(format_headline(headline(load_results(path))), flush=True)
+    except KeyboardInterrupt:
+        print("\nreproduce: interrupted; the finished trials of the current run are kept", file=sys.stderr)
+        return 130
+    if not args.report_only:
+        print(f"\nall runs: {time.perf_counter() - total:.0f} s wall on {args.workers} workers")
+    figures = args.figures or os.path.join(args.out, "figures")
+    start = time.perf_counter()
+    written = report.draw([p for p in paths if os.path.exists(p)], figures)
+    print(f"\n== figures ({time.perf_counter() - start:.0f} s): {', '.join(os.path.basename(w) for w in written)}"
+          f" in {figures}\n")
+    with open(written[-1], encoding="utf-8") as f:
+        print(f.read())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
