@@ -30,7 +30,6 @@ import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from mcsps_ros.nodes.common import spin_until
 from mcsps_ros.nodes.controller import ControllerNode
 from mcsps_ros.nodes.ros_evaluator import RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode

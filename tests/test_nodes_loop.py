@@ -1,5 +1,7 @@
 """The simulator/controller loop as separate processes: lockstep equals the batch engine; realtime keeps dt."""
 
+import signal
+
 import numpy as np
 import pytest
 from rosgraph_msgs.msg import Clock
@@ -98,3 +100,63 @@ def test_realtime_mode_publishes_at_dt(ros, tmp_path):
     got = topics.joints_to_state(msgs[0].position, msgs[0].velocity)
     np.testing.assert_allclose(got, state, atol=1e-9)
     assert code == 0
+
+
+def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path):
+    from mcsps_ros.recording import read_recording
+
+    ns = unique_namespace()
+    problem = make_problem("pendulum")
+    params = policy(problem)
+    path = tmp_path / "live.mcap"
+    procs = [start_node("simulator", ns, "-p", "mode:=lockstep", "-p", f"record_path:={path}", log_dir=str(tmp_path)),
+             start_node("controller", ns, log_dir=str(tmp_path))]
+    probe = Probe(ros, ns, {})
+    try:
+        rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0, record=True)
+        rollouts.wait_ready(TIMEOUT)
+        published = rollouts.rollout(params[None, :], np.array([[4, 9]]), KEY, record=True)
+    finally:
+        probe.close()
+        codes = stop(*procs, sig=signal.SIGTERM)
+    assert codes[0] == 0, output(procs[0])
+    recording = read_recording(path)
+    assert [(e.key, e.episode) for e in recording.episodes] == [(KEY, 4), (KEY, 9)]
+    for m, e in enumerate(recording.episodes):
+        t = int(published.steps[0, m])
+        assert e.complete and e.steps == t and e.total == published.totals[0, m]
+        np.testing.assert_array_equal(e.states, published.states[0, m, :t + 1])
+        np.testing.assert_array_equal(e.commands, published.commands[0, m, :t])
+        np.testing.assert_array_equal(e.applied, published.applied[0, m, :t])
+        np.testing.assert_array_equal(e.rewards, published.rewards[0, m, :t])
+
+
+def test_pairs_side_by_side_in_their_own_namespaces(ros, tmp_path):
+    # Two pairs with different plants at once; each answers only in its namespace.
+    pairs = {}
+    for benchmark in ("pendulum", "mountain_car"):
+        ns = unique_namespace()
+        bench = ["-p", f"benchmark:={benchmark}"]
+        pairs[benchmark] = (ns, [start_node("simulator", ns, "-p", "mode:=lockstep", *bench, log_dir=str(tmp_path)),
+                                 start_node("controller", ns, *bench, log_dir=str(tmp_path))])
+    probes = []
+    try:
+        loops = {}
+        for benchmark, (ns, _) in pairs.items():
+            probe = Probe(ros, ns, {})
+            probes.append(probe)
+            problem = make_problem(benchmark)
+            loops[benchmark] = (problem, policy(problem),
+                                RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0))
+        for _, _, rollouts in loops.values():
+            rollouts.wait_ready(TIMEOUT)
+        for episode in (0, 1):
+            for problem, params, rollouts in loops.values():
+                got = rollouts.rollout(params[None, :], np.array([[episode]]), KEY)
+                want = problem.rollout(params[None, :], np.array([[episode]]), KEY)
+                assert got.steps[0, 0] == want.steps[0, 0] and got.totals[0, 0] == want.totals[0, 0]
+    finally:
+        for probe in probes:
+            probe.close()
+        codes = stop(*(p for _, procs in pairs.values() for p in procs))
+    assert codes == [0, 0, 0, 0]

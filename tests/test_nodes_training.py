@@ -1,11 +1,9 @@
 """The optimizer as a process: training through the ros evaluator, the monitor, failures, the default run."""
 
-import os
 import signal
 import time
 
 import numpy as np
-import pytest
 from rcl_interfaces.srv import GetParameters
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -117,7 +115,7 @@ def test_killing_the_controller_mid_episode_stops_the_optimizer_cleanly(ros, tmp
         took = time.monotonic() - killed
     finally:
         probe.close()
-        stop(opt, sim)
+        stop(opt, sim, ctl)
     _, err = output(opt)
     assert status == 1, err
     assert "ros evaluator failed" in err and "stalled" in err and "stopping" in err, err
@@ -139,9 +137,5 @@ def test_optimizer_with_no_arguments_runs_the_paper_protocol(tmp_path):
     assert "25 particles, 200 iterations, M = 1, best re-tested on 500 trajectories" in res.stderr
     assert "iteration   200" in res.stderr and "final best: balancing_steps" in res.stderr
     bag = tmp_path / "bags" / "pendulum_best_0.mcap"
-    try:
-        import mcsps_ros.recording  # noqa: F401
-    except ImportError:
-        pytest.skip("recording not available")
     assert bag.exists() and bag.stat().st_size > 0
     assert took < 45, took

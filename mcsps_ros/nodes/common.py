@@ -11,11 +11,13 @@ import time
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.srv import SetParameters
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .. import config
+from .. import config, topics
 
 # Per-step streams (state, command, reward, applied, episode, reset): reliable, and
 # deep enough for a whole episode (3000 steps at most): the lockstep pair does not
@@ -56,6 +58,14 @@ def declare_parameters(node, kind):
         config.check_value(kind, name, value, source)
         values[name] = value
     return values
+
+
+def policy_request(params):
+    """A SetParameters request that puts ``params`` into a controller's ``policy_parameters``."""
+    request = SetParameters.Request()
+    request.parameters = [Parameter(topics.POLICY_PARAMETER, Parameter.Type.DOUBLE_ARRAY,
+                                    [float(v) for v in params]).to_parameter_msg()]
+    return request
 
 
 def resolve(node, name):
@@ -127,5 +137,5 @@ def run_node(prog, make_node, argv=None, body=None):
     return status
 
 
-__all__ = ["STREAM_QOS", "LATCHED_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "resolve", "spin_until",
-           "spin_forever", "run_node"]
+__all__ = ["STREAM_QOS", "LATCHED_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "policy_request", "resolve",
+           "spin_until", "spin_forever", "run_node"]

@@ -23,13 +23,12 @@ import os
 import numpy as np
 from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .. import config, topics
 from ..problems import make_problem
 from ..search import MonteCarloSwarmPolicySearch
-from .common import LATCHED_QOS, UPDATE_QOS, declare_parameters, resolve, run_node
+from .common import LATCHED_QOS, UPDATE_QOS, declare_parameters, policy_request, resolve, run_node
 from .ros_evaluator import RosEvaluationError, RosRollouts, make_ros_evaluator
 
 EVALUATION_CONTROLLER = "controller"  # the ros evaluator's controller, in the optimizer's namespace
@@ -97,10 +96,7 @@ class OptimizerNode(Node):
         """Send the best to the display controller if one is up; never wait for it."""
         if self.display is None or not self.display.service_is_ready():
             return
-        request = SetParameters.Request()
-        request.parameters = [Parameter(topics.POLICY_PARAMETER, Parameter.Type.DOUBLE_ARRAY,
-                                        [float(v) for v in position]).to_parameter_msg()]
-        self.display.call_async(request)
+        self.display.call_async(policy_request(position))
 
     # -- the run ----------------------------------------------------------------------------------
     def run(self, executor):

@@ -19,14 +19,14 @@ import time
 
 import numpy as np
 from rcl_interfaces.srv import SetParameters
-from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String, UInt64MultiArray
 
 from .. import topics
 from ..problems import Rollouts
 from ..search import MonteCarloEvaluator
-from .common import STREAM_QOS, resolve, spin_until
+from .common import STREAM_QOS, policy_request, resolve, spin_until
 
 
 class RosEvaluationError(RuntimeError):
@@ -53,7 +53,9 @@ class RosRollouts:
         self.record = record
         self.reset_pub = node.create_publisher(UInt64MultiArray, topics.RESET, STREAM_QOS)
         self.param_client = node.create_client(SetParameters, f"{self.controller}/set_parameters")
-        self._subs = [node.create_subscription(Float64, topics.REWARD, self._on_reward, STREAM_QOS),
+        # Rewards arrive serialized and are decoded once the episode is over: while it runs, the
+        # evaluator's process (often on the same cores as the pair) does as little as possible.
+        self._subs = [node.create_subscription(Float64, topics.REWARD, self._on_reward, STREAM_QOS, raw=True),
                       node.create_subscription(String, topics.EPISODE, self._on_episode, STREAM_QOS)]
         if record:
             self._subs += [node.create_subscription(JointState, topics.STATE, self._on_state, STREAM_QOS),
@@ -76,9 +78,9 @@ class RosRollouts:
     def _heard(self):
         self.last_message = time.monotonic()
 
-    def _on_reward(self, msg):
+    def _on_reward(self, serialized):
         self._heard()
-        self.rewards.append(msg.data)
+        self.rewards.append(serialized)
 
     def _on_command(self, msg):
         self._heard()
@@ -124,10 +126,7 @@ class RosRollouts:
         """Swap ``params`` into the controller and wait for its answer (refusals raise)."""
         if self._loaded is not None and np.array_equal(self._loaded, params):
             return
-        request = SetParameters.Request()
-        request.parameters = [Parameter(topics.POLICY_PARAMETER, Parameter.Type.DOUBLE_ARRAY,
-                                        [float(v) for v in params]).to_parameter_msg()]
-        future = self.param_client.call_async(request)
+        future = self.param_client.call_async(policy_request(params))
         if not spin_until(self.executor, future.done, self.episode_timeout):
             self.param_client.remove_pending_request(future)
             raise RosEvaluationError(f"controller {self.controller} did not answer SetParameters within "
@@ -163,7 +162,8 @@ class RosRollouts:
                 raise RosEvaluationError(
                     f"episode {episode} (key {key}) stalled at step {len(self.rewards)}: no message for "
                     f"{silent:.1f} s; {ended}{self._missing()}")
-        total = float(sum(self.rewards[:self.end["steps"]]))
+        self.rewards = [deserialize_message(b, Float64).data for b in self.rewards[:self.end["steps"]]]
+        total = float(sum(self.rewards))
         if abs(total - self.end["return"]) > 1e-9 * max(1.0, abs(total)):
             raise RosEvaluationError(f"episode {episode}: rewards sum to {total}, the simulator says "
                                      f"{self.end['return']}")
