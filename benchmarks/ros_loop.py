@@ -15,7 +15,7 @@ the reward, applied force and /clock messages. Run::
     python benchmarks/ros_loop.py [--episodes 5] [--benchmark pendulum]
 
 It checks that the three give the same returns and step counts, and prints
-steps/s and the ratio to batch. Target: >= 3000 steps/s across processes on a
+steps/s and how many times faster the batch engine is. Target: >= 3000 steps/s across processes on a
 quiet 2-core machine.
 """
 
@@ -110,12 +110,18 @@ def main(argv=None):
     episodes = np.arange(1000, 1000 + args.episodes + 1, dtype=np.int64)  # [0] is the ROS warm-up
     timed = episodes[1:]
 
-    problem.rollout(params[None, :], timed[None, :1], key)  # compile outside the clock
-    start = time.perf_counter()
-    batch = problem.rollout(params[None, :], timed[None, :], key)
-    batch_s = time.perf_counter() - start
+    batch = problem.rollout(params[None, :], timed[None, :], key)  # the reference (and compilation)
     steps = int(batch.steps.sum())
-    rows = [("batch engine (compiled, in-process)", batch_s, batch)]
+    # The batch rate from 200 episodes (a few tenths of a second), best of 3: a 5-episode call is too short to
+    # time. One row per episode, so the deterministic acrobot runs them all too (it runs one per row).
+    rows_params = np.repeat(params[None, :], 200, axis=0)
+    many = np.arange(10 ** 6, 10 ** 6 + 200)[:, None]
+    batch_rate = 0.0
+    for _ in range(3):
+        start = time.perf_counter()
+        big = problem.rollout(rows_params, many, key)
+        batch_rate = max(batch_rate, big.steps.sum() / (time.perf_counter() - start))
+    rows = [("batch engine (compiled, in-process)", steps / batch_rate, batch)]
 
     rclpy.init()
     try:
@@ -126,11 +132,11 @@ def main(argv=None):
         rclpy.try_shutdown()
 
     print(f"{args.benchmark}: {len(timed)} episodes, {steps} steps (lockstep: one round trip per step)")
-    print(f"{'setup':45s} {'steps/s':>12s} {'x batch':>10s}")
+    print(f"{'setup':45s} {'steps/s':>12s} {'batch / this':>13s}")
     for name, seconds, result in rows:
         same = np.array_equal(result.steps, batch.steps) and np.allclose(result.totals, batch.totals)
         rate = steps / seconds
-        print(f"{name:45s} {rate:12,.0f} {rate / (steps / batch_s):10.5f}" + ("" if same else "  MISMATCH"))
+        print(f"{name:45s} {rate:12,.0f} {batch_rate / rate:13,.0f}" + ("" if same else "  MISMATCH"))
         if not same:
             return 1
     return 0

@@ -249,6 +249,30 @@ def params_files(argv):
     return files
 
 
+def override_names(argv):
+    """Names set with ``-p name:=value`` / ``--param name:=value`` inside ``--ros-args`` sections."""
+    names, in_ros, i = [], False, 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--ros-args":
+            in_ros = True
+        elif arg == "--":
+            in_ros = False
+        elif in_ros and arg in ("-p", "--param") and i + 1 < len(argv):
+            names.append(argv[i + 1].split(":=", 1)[0])
+            i += 1
+        i += 1
+    return names
+
+
+def check_overrides(node, argv):
+    """Raise :class:`ConfigError` for a ``-p`` override that ``node`` does not know (rclpy ignores them)."""
+    for name in override_names(argv):
+        if name not in known(node) and name not in ROS_BUILTIN:
+            raise ConfigError(f"command line: unknown parameter '{name}' for the {node} node; known: "
+                              f"{', '.join(sorted(known(node)))}")
+
+
 def check_params_files(argv):
     """Validate every params file named on ``argv``; raise :class:`ConfigError` on the first fault."""
     for path in params_files(argv):

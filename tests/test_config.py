@@ -132,3 +132,11 @@ def test_every_parameter_is_documented():
             text = f.read()
         for name in config.known(node):
             assert f"`{name}`" in text, f"msg_docs/{node}.md does not document {name}"
+
+
+def test_unknown_command_line_overrides():
+    argv = ["optimizer", "--ros-args", "-p", "iterations:=5", "--param", "use_sim_time:=true", "-p", "iteratons:=5"]
+    assert config.override_names(argv) == ["iterations", "use_sim_time", "iteratons"]
+    with pytest.raises(config.ConfigError, match="command line: unknown parameter 'iteratons'"):
+        config.check_overrides("optimizer", argv)
+    config.check_overrides("optimizer", argv[:-2])

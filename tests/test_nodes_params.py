@@ -110,6 +110,8 @@ def test_params_file_errors_stop_every_node_with_a_clear_message(tmp_path):
 def test_bad_override_on_the_command_line(tmp_path):
     res = run_node_cmd("simulator", "-p", "mode:=fast", timeout=60)
     assert res.returncode == 2 and "'mode' = 'fast' must be one of realtime, lockstep" in res.stderr, res.stderr
+    res = run_node_cmd("optimizer", "-p", "iteratons:=5", timeout=60)
+    assert res.returncode == 2 and "unknown parameter 'iteratons'" in res.stderr, res.stderr
     res = run_node_cmd("controller", "-p", "policy_parameters:=[1.0, 2.0]", timeout=60)
     assert res.returncode == 2 and "expects 30 parameters" in res.stderr, res.stderr
 

@@ -102,8 +102,11 @@ def run_node(prog, make_node, argv=None, body=None):
     """
     argv = sys.argv if argv is None else argv
     try:
-        # Before rclpy.init: rclpy's own YAML errors name neither file nor key.
+        # Before rclpy.init: rclpy's own YAML errors name neither file nor key, and it
+        # ignores unknown -p overrides.
         config.check_params_files(argv)
+        if prog in config.SCHEMA:
+            config.check_overrides(prog, argv)
     except config.ConfigError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
