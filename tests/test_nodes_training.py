@@ -4,6 +4,7 @@ import signal
 import time
 
 import numpy as np
+import pytest
 from rcl_interfaces.srv import GetParameters
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -139,3 +140,24 @@ def test_optimizer_with_no_arguments_runs_the_paper_protocol(tmp_path):
     bag = tmp_path / "bags" / "pendulum_best_0.mcap"
     assert bag.exists() and bag.stat().st_size > 0
     assert took < 45, took
+
+
+@pytest.mark.parametrize("simulated, controlled, says", [
+    ("mountain_car", "mountain_car", "controller {ns}/controller controls 'mountain_car', the optimizer optimises "
+                                     "'pendulum'"),
+    ("mountain_car", "pendulum", "the simulator runs 'mountain_car', the optimizer optimises 'pendulum'"),
+])
+def test_a_pair_for_another_benchmark_is_refused(tmp_path, simulated, controlled, says):
+    # Pendulum and mountain car policies have the same size: only the benchmark names tell them apart.
+    ns = unique_namespace()
+    logs = str(tmp_path)
+    pair = [start_node("simulator", ns, "-p", "mode:=lockstep", "-p", f"benchmark:={simulated}", log_dir=logs),
+            start_node("controller", ns, "-p", f"benchmark:={controlled}", log_dir=logs)]
+    opt = start_node("optimizer", ns, *ros_args({**TINY, "evaluator": "ros", "bag_path": "none"}), log_dir=logs)
+    try:
+        status = wait_exit(opt, 60)
+    finally:
+        stop(opt, *pair)
+    _, err = output(opt)
+    assert status == 1, err
+    assert says.format(ns=ns) in err, err

@@ -18,7 +18,7 @@ import json
 import time
 
 import numpy as np
-from rcl_interfaces.srv import SetParameters
+from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String, UInt64MultiArray
@@ -62,6 +62,7 @@ class RosRollouts:
                            node.create_subscription(Float64, topics.COMMAND, self._on_command, STREAM_QOS),
                            node.create_subscription(Float64, topics.APPLIED, self._on_applied, STREAM_QOS)]
         self._loaded = None       # parameters the controller holds (as far as we set them)
+        self.wrong_benchmark = None  # what the simulator says it simulates, if not our problem
         self._clear(None)
         self.last_message = time.monotonic()
 
@@ -98,7 +99,11 @@ class RosRollouts:
     def _on_episode(self, msg):
         self._heard()
         event = json.loads(msg.data)
-        if event.get("event") == "end" and (event.get("key"), event.get("episode")) == self.seed:
+        if (event.get("key"), event.get("episode")) != self.seed:
+            return
+        if event.get("benchmark") != self.problem.name:
+            self.wrong_benchmark = event.get("benchmark")
+        if event.get("event") == "end":
             self.end = event
 
     # -- the loop ----------------------------------------------------------------------------
@@ -121,6 +126,20 @@ class RosRollouts:
             raise RosEvaluationError(f"no simulator/controller pair answered within {timeout:.1f} s: "
                                      f"{self._missing()}; start `simulator --ros-args -p mode:=lockstep` and "
                                      f"`controller` with the same benchmark and namespace")
+        # Pendulum and mountain car policies both take 30 parameters: a mixed-up controller would
+        # accept every swap, so ask it what it controls.
+        getter = self.node.create_client(GetParameters, f"{self.controller}/get_parameters")
+        try:
+            future = getter.call_async(GetParameters.Request(names=["benchmark"]))
+            if not (spin_until(self.executor, getter.service_is_ready, timeout)
+                    and spin_until(self.executor, future.done, timeout)):
+                raise RosEvaluationError(f"controller {self.controller} did not answer GetParameters")
+            benchmark = future.result().values[0].string_value
+        finally:
+            self.node.destroy_client(getter)
+        if benchmark != self.problem.name:
+            raise RosEvaluationError(f"controller {self.controller} controls {benchmark!r}, the optimizer "
+                                     f"optimises {self.problem.name!r}: give both the same benchmark")
 
     def set_policy(self, params):
         """Swap ``params`` into the controller and wait for its answer (refusals raise)."""
@@ -154,6 +173,9 @@ class RosRollouts:
         self.reset_pub.publish(UInt64MultiArray(data=[int(key), int(episode)]))
         while not self._episode_complete():
             self.executor.spin_once(timeout_sec=0.05)
+            if self.wrong_benchmark is not None:
+                raise RosEvaluationError(f"the simulator runs {self.wrong_benchmark!r}, the optimizer optimises "
+                                         f"{self.problem.name!r}: give both the same benchmark")
             silent = time.monotonic() - self.last_message
             if silent > self.episode_timeout:
                 ended = ("" if self.end is None else
