@@ -160,3 +160,35 @@ def test_pairs_side_by_side_in_their_own_namespaces(ros, tmp_path):
             probe.close()
         codes = stop(*(p for _, procs in pairs.values() for p in procs))
     assert codes == [0, 0, 0, 0]
+
+
+def test_realtime_episodes_follow_one_another_at_speed(ros, tmp_path):
+    # Pendulum at 5x: a tick every 0.02 s; with no controller it falls within a few dozen steps and the
+    # next episode starts one tick later.
+    ns = unique_namespace()
+    problem = make_problem("pendulum")
+    sim = start_node("simulator", ns, "-p", "speed:=5.0", "-p", "key:=42", "-p", "first_episode:=7",
+                     log_dir=str(tmp_path))
+    probe = Probe(ros, ns, {topics.STATE: JointState})
+    states = probe.messages[topics.STATE]
+    try:
+        assert probe.wait(lambda: len(states) >= 10, TIMEOUT), output(sim)
+        first = len(states)
+        n = 150
+        assert probe.wait(lambda: len(states) > first + n, 10.0)
+        times = probe.times[topics.STATE][first:first + n + 1]
+        tags = [topics.parse_state_tag(m.header.frame_id) for m in states[first:first + n + 1]]
+    finally:
+        probe.close()
+        code, = stop(sim)
+    assert code == 0
+    period = (times[-1] - times[0]) / n
+    assert abs(period - problem.plant.dt / 5.0) < 0.05 * problem.plant.dt / 5.0, period
+    episodes = sorted({t[1] for t in tags})
+    assert len(episodes) >= 3 and all(t[0] == 42 for t in tags) and episodes[0] >= 7
+    assert episodes == list(range(episodes[0], episodes[-1] + 1))
+    for a, b in zip(tags, tags[1:]):
+        if a[3]:   # after a final state, the next episode's start
+            assert (b[1], b[2]) == (a[1] + 1, 0)
+        else:
+            assert (b[1], b[2]) == (a[1], a[2] + 1)

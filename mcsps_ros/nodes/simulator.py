@@ -24,7 +24,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String, UInt64MultiArray
 
-from .. import topics
+from .. import config, topics
 from ..problems import make_problem
 from .common import CLOCK_QOS, STREAM_QOS, declare_parameters, run_node
 
@@ -101,8 +101,6 @@ class SimulatorNode(Node):
             if self.recorder is not None:
                 self.recorder.write_step(self.sim_ns, self.state)
             self._publish_event("end", steps=self.step_index, terminated=bool(done), **{"return": self.total})
-            if not self.lockstep and self.loop:
-                self.start_episode(self.key, self.episode + 1)
 
     # -- ROS side ---------------------------------------------------------------
     def _publish_state(self, final):
@@ -131,14 +129,18 @@ class SimulatorNode(Node):
         # Lockstep between episodes: no state is waiting for this command, so it is dropped.
 
     def _on_reset(self, msg):
-        if len(msg.data) != 2:
-            self.get_logger().error(f"reset needs data = [key, episode], got {list(msg.data)}")
+        if len(msg.data) != 2 or msg.data[0] > config.INT64_MAX or msg.data[1] > config.INT64_MAX:
+            # The counter-based generator takes 63-bit keys and episode indices.
+            self.get_logger().error(f"reset needs data = [key, episode], both below 2**63, got {list(msg.data)}")
             return
         self.start_episode(msg.data[0], msg.data[1])
 
     def _tick(self):
         if self.running:
             self._advance(self.command)
+        elif self.loop:
+            # The next episode's first state one tick after the last one: one state per tick.
+            self.start_episode(self.key, self.episode + 1)
 
     def _open_recorder(self, path):
         if not path:
