@@ -13,8 +13,8 @@ Published (see ``msg_docs/optimizer.md``): ``progress`` after every iteration,
 pushed into ``display_controller`` when one is running, without waiting for
 it, so a realtime simulator shows the current best.
 
-Exit status: 0 done, 1 the ros evaluator failed (message logged), 2 bad
-configuration, 130 interrupted.
+Exit status: 0 done, 1 the ros evaluator failed or the MCAP could not be
+written (message logged), 2 bad configuration, 130 interrupted.
 """
 
 import json
@@ -132,8 +132,7 @@ class OptimizerNode(Node):
         self.get_logger().info(
             f"final best: {self.problem.metric_name} {last.best_metric:.1f} (mean over {p['retest_trajectories']} "
             f"fresh trajectories), {last.trajectories_used} trajectories, {sum(r.seconds for r in history):.1f} s")
-        self.write_bag()
-        return 0
+        return 0 if self.write_bag() else 1
 
     def bag_path(self):
         """Where the final best policy's MCAP goes (``None``: not recorded)."""
@@ -143,24 +142,29 @@ class OptimizerNode(Node):
         return path or os.path.join("bags", f"{self.p['benchmark']}_best_{self.p['seed']}.mcap")
 
     def write_bag(self):
-        """Record ``bag_episodes`` re-test episodes of the final best policy to MCAP."""
+        """Record ``bag_episodes`` re-test episodes of the final best policy to MCAP; ``False`` on failure."""
         path = self.bag_path()
         if path is None:
-            return
+            return True
         try:
             from ..recording import record_best_policy
         except ImportError as exc:
             self.get_logger().error(f"cannot write {path}: recording is not available ({exc})")
-            return
+            return False
         position, estimate = self.search.best()
         last = self.search.history[-1]
         metadata = {"seed": self.p["seed"], "best_estimate": estimate, "best_metric": last.best_metric,
                     "iterations": last.iteration, "trajectories_used": last.trajectories_used,
                     "configuration": json.dumps(self.p, sort_keys=True), "recorded_by": "optimizer"}
         # Re-test stream: episodes the swarm never trained on.
-        record_best_policy(self.problem, position, path, self.search.retester.key, self.p["bag_episodes"],
-                           metadata, namespace=self.get_namespace())
+        try:
+            record_best_policy(self.problem, position, path, self.search.retester.key, self.p["bag_episodes"],
+                               metadata, namespace=self.get_namespace())
+        except (OSError, ValueError) as exc:
+            self.get_logger().error(f"cannot write {path}: {exc}")
+            return False
         self.get_logger().info(f"wrote {path} ({self.p['bag_episodes']} episodes of the final best policy)")
+        return True
 
 
 def main(argv=None):
