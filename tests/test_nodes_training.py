@@ -161,3 +161,20 @@ def test_a_pair_for_another_benchmark_is_refused(tmp_path, simulated, controlled
     _, err = output(opt)
     assert status == 1, err
     assert says.format(ns=ns) in err, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_optimizer_stops_cleanly_on_a_signal(tmp_path, sig):
+    opt = start_node("optimizer", unique_namespace(), "-p", "iterations:=100000", "-p", "bag_path:=none",
+                     log_dir=str(tmp_path))
+    try:
+        deadline = time.monotonic() + 60
+        while "iteration    10" not in output(opt)[1] and time.monotonic() < deadline and opt.poll() is None:
+            time.sleep(0.1)
+        opt.send_signal(sig)
+        status = wait_exit(opt, 20)
+    finally:
+        stop(opt)
+    _, err = output(opt)
+    assert status == 130, err
+    assert "Traceback" not in err, err

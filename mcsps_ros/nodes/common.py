@@ -130,6 +130,11 @@ def run_node(prog, make_node, argv=None, body=None):
         status = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         status = 130 if body is not None else 0
+    except Exception:
+        if rclpy.ok():
+            raise
+        # A signal shut the context down between two calls (a publish then fails): interrupted.
+        status = 130 if body is not None else 0
     finally:
         if node is not None:
             close = getattr(node, "close", None)

@@ -22,6 +22,7 @@ import os
 
 import numpy as np
 from rcl_interfaces.srv import SetParameters
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
@@ -118,6 +119,8 @@ class OptimizerNode(Node):
             f"{p['evaluator']} evaluator")
 
         def after_iteration(record):
+            if not self.context.ok():
+                raise ExternalShutdownException()  # SIGINT/SIGTERM during the iteration
             self.report(record)
             executor.spin_once(timeout_sec=0)  # serve replies; raises once the node is shut down
             return True
