@@ -1,13 +1,14 @@
 # Swing-up acrobot, the paper's protocol (section 3.3, figure 3b).
 # Use:  optimizer --ros-args --params-file config/acrobot.yaml
 #       simulator --ros-args --params-file config/acrobot.yaml   (and controller, monitor likewise)
-# Every key is documented in msg_docs/ (optimizer.md, simulator.md, controller.md).
+# One '/**' block for every node: each node reads its own keys (msg_docs/optimizer.md, simulator.md,
+# controller.md). A later '-p key:=value' overrides a value of this file.
 /**:
   ros__parameters:
+    # ---- every node ---------------------------------------------------------------------------------
     benchmark: acrobot             # plant + policy: acrobot, 2 tanh(RBF) swing-up with LQR in the goal box (257 parameters)
 
-/**/optimizer:
-  ros__parameters:
+    # ---- optimizer: the search (the paper's protocol) -------------------------------------------
     seed: 0                        # run seed: swarm, training and re-test random streams
     iterations: 4000               # swarm sweeps (paper: 4000)
     trajectories: 1                # M; the acrobot is deterministic, one trajectory per estimate (paper: 1)
@@ -25,8 +26,7 @@
     display_controller: controller # controller node that gets each new best ("" = none)
     log_every: 10                  # log a progress line every N iterations
 
-/**/simulator:
-  ros__parameters:
+    # ---- simulator ---------------------------------------------------------------------------------
     mode: realtime                 # realtime: timer at dt = 0.01 s (paper); lockstep: one step per command
     key: 0                         # realtime: rollout key of the episodes played
     first_episode: 0               # realtime: index of the first episode

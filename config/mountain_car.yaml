@@ -1,13 +1,14 @@
 # Mountain car, the paper's protocol (section 3.2, figure 2a).
 # Use:  optimizer --ros-args --params-file config/mountain_car.yaml
 #       simulator --ros-args --params-file config/mountain_car.yaml   (and controller, monitor likewise)
-# Every key is documented in msg_docs/ (optimizer.md, simulator.md, controller.md).
+# One '/**' block for every node: each node reads its own keys (msg_docs/optimizer.md, simulator.md,
+# controller.md). A later '-p key:=value' overrides a value of this file.
 /**:
   ros__parameters:
+    # ---- every node ---------------------------------------------------------------------------------
     benchmark: mountain_car        # plant + policy: mountain car, Gibbs RBF policy on the scaled state (30 parameters)
 
-/**/optimizer:
-  ros__parameters:
+    # ---- optimizer: the search (the paper's protocol) -------------------------------------------
     seed: 0                        # run seed: swarm, training and re-test random streams
     iterations: 50                 # swarm sweeps (paper: 50 epochs)
     trajectories: 30               # M, fresh trajectories per fitness estimate (paper: 30)
@@ -25,8 +26,7 @@
     display_controller: controller # controller node that gets each new best ("" = none)
     log_every: 10                  # log a progress line every N iterations
 
-/**/simulator:
-  ros__parameters:
+    # ---- simulator ---------------------------------------------------------------------------------
     mode: realtime                 # realtime: timer at dt = 0.05 s (a display default: the paper gives none); lockstep: one step per command
     key: 0                         # realtime: rollout key of the episodes played
     first_episode: 0               # realtime: index of the first episode

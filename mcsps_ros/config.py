@@ -4,12 +4,15 @@ Each node (``optimizer``, ``simulator``, ``controller``) declares exactly the
 parameters listed in :data:`SCHEMA` under its name, plus the shared ones in
 :data:`SHARED`. Params files use the standard ROS 2 layout::
 
-    /**:                      # every node
+    /**:                      # every node; each reads its own keys
       ros__parameters:
         benchmark: pendulum
-    /**/optimizer:            # one node, in any namespace
-      ros__parameters:
         iterations: 200
+    /**/optimizer:            # one node, in any namespace (such a block beats a -p override)
+      ros__parameters:
+        seed: 3
+
+The shipped files use one ``/**`` block, so a later ``-p key:=value`` wins.
 
 :func:`check_params_file` validates such a file before rclpy reads it, so a
 malformed file, an unknown key or an out-of-range value stops the node with a

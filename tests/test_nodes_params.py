@@ -1,6 +1,7 @@
 """Controller parameter swaps (accepted and refused) and node start-up with bad parameters (real processes)."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -121,3 +122,12 @@ def test_wrong_type_override_is_reported(name):
     key = "iterations:=2.5" if name == "optimizer" else "speed:=fast"
     res = run_node_cmd(name, "-p", key, timeout=60)
     assert res.returncode == 2 and key.split(":=")[0] in res.stderr, res.stderr
+
+
+def test_shipped_params_file_with_command_line_overrides(tmp_path):
+    config_file = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config",
+                               "mountain_car.yaml")
+    res = run_node_cmd("optimizer", "--params-file", config_file, "-p", "iterations:=1", "-p", "trajectories:=2",
+                       "-p", "retest_trajectories:=5", "-p", "swarm.size:=4", "-p", "bag_path:=none", timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "MCSPS on mountain_car: 4 particles, 1 iterations, M = 2, best re-tested on 5 trajectories" in res.stderr
