@@ -236,36 +236,30 @@ def check_params_file(path):
     return values
 
 
-def params_files(argv):
-    """The ``--params-file`` arguments inside the ``--ros-args`` sections of ``argv``."""
-    files, in_ros, i = [], False, 0
+def _ros_arg_values(argv, flags):
+    """The values following any of ``flags`` inside the ``--ros-args`` sections of ``argv``."""
+    values, in_ros, i = [], False, 0
     while i < len(argv):
         arg = argv[i]
         if arg == "--ros-args":
             in_ros = True
         elif arg == "--":
             in_ros = False
-        elif in_ros and arg == "--params-file" and i + 1 < len(argv):
-            files.append(argv[i + 1])
+        elif in_ros and arg in flags and i + 1 < len(argv):
+            values.append(argv[i + 1])
             i += 1
         i += 1
-    return files
+    return values
+
+
+def params_files(argv):
+    """The ``--params-file`` arguments inside the ``--ros-args`` sections of ``argv``."""
+    return _ros_arg_values(argv, ("--params-file",))
 
 
 def override_names(argv):
     """Names set with ``-p name:=value`` / ``--param name:=value`` inside ``--ros-args`` sections."""
-    names, in_ros, i = [], False, 0
-    while i < len(argv):
-        arg = argv[i]
-        if arg == "--ros-args":
-            in_ros = True
-        elif arg == "--":
-            in_ros = False
-        elif in_ros and arg in ("-p", "--param") and i + 1 < len(argv):
-            names.append(argv[i + 1].split(":=", 1)[0])
-            i += 1
-        i += 1
-    return names
+    return [value.split(":=", 1)[0] for value in _ros_arg_values(argv, ("-p", "--param"))]
 
 
 def check_overrides(node, argv):
