@@ -192,3 +192,27 @@ def test_realtime_episodes_follow_one_another_at_speed(ros, tmp_path):
             assert (b[1], b[2]) == (a[1] + 1, 0)
         else:
             assert (b[1], b[2]) == (a[1], a[2] + 1)
+
+
+def test_lockstep_clock_drives_nodes_on_sim_time(ros, tmp_path):
+    from rclpy.parameter import Parameter
+
+    ns = unique_namespace()
+    problem = make_problem("acrobot")
+    bench = ["-p", "benchmark:=acrobot"]
+    procs = [start_node("simulator", ns, "-p", "mode:=lockstep", *bench, log_dir=str(tmp_path)),
+             start_node("controller", ns, *bench, log_dir=str(tmp_path))]
+    node = ros.node("sim_time_user", ns, parameter_overrides=[Parameter("use_sim_time", value=True)])
+    probe = Probe(ros, ns, {topics.CLOCK: Clock})
+    try:
+        rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0)
+        rollouts.wait_ready(TIMEOUT)
+        assert node.get_clock().now().nanoseconds == 0  # no /clock yet: sim time stands at 0
+        rollouts.rollout(np.zeros((1, problem.n_parameters)), np.array([[0]]), 0)
+        clocks = probe.messages[topics.CLOCK]
+        assert probe.wait(lambda: clocks and clocks[-1].clock.sec == 20, 5.0)  # 2000 steps of 0.01 s
+        assert probe.wait(lambda: node.get_clock().now().nanoseconds == 20 * 10 ** 9, 5.0)
+    finally:
+        probe.close()
+        ros.drop(node)
+        stop(*procs)
