@@ -281,8 +281,8 @@ def main(argv=None):
         config = make_config(args)
     except ValueError as exc:
         parser.error(str(exc))
-    cfg = config
     if not args.quiet:
+        cfg = config
         extra = (f"swarm {cfg['swarm']}" if cfg["method"] == "swarm" else f"gradient {cfg['gradient']}")
         print(f"experiment: {cfg['benchmark']} / {cfg['method']}: {cfg['trials']} trials x {cfg['iterations']} "
               f"iterations, M = {cfg['trajectories']}, re-test {cfg['retest']}, seed {args.seed}, {extra}, "

@@ -198,17 +198,22 @@ def figure3c(results, path, trial=None):
 
 
 def _trajectory_table(runs):
-    """Markdown table: trajectories to a 3000-step pendulum policy, per run (censored at the budget)."""
-    lines = ["| method | trials | reached 3000 | trajectories to 3000: mean | median | min | max | budget |",
-             "|---|---|---|---|---|---|---|---|"]
+    """Markdown table: trajectories to a 3000-step pendulum policy, per run.
+
+    Statistics over the trials that got there, and a mean over all trials
+    that counts a trial that never got there at the budget's end (a lower bound).
+    """
+    lines = ["| method | trials | reached 3000 | trajectories to 3000: mean | median | min | max | "
+             "mean, unreached at budget | budget |", "|---|---|---|---|---|---|---|---|---|"]
     for res in runs:
         _, traj = res.first_reaching(PENDULUM_TARGET)
         reached = np.isfinite(traj)
-        budget = int(res.matrix("trajectories")[:, -1].max())
+        budget = int(_nominal_trajectories(res)[-1])
         stats = ([f"{np.mean(traj[reached]):.0f}", f"{np.median(traj[reached]):.0f}", f"{np.min(traj[reached]):.0f}",
                   f"{np.max(traj[reached]):.0f}"] if reached.any() else ["-"] * 4)
+        censored = np.where(reached, traj, budget).mean()
         lines.append(f"| {res.label} | {len(res.trials)} | {reached.sum()} ({100 * reached.mean():.0f} %) | "
-                     + " | ".join(stats) + f" | {budget} |")
+                     + " | ".join(stats) + f" | {'>= ' if not reached.all() else ''}{censored:.0f} | {budget} |")
     return "\n".join(lines)
 
 

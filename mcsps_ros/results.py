@@ -47,6 +47,8 @@ FIELDS = {
 # Headline threshold: a pendulum policy "at 3000 steps" balances for the whole
 # episode on every one of its re-test trajectories.
 PENDULUM_TARGET = 3000.0
+# Benchmarks whose metric (steps to goal) is better when smaller.
+LOWER_IS_BETTER = ("mountain_car",)
 # A softer line, 99 % of the cap, for policies that drop one re-test trajectory in a hundred.
 PENDULUM_NEAR = 2970.0
 
@@ -215,9 +217,10 @@ def headline(results):
     metric = results.matrix("metric")
     trajectories = results.matrix("trajectories")
     final = metric[:, -1]
+    best, worst = (np.min, np.max) if results.benchmark in LOWER_IS_BETTER else (np.max, np.min)
     out.update(final_metric_mean=float(np.mean(final)), final_metric_std=float(np.std(final)),
-               final_metric_median=float(np.median(final)), final_metric_best=float(np.max(final)),
-               final_metric_worst=float(np.min(final)), trajectories_final_mean=float(np.mean(trajectories[:, -1])),
+               final_metric_median=float(np.median(final)), final_metric_best=float(best(final)),
+               final_metric_worst=float(worst(final)), trajectories_final_mean=float(np.mean(trajectories[:, -1])),
                iterations=int(results.iterations[-1]))
     if results.benchmark == "pendulum":
         it, traj = results.first_reaching(PENDULUM_TARGET)
@@ -241,7 +244,8 @@ def format_headline(h):
     name = {"pendulum": "balancing steps", "mountain_car": "steps to goal", "acrobot": "steps in goal box"}
     body = (f"  final {name[h['benchmark']]} (iteration {h['iterations']}): mean {h['final_metric_mean']:.1f} "
             f"+- {h['final_metric_std']:.1f}, median {h['final_metric_median']:.1f}, best "
-            f"{h['final_metric_best']:.1f}; training trajectories per trial {h['trajectories_final_mean']:.0f}")
+            f"{h['final_metric_best']:.1f}, worst {h['final_metric_worst']:.1f}; training trajectories per trial "
+            f"{h['trajectories_final_mean']:.0f}")
     if h["benchmark"] == "pendulum":
         body += (f"\n  at 3000 steps: {100 * h['share_final_at_3000']:.0f} % at the end "
                  f"({100 * h['share_final_near_3000']:.0f} % at >= {PENDULUM_NEAR:.0f}), "
