@@ -6,6 +6,7 @@ interruptible option; ``spin()``, ``spin_until_future_complete`` in loops and
 the ``MultiThreadedExecutor`` are not used anywhere.
 """
 
+import signal
 import sys
 import time
 
@@ -129,6 +130,11 @@ def run_node(prog, make_node, argv=None, body=None):
         print(f"{prog}: {exc}", file=sys.stderr)
         status = 2
     except (KeyboardInterrupt, ExternalShutdownException):
+        status = 130 if body is not None else 0
+    except SystemExit as exc:
+        if exc.code != 128 + signal.SIGTERM:
+            raise
+        # A recorder's signal handler closed its file, then stopped us: the same clean stop.
         status = 130 if body is not None else 0
     except Exception:
         if rclpy.ok():

@@ -146,13 +146,16 @@ class SimulatorNode(Node):
         if not path:
             return None
         try:
-            from ..recording import McapRecorder
+            from ..recording import McapRecorder, install_signal_close
         except ImportError as exc:
             self.get_logger().error(f"cannot record to {path}: {exc}")
             return None
         self.get_logger().info(f"recording every step to {path}")
-        return McapRecorder(path, self.benchmark, namespace=self.get_namespace(),
-                            metadata={"recorded_by": self.get_fully_qualified_name()}, dt=self.plant.dt)
+        recorder = McapRecorder(path, self.benchmark, namespace=self.get_namespace(),
+                                metadata={"recorded_by": self.get_fully_qualified_name()}, dt=self.plant.dt)
+        # SIGINT can land inside a write; close the file between two writes instead.
+        install_signal_close(recorder)
+        return recorder
 
     def close(self):
         """Close the live recording, if any (called on shutdown, SIGINT and SIGTERM included)."""
