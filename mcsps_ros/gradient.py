@@ -15,7 +15,9 @@ Williams 1992). For a batch of N trajectories of the current policy pi_theta,
 with the problem's own per-step rewards (pendulum: 0, and -1 at the fall;
 mountain car: -1 per step) and gamma the forgetting factor. With gamma < 1 a
 later fall is a smaller penalty, which is what makes the pendulum's
-one-reward signal informative. The baseline b_t^n is the leave-one-out mean
+one-reward signal informative. (As usual for GPOMDP, the gamma^t weight of
+the exact discounted gradient is left out: gamma acts as a bias-variance
+trade-off on the undiscounted objective, Baxter & Bartlett's beta.) The baseline b_t^n is the leave-one-out mean
 of G_t over the other trajectories of the batch still running at step t (an
 unbiased, time-dependent baseline). For the Gibbs policy of paper 3.1,
 
