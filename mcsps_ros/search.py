@@ -81,6 +81,8 @@ class IterationRecord:
 class MonteCarloSwarmPolicySearch:
     """MCSPS on one problem: ``run(iterations)`` returns the history.
 
+    ``seed`` is an int (or anything ``numpy.random.SeedSequence`` takes) or a
+    ``SeedSequence`` itself, e.g. one child of a multi-trial run's sequence.
     ``swarm_options`` go to :class:`ParticleSwarm` (size, topology, update,
     personal_best, ...). ``evaluator`` replaces the in-process
     :class:`MonteCarloEvaluator` (the ROS evaluator uses this).
@@ -91,7 +93,8 @@ class MonteCarloSwarmPolicySearch:
         self.problem = problem
         self.seed = seed
         self.retest_trajectories = _at_least_one(retest_trajectories, "retest trajectories")
-        swarm_seq, train_seq, retest_seq = np.random.SeedSequence(seed).spawn(3)
+        root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+        swarm_seq, train_seq, retest_seq = root.spawn(3)
         self.evaluator = evaluator or MonteCarloEvaluator(problem, trajectories, rollout_key(train_seq))
         self.retester = MonteCarloEvaluator(problem, self.retest_trajectories, rollout_key(retest_seq))
         self.swarm = ParticleSwarm(problem.n_parameters, problem.bounds, seed=np.random.default_rng(swarm_seq),

@@ -34,6 +34,15 @@ def test_same_seed_same_history():
     assert not np.array_equal(a.swarm.best_positions, c.swarm.best_positions)
 
 
+def test_a_seed_sequence_child_is_a_seed():
+    children = np.random.SeedSequence(2009).spawn(2)
+    runs = [MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=c, retest_trajectories=5) for c in children]
+    again = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=np.random.SeedSequence(2009).spawn(2)[1],
+                                        retest_trajectories=5)
+    np.testing.assert_array_equal(runs[1].swarm.positions, again.swarm.positions)
+    assert not np.array_equal(runs[0].swarm.positions, runs[1].swarm.positions)
+
+
 def test_retest_is_reused_while_the_best_is_unchanged():
     s = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=1, retest_trajectories=7)
     s.step()
