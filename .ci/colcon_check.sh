@@ -66,7 +66,7 @@ done
     case "$where" in "$INSTALL"/*) ;; *) fail "mcsps_ros imported from $where, not from the colcon install";; esac
     LIB="$INSTALL/mcsps_ros/lib/mcsps_ros"
     say "running the installed optimizer (2 iterations)"
-    # A second params file: `-p` would lose to the per-node block of pendulum.yaml.
+    # A second params file on top of the installed one, as a user overriding several values would.
     cat >"$WORK/tiny.yaml" <<YAML
 /**/optimizer:
   ros__parameters:
