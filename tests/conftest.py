@@ -5,6 +5,7 @@ process a test starts inherits them (tests may run side by side).
 """
 
 import os
+import signal
 import tempfile
 
 import pytest
@@ -12,6 +13,12 @@ import pytest
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("MCSPS_TEST_DOMAIN_ID", str(1 + os.getpid() % 100))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="mcsps_ros_log_"))
+
+# Started as a background job of a non-interactive shell, pytest has SIGINT ignored and every child
+# would inherit that (a new session does not undo it). The tests stop children with SIGINT, as a
+# terminal's Ctrl-C would: a handler of our own is reset to the default in each child at exec.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")

@@ -58,7 +58,8 @@ def test_three_processes_train_through_the_ros_evaluator(tmp_path):
 
 
 def test_monitor_shows_live_progress(ros, tmp_path):
-    # The default run (200 iterations, a few seconds) outlasts discovery; progress is latched too.
+    # The run must outlast discovery (about 2 s): latched data goes with its publisher's process. The
+    # default run takes about 4 s on a quiet machine, too close; M = 3 makes it about three times longer.
     # A controller in the namespace gets each new best pushed (the display pair of a realtime simulator).
     ns = unique_namespace()
     monitor = start_node("monitor", ns, log_dir=str(tmp_path))
@@ -66,11 +67,13 @@ def test_monitor_shows_live_progress(ros, tmp_path):
     probe = Probe(ros, ns, {topics.BEST_POLICY: Float64MultiArray}, qos=LATCHED_QOS)
     getter = probe.node.create_client(GetParameters, f"{ns}/controller/get_parameters")
     assert probe.wait(getter.service_is_ready, 30.0)
-    opt = start_node("optimizer", ns, "-p", "bag_path:=none", log_dir=str(tmp_path))
+    opt = start_node("optimizer", ns, "-p", "bag_path:=none", "-p", "trajectories:=3", log_dir=str(tmp_path))
     try:
         assert probe.wait(lambda: probe.messages[topics.BEST_POLICY] or opt.poll() is not None, 60.0)
-        assert wait_exit(opt, 60) == 0, output(opt)
-        assert probe.wait(lambda: len(probe.messages[topics.BEST_POLICY]) > 1, 5.0)
+        # How many bests the probe sees depends on when discovery completes (the best may have settled
+        # by then); the latched final one always arrives, and the controller must hold it.
+        assert probe.wait(lambda: opt.poll() is not None, 60.0)
+        assert opt.returncode == 0, output(opt)
         future = getter.call_async(GetParameters.Request(names=[topics.POLICY_PARAMETER]))
         assert probe.wait(future.done, 10.0)
         held = future.result().values[0].double_array_value
@@ -87,7 +90,7 @@ def test_monitor_shows_live_progress(ros, tmp_path):
     assert lines, out
     for fields in lines:
         iteration, used = int(fields[0]), int(fields[3])
-        assert used == 25 + iteration * 2 * 25  # init, then 2 estimates per particle per sweep (noisy)
+        assert used == 3 * (25 + iteration * 2 * 25)  # init, then 2 estimates per particle per sweep, M = 3
         assert -1.0 <= float(fields[1]) <= 0.0 and 1.0 <= float(fields[2]) <= 3000.0
     assert [int(f[0]) for f in lines] == sorted(int(f[0]) for f in lines)
     assert len(probe.messages[topics.BEST_POLICY][-1].data) == 30

@@ -246,7 +246,7 @@ CHILD = textwrap.dedent("""
 ])
 def test_recorder_stopped_by_a_signal_leaves_a_whole_file(tmp_path, signum, mode, returncode):
     path = tmp_path / "stopped.mcap"
-    # Own session: SIGINT is not ignored there, and reaches only the child.
+    # Own session: the signal reaches only the child (conftest un-ignores SIGINT for children).
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(path), mode], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:

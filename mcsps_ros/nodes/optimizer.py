@@ -63,6 +63,7 @@ class OptimizerNode(Node):
         self.best_pub = self.create_publisher(Float64MultiArray, topics.BEST_POLICY, LATCHED_QOS)
         self.display = self._display_client(p["display_controller"])
         self.best_position = None
+        self.pushed = None  # the best last sent to the display controller
 
     def _display_client(self, name):
         if not name:
@@ -86,7 +87,7 @@ class OptimizerNode(Node):
         if self.best_position is None or not np.array_equal(position, self.best_position):
             self.best_position = position
             self.best_pub.publish(array_msg(position, topics.POLICY_PARAMETER))
-            self._push(position)
+        self._push(position)
         if record.iteration % self.p["log_every"] == 0 or record.iteration == self.p["iterations"]:
             self.get_logger().info(
                 f"iteration {record.iteration:5d}  best estimate {record.best_estimate:10.4f}  "
@@ -94,10 +95,16 @@ class OptimizerNode(Node):
                 f"{record.seconds:.3f} s")
 
     def _push(self, position):
-        """Send the best to the display controller if one is up; never wait for it."""
+        """Send the best to the display controller if it is up and lacks it; never wait for it.
+
+        Called every iteration, so a controller discovered late still gets the current best.
+        """
         if self.display is None or not self.display.service_is_ready():
             return
+        if self.pushed is not None and np.array_equal(self.pushed, position):
+            return
         self.display.call_async(policy_request(position))
+        self.pushed = position
 
     # -- the run ----------------------------------------------------------------------------------
     def run(self, executor):
