@@ -105,9 +105,27 @@ def remap(topic, recorded_namespace, namespace):
     return topic_name(namespace, topic[len(old) + 1:])
 
 
+def _wait_for_listeners(publishers, state, timeout, settle=0.3):
+    """Wait up to ``timeout`` s for a state subscriber, then until no topic's subscriber count has
+    changed for ``settle`` s: a listener's subscriptions are discovered one at a time, and a reward
+    or /clock subscription matched after the start would miss the first messages."""
+    deadline = time.monotonic() + timeout
+    while state.get_subscription_count() == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    counts, stable_since = None, time.monotonic()
+    while time.monotonic() < deadline:
+        now = [p.get_subscription_count() for p in publishers.values()]
+        if now != counts:
+            counts, stable_since = now, time.monotonic()
+        elif time.monotonic() - stable_since >= settle:
+            return
+        time.sleep(0.05)
+
+
 def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=2.0, args=None):
     """Publish ``messages`` (:class:`~mcsps_ros.recording.RawMessage`, file order) at ``speed`` x the
-    recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to the state topic first.
+    recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to the state topic (and for
+    the listeners' other subscriptions to settle) first.
     Returns ``False`` if interrupted (SIGINT / SIGTERM), ``True`` once everything was sent."""
     import rclpy
     from rclpy.duration import Duration
@@ -121,10 +139,7 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
             if m.topic not in publishers:
                 publishers[m.topic] = node.create_publisher(
                     _message_class(m.type_name), remap(m.topic, metadata["namespace"], namespace), _qos(m.qos))
-        state = publishers[topic_name(metadata["namespace"], STATE)]
-        deadline = time.monotonic() + wait_for_subscribers
-        while state.get_subscription_count() == 0 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        _wait_for_listeners(publishers, publishers[topic_name(metadata["namespace"], STATE)], wait_for_subscribers)
         # Stable sort: messages written at the same time keep their recorded order.
         ordered = sorted(messages, key=lambda m: m.log_time)
         first = ordered[0].log_time
