@@ -85,7 +85,9 @@ def test_realtime_mode_publishes_at_dt(ros, tmp_path):
     finally:
         probe.close()
         code, = stop(sim)
-    period = (times[-1] - times[0]) / n
+    # Least-squares slope of receive time against tick: a message delivered late at either end of the
+    # window (seen once: 130 ms) would skew the two-endpoint mean, not the rate the ticks come at.
+    period = np.polyfit(np.arange(n + 1), np.asarray(times) - times[0], 1)[0]
     assert abs(period - problem.plant.dt) < 0.05 * problem.plant.dt, period
     # Consecutive steps of one episode, stamped on the wall clock at dt apart on average.
     tags = [topics.parse_state_tag(m.header.frame_id) for m in msgs]
