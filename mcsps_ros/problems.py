@@ -9,7 +9,6 @@ one episode step by step in plain Python (:meth:`Problem.reference_episode`),
 which is how the tests check the kernels.
 """
 
-import math
 from dataclasses import dataclass
 from typing import Optional
 
