@@ -73,6 +73,10 @@ class Problem:
         """Run episode ``episodes[p, m]`` with policy ``params[p]`` under rollout ``key``."""
         raise NotImplementedError
 
+    def command(self, params, state, key, episode, step):
+        """The policy's command in ``state`` at ``step`` of ``episode``, as the kernels choose it."""
+        raise NotImplementedError
+
     def trajectory_fitness(self, rollouts):
         """Per-trajectory fitness, shape (P, M)."""
         return rollouts.totals
@@ -128,6 +132,10 @@ class _GibbsProblem(Problem):
                     pol.state_low, pol.state_span, np.uint64(key), self.max_steps, record, totals, steps, states,
                     commands, applied, rewards)
         return _result(totals, steps, record, states, commands, applied, rewards)
+
+    def command(self, params, state, key, episode, step):
+        """The action in {-1, 0, 1}; its toss is ``uniform01(key, episode, step, PURPOSE_ACTION)``."""
+        return float(self.policy.action(params, state, uniform01(key, episode, step, PURPOSE_ACTION)))
 
     def reference_episode(self, params, key, episode, start=None):
         """Plain-Python replay of one episode with the ``.py_func`` of every compiled piece.
@@ -240,6 +248,10 @@ class AcrobotProblem(Problem):
 
     def trajectory_metric(self, rollouts):
         return rollouts.totals
+
+    def command(self, params, state, key=0, episode=0, step=0):
+        """The torque in N m (deterministic: the counters are not used)."""
+        return self.policy.torque(params, state)
 
     def reference_episode(self, params, key=0, episode=0, start=None):
         """Plain-Python replay with ``.py_func``; returns ``(states, commands, applied, rewards)``."""

@@ -11,7 +11,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from mcsps_ros import topics
-from mcsps_ros.nodes.controller import policy_command
 from mcsps_ros.problems import make_problem
 from ros_helpers import (Probe, output, ros, run_node_cmd, spin_until, start_node, stop,  # noqa: F401 (ros: fixture)
                          unique_namespace)
@@ -71,11 +70,11 @@ def test_controller_refuses_bad_swaps_and_keeps_the_old_policy(ros, tmp_path):
             state_pub.publish(msg)
         assert probe.wait(lambda: len(probe.messages[topics.COMMAND]) >= len(states), TIMEOUT)
         got = [m.data for m in probe.messages[topics.COMMAND]]
-        want = [policy_command(problem, good, s, key, episode, t) for t, s in enumerate(states)]
+        want = [problem.command(good, s, key, episode, t) for t, s in enumerate(states)]
         assert got == want
         # The check can tell policies apart: the start-up policy (zeros) would answer differently.
         zeros = np.zeros(problem.n_parameters)
-        assert want != [policy_command(problem, zeros, s, key, episode, t) for t, s in enumerate(states)]
+        assert want != [problem.command(zeros, s, key, episode, t) for t, s in enumerate(states)]
         # The final state of an episode gets no command.
         msg = JointState(name=["pole"], position=[0.0], velocity=[0.0])
         msg.header.frame_id = topics.state_tag(key, episode, 12, final=True)

@@ -160,3 +160,14 @@ def test_rollout_rejects_bad_parameters_and_episodes():
         problem.rollout(np.zeros((2, 30)), [[0]], KEY)
     with pytest.raises(ValueError, match="non-negative"):
         problem.rollout(np.zeros(30), [[-1]], KEY)
+
+
+@pytest.mark.parametrize("name", ["pendulum", "mountain_car", "acrobot"])
+def test_per_step_command_is_the_kernels_choice(name):
+    # The ROS controller calls problem.command once per state; it must choose what the batch kernel chose.
+    problem = make_problem(name)
+    params = random_params(problem, 1, seed=6)[0]
+    r = problem.rollout(params, [[3]], KEY, record=True)
+    t = int(r.steps[0, 0])
+    chosen = [problem.command(params, r.states[0, 0, s], KEY, 3, s) for s in range(t)]
+    np.testing.assert_array_equal(chosen, r.commands[0, 0, :t])

@@ -21,16 +21,7 @@ from std_msgs.msg import Float64
 
 from .. import config, topics
 from ..problems import make_problem
-from ..rng import PURPOSE_ACTION, uniform01
 from .common import STREAM_QOS, declare_parameters, run_node
-
-
-def policy_command(problem, params, state, key, episode, step):
-    """The command for ``state``: the Gibbs action in {-1, 0, 1} or the acrobot torque (N m)."""
-    policy = problem.policy
-    if hasattr(policy, "torque"):
-        return policy.torque(params, state)
-    return float(policy.action(params, state, uniform01(key, episode, step, PURPOSE_ACTION)))
 
 
 class ControllerNode(Node):
@@ -51,7 +42,7 @@ class ControllerNode(Node):
             raise config.ConfigError(f"node {self.get_fully_qualified_name()}: parameter "
                                      f"'{topics.POLICY_PARAMETER}': {exc}") from None
         # Compile (or load) the policy kernel now, not on the first state of an episode.
-        policy_command(self.problem, self.params, self.problem.plant.initial_state(0, 0), 0, 0, 0)
+        self.problem.command(self.params, self.problem.plant.initial_state(0, 0), 0, 0, 0)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.command_pub = self.create_publisher(Float64, topics.COMMAND, STREAM_QOS)
         self.create_subscription(JointState, topics.STATE, self._on_state, STREAM_QOS)
@@ -80,8 +71,7 @@ class ControllerNode(Node):
         if final:
             return
         state = topics.joints_to_state(msg.position, msg.velocity)
-        self.command_pub.publish(Float64(data=policy_command(self.problem, self.params, state, key, episode,
-                                                             step)))
+        self.command_pub.publish(Float64(data=self.problem.command(self.params, state, key, episode, step)))
 
 
 def main(argv=None):
