@@ -28,9 +28,8 @@ from typing import Any, Optional
 
 import yaml
 
-from .problems import PROBLEMS
+from .problems import PROBLEMS, PROTOCOL
 from .swarm import PERSONAL_BEST_MODES, UPDATES
-from .train import PROTOCOL
 
 TOPOLOGIES = ("von_neumann", "ring", "global")
 EVALUATORS = ("batch", "ros")

@@ -34,11 +34,10 @@ import time
 import numpy as np
 
 from .gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
-from .problems import PENDULUM_FITNESS_MODES, PROBLEMS, make_problem
+from .problems import PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
 from .results import FILENAME, ResultsWriter, format_headline, headline, load_results
 from .search import MonteCarloSwarmPolicySearch
 from .swarm import PERSONAL_BEST_MODES, UPDATES
-from .train import PROTOCOL
 
 TRIALS = {"pendulum": 1000, "mountain_car": 1000, "acrobot": 300}
 GRADIENT_ITERATIONS = 20000

@@ -36,8 +36,7 @@ from scipy.signal import lfilter
 
 from .policies import gibbs_probabilities, gibbs_rbf_features
 from .problems import _GibbsProblem
-from .rng import rollout_key
-from .search import IterationRecord, MonteCarloEvaluator, _at_least_one
+from .search import IterationRecord, MonteCarloEvaluator, _at_least_one, seed_streams
 
 # Settings used for the paper comparison unless overridden. The paper gives none; these were picked
 # by a small sweep (alpha in 0.5..100, gamma in 0.9..0.99, N = 10) on two seeds of 20,000
@@ -124,10 +123,10 @@ class PolicyGradient:
         self.batch = _at_least_one(batch, "gradient batch (trajectories per gradient)")
         self.retest_every = _at_least_one(retest_every, "retest_every")
         self.learning_rate, self.discount = float(learning_rate), float(discount)
-        _, train_seq, retest_seq = np.random.SeedSequence(seed).spawn(3)
-        self.trainer = MonteCarloEvaluator(problem, self.batch, rollout_key(train_seq))
+        _, train_key, retest_key = seed_streams(seed)
+        self.trainer = MonteCarloEvaluator(problem, self.batch, train_key)
         self.retester = MonteCarloEvaluator(problem, _at_least_one(retest_trajectories, "retest trajectories"),
-                                            rollout_key(retest_seq))
+                                            retest_key)
         theta = np.zeros(problem.n_parameters) if initial is None else initial
         self.theta = problem.check_parameters(theta)[0].copy()
         self.iteration = 0
@@ -155,9 +154,7 @@ class PolicyGradient:
 
     def step(self):
         """One gradient step on a fresh batch; returns the batch's fitness estimate (before the step)."""
-        episodes = self.trainer._next_episodes(1, self.batch)
-        rollouts = self.problem.rollout(self.theta[None, :], episodes, self.trainer.key, record=True)
-        self.trainer.trajectories_used += self.batch
+        rollouts = self.trainer.rollouts(self.theta, record=True)
         self.estimate = float(self.problem.fitness(rollouts)[0])
         lower, upper = self.problem.bounds
         self.theta = np.clip(self.theta + self.learning_rate * self.gradient(rollouts), lower, upper)

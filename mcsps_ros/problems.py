@@ -281,6 +281,9 @@ def _result(totals, steps, record, *per_step):
 
 PROBLEMS = {cls.name: cls for cls in (PendulumProblem, MountainCarProblem, AcrobotProblem)}
 
+# The paper's protocol per benchmark (figures 1, 2a, 3b): (iterations, M, re-test trajectories).
+PROTOCOL = {"pendulum": (200, 1, 500), "mountain_car": (50, 30, 1000), "acrobot": (4000, 1, 1)}
+
 
 def make_problem(name, **options):
     """The benchmark ``name`` with ``options`` passed to its class; ``ValueError`` if either is unknown."""

@@ -22,6 +22,17 @@ from .rng import rollout_key
 from .swarm import ParticleSwarm
 
 
+def seed_streams(seed):
+    """``(swarm SeedSequence, training rollout key, re-test rollout key)`` of a run seed.
+
+    ``seed`` is an int (or anything ``numpy.random.SeedSequence`` takes) or a
+    ``SeedSequence`` itself, e.g. one child of a multi-trial run's sequence.
+    """
+    root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    swarm_seq, train_seq, retest_seq = root.spawn(3)
+    return swarm_seq, rollout_key(train_seq), rollout_key(retest_seq)
+
+
 def _at_least_one(value, name):
     if int(value) != value or int(value) < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -49,13 +60,13 @@ class MonteCarloEvaluator:
         self.next_episode += count
         return episodes.reshape(n_policies, per_policy)
 
-    def rollouts(self, positions, per_policy=None):
+    def rollouts(self, positions, per_policy=None, record=False):
         """Rollouts of ``per_policy`` (default M) fresh episodes for each row of ``positions``."""
         params = self.problem.check_parameters(positions)
         per_policy = self.trajectories if per_policy is None else per_policy
         # A deterministic problem needs one trajectory whatever M says.
         used = per_policy if self.problem.noisy else 1
-        result = self.problem.rollout(params, self._next_episodes(params.shape[0], used), self.key)
+        result = self.problem.rollout(params, self._next_episodes(params.shape[0], used), self.key, record=record)
         self.trajectories_used += params.shape[0] * used
         return result
 
@@ -81,9 +92,7 @@ class IterationRecord:
 class MonteCarloSwarmPolicySearch:
     """MCSPS on one problem: ``run(iterations)`` returns the history.
 
-    ``seed`` is an int (or anything ``numpy.random.SeedSequence`` takes) or a
-    ``SeedSequence`` itself, e.g. one child of a multi-trial run's sequence.
-    ``swarm_options`` go to :class:`ParticleSwarm` (size, topology, update,
+    ``seed`` as for :func:`seed_streams`. ``swarm_options`` go to :class:`ParticleSwarm` (size, topology, update,
     personal_best, ...). ``evaluator`` replaces the in-process
     :class:`MonteCarloEvaluator` (the ROS evaluator uses this).
     """
@@ -93,10 +102,9 @@ class MonteCarloSwarmPolicySearch:
         self.problem = problem
         self.seed = seed
         self.retest_trajectories = _at_least_one(retest_trajectories, "retest trajectories")
-        root = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
-        swarm_seq, train_seq, retest_seq = root.spawn(3)
-        self.evaluator = evaluator or MonteCarloEvaluator(problem, trajectories, rollout_key(train_seq))
-        self.retester = MonteCarloEvaluator(problem, self.retest_trajectories, rollout_key(retest_seq))
+        swarm_seq, train_key, retest_key = seed_streams(seed)
+        self.evaluator = evaluator or MonteCarloEvaluator(problem, trajectories, train_key)
+        self.retester = MonteCarloEvaluator(problem, self.retest_trajectories, retest_key)
         self.swarm = ParticleSwarm(problem.n_parameters, problem.bounds, seed=np.random.default_rng(swarm_seq),
                                    noisy=problem.noisy, **swarm_options)
         self.history = []

@@ -7,12 +7,10 @@ M = 1 trajectory per estimate, the best re-tested on 500 fresh trajectories.
 import argparse
 import sys
 
-from .problems import PROBLEMS, make_problem
+from .problems import PROBLEMS, PROTOCOL, make_problem
 from .search import MonteCarloSwarmPolicySearch
 from .swarm import PERSONAL_BEST_MODES, UPDATES
 
-# Paper protocol per benchmark: (iterations, M, re-test trajectories).
-PROTOCOL = {"pendulum": (200, 1, 500), "mountain_car": (50, 30, 1000), "acrobot": (4000, 1, 1)}
 
 
 def build_parser():

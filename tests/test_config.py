@@ -6,7 +6,7 @@ import re
 import pytest
 
 from mcsps_ros import config
-from mcsps_ros.train import PROTOCOL
+from mcsps_ros.problems import PROTOCOL
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG = os.path.join(ROOT, "config")
