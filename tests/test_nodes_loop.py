@@ -11,7 +11,7 @@ from mcsps_ros import topics
 from mcsps_ros.nodes.ros_evaluator import RosRollouts
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
-from ros_helpers import Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
+from ros_helpers import STREAM_QOS, Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
 
 TIMEOUT = 30.0
 KEY = 0x5EED_1234_ABCD  # any 63-bit rollout key
@@ -131,6 +131,43 @@ def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path
         np.testing.assert_array_equal(e.commands, published.commands[0, m, :t])
         np.testing.assert_array_equal(e.applied, published.applied[0, m, :t])
         np.testing.assert_array_equal(e.rewards, published.rewards[0, m, :t])
+
+
+def test_malformed_bytes_on_the_loop_topics_are_ignored_with_a_warning(ros, tmp_path):
+    # The pair reads state and command as raw CDR: foreign or cut-off bytes must not stop either node.
+    from std_msgs.msg import Float64
+
+    from mcsps_ros.nodes import cdr
+
+    ns = unique_namespace()
+    problem = make_problem("pendulum")
+    params = policy(problem)
+    procs = [start_node("simulator", ns, "-p", "mode:=lockstep", log_dir=str(tmp_path)),
+             start_node("controller", ns, log_dir=str(tmp_path))]
+    probe = Probe(ros, ns, {})
+    try:
+        state_pub = probe.node.create_publisher(JointState, topics.STATE, STREAM_QOS)
+        command_pub = probe.node.create_publisher(Float64, topics.COMMAND, STREAM_QOS)
+        assert probe.wait(lambda: state_pub.get_subscription_count() > 0 and command_pub.get_subscription_count() > 0,
+                          TIMEOUT)
+        good_state = cdr.JointStateEncoder(["pole"]).encode(0, "mcsps:1:2:3", [0.0], [0.0])
+        # (DDS pads payloads to 4 bytes: whole words keep the sizes in the warnings predictable.)
+        for junk in (b"\x00\x07\x00\x00" + good_state[4:], good_state[:28]):
+            state_pub.publish(junk)
+        command_pub.publish(b"\x00\x01\x00\x00\x00\x00\xf0\x3f")  # half a double
+        rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0)
+        rollouts.wait_ready(TIMEOUT)
+        got = rollouts.rollout(params[None, :], np.array([[3]]), KEY)
+        want = problem.rollout(params[None, :], np.array([[3]]), KEY)
+        assert got.steps[0, 0] == want.steps[0, 0] and got.totals[0, 0] == want.totals[0, 0]
+    finally:
+        probe.close()
+        codes = stop(*procs)
+    assert codes == [0, 0]
+    simulator_log, controller_log = (" ".join(output(p)) for p in procs)
+    assert "ignoring a command that is not a Float64: Float64: 8 bytes, truncated" in simulator_log
+    assert "ignoring a malformed state: JointState: not a classic CDR message (encapsulation 00070000)" in controller_log
+    assert "ignoring a malformed state: JointState: 28 bytes, truncated" in controller_log
 
 
 def test_pairs_side_by_side_in_their_own_namespaces(ros, tmp_path):

@@ -11,7 +11,8 @@ The Gibbs policy's toss for the state at ``step`` of ``episode`` is
 ``uniform01(key, episode, step, PURPOSE_ACTION)``, read from the state's tag,
 exactly as in the batch engine. A state without a tag (a foreign publisher)
 uses key 0, episode 0 and a local step counter. The final state of an
-episode gets no command.
+episode gets no command. States and commands travel as CDR bytes
+(:mod:`.cdr`): rclpy's message objects would cost most of a lockstep step.
 """
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -21,6 +22,7 @@ from std_msgs.msg import Float64
 
 from .. import config, topics
 from ..problems import make_problem
+from . import cdr
 from .common import STREAM_QOS, declare_parameters, run_node
 
 
@@ -45,7 +47,7 @@ class ControllerNode(Node):
         self.problem.command(self.params, self.problem.plant.initial_state(0, 0), 0, 0, 0)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.command_pub = self.create_publisher(Float64, topics.COMMAND, STREAM_QOS)
-        self.create_subscription(JointState, topics.STATE, self._on_state, STREAM_QOS)
+        self.create_subscription(JointState, topics.STATE, self._on_state, STREAM_QOS, raw=True)
         self.untagged_step = 0
         self.get_logger().info(f"{self.benchmark} controller, {self.problem.n_parameters} policy parameters")
 
@@ -61,8 +63,13 @@ class ControllerNode(Node):
             self.params = params.copy()
         return SetParametersResult(successful=True)
 
-    def _on_state(self, msg):
-        tag = topics.parse_state_tag(msg.header.frame_id)
+    def _on_state(self, serialized):
+        try:
+            frame_id, positions, velocities = cdr.read_joint_state(serialized)
+        except ValueError as exc:
+            self.get_logger().warning(f"ignoring a malformed state: {exc}")
+            return
+        tag = topics.parse_state_tag(frame_id)
         if tag is None:
             key, episode, step, final = 0, 0, self.untagged_step, False
             self.untagged_step += 1
@@ -70,8 +77,8 @@ class ControllerNode(Node):
             key, episode, step, final = tag
         if final:
             return
-        state = topics.joints_to_state(msg.position, msg.velocity)
-        self.command_pub.publish(Float64(data=self.problem.command(self.params, state, key, episode, step)))
+        state = topics.joints_to_state(positions, velocities)
+        self.command_pub.publish(cdr.float64(self.problem.command(self.params, state, key, episode, step)))
 
 
 def main(argv=None):

@@ -10,7 +10,8 @@ Modes (parameter ``mode``):
   and ``/clock`` advances by dt, so the graph can run on simulated time.
 
 The physics is the core's (``problem.plant.step``); this node only carries
-messages. Every state says which ``(key, episode, step)`` it is in its
+messages (the per-step ones as CDR bytes, :mod:`.cdr`, which is much cheaper
+than rclpy's message objects). Every state says which ``(key, episode, step)`` it is in its
 ``header.frame_id`` (:func:`mcsps_ros.topics.state_tag`), which is what lets
 the controller draw the same action toss as the batch engine.
 """
@@ -18,7 +19,6 @@ the controller draw the same action toss as the batch engine.
 import json
 import math
 
-from builtin_interfaces.msg import Time
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -26,11 +26,8 @@ from std_msgs.msg import Float64, String, UInt64MultiArray
 
 from .. import config, topics
 from ..problems import make_problem
+from . import cdr
 from .common import CLOCK_QOS, STREAM_QOS, declare_parameters, run_node
-
-
-def _time_msg(nanoseconds):
-    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
 
 
 class SimulatorNode(Node):
@@ -46,7 +43,7 @@ class SimulatorNode(Node):
         self.lockstep = p["mode"] == "lockstep"
         self.loop = p["loop"]
         self.dt_ns = int(round(self.plant.dt * 1e9))
-        self.joints = list(topics.JOINTS[self.benchmark])
+        self.state_encoder = cdr.JointStateEncoder(topics.JOINTS[self.benchmark])
         # Compile (or load) the plant kernels now, not on the first command of an episode.
         self.plant.step(self.plant.initial_state(0, 0), 0.0, 0, 0, 0)
 
@@ -55,7 +52,7 @@ class SimulatorNode(Node):
         self.applied_pub = self.create_publisher(Float64, topics.APPLIED, STREAM_QOS)
         self.episode_pub = self.create_publisher(String, topics.EPISODE, STREAM_QOS)
         self.clock_pub = self.create_publisher(Clock, topics.CLOCK, CLOCK_QOS) if self.lockstep else None
-        self.create_subscription(Float64, topics.COMMAND, self._on_command, STREAM_QOS)
+        self.create_subscription(Float64, topics.COMMAND, self._on_command, STREAM_QOS, raw=True)
         self.create_subscription(UInt64MultiArray, topics.RESET, self._on_reset, STREAM_QOS)
 
         self.recorder = self._open_recorder(p["record_path"])
@@ -93,9 +90,9 @@ class SimulatorNode(Node):
         # The state first: it is the controller's cue, the rest is off the round trip's critical path.
         self._publish_state(final)
         if self.clock_pub is not None:
-            self.clock_pub.publish(Clock(clock=_time_msg(self.sim_ns)))
-        self.applied_pub.publish(Float64(data=float(applied)))
-        self.reward_pub.publish(Float64(data=float(reward)))
+            self.clock_pub.publish(cdr.clock(self.sim_ns))
+        self.applied_pub.publish(cdr.float64(applied))
+        self.reward_pub.publish(cdr.float64(reward))
         if final:
             self.running = False
             if self.recorder is not None:
@@ -104,12 +101,10 @@ class SimulatorNode(Node):
 
     # -- ROS side ---------------------------------------------------------------
     def _publish_state(self, final):
-        msg = JointState()
-        msg.header.stamp = _time_msg(self.sim_ns) if self.lockstep else self.get_clock().now().to_msg()
-        msg.header.frame_id = topics.state_tag(self.key, self.episode, self.step_index, final)
-        msg.name = self.joints
-        msg.position, msg.velocity = topics.state_to_joints(self.benchmark, self.state)
-        self.state_pub.publish(msg)
+        stamp = self.sim_ns if self.lockstep else self.get_clock().now().nanoseconds
+        tag = topics.state_tag(self.key, self.episode, self.step_index, final)
+        self.state_pub.publish(self.state_encoder.encode(stamp, tag, *topics.state_to_joints(self.benchmark,
+                                                                                             self.state)))
 
     def _publish_event(self, event, **fields):
         body = {"event": event, "benchmark": self.benchmark, "key": self.key, "episode": self.episode, **fields}
@@ -117,8 +112,12 @@ class SimulatorNode(Node):
         if self.recorder is not None:
             self.recorder.write_episode_event(self.sim_ns, body)
 
-    def _on_command(self, msg):
-        command = msg.data
+    def _on_command(self, serialized):
+        try:
+            command = cdr.read_float64(serialized)
+        except ValueError as exc:
+            self.get_logger().warning(f"ignoring a command that is not a Float64: {exc}")
+            return
         if not math.isfinite(command):
             self.get_logger().warning(f"ignoring non-finite command {command}")
             return

@@ -1,0 +1,142 @@
+"""CDR bytes of the lockstep loop's per-step messages, without rclpy's message objects.
+
+rclpy converts every message between a Python object and a C struct in
+Python-level code: about 13 us to build and publish a ``JointState`` and
+another 13 us to deserialize one, which is most of the CPU a lockstep step
+costs (``benchmarks/ros_loop.py``). The simulator and the controller therefore
+publish the per-step topics as serialized bytes (``publisher.publish(bytes)``)
+and read them with ``create_subscription(..., raw=True)``, using the functions
+here. What goes over the wire is unchanged: any other subscriber (``ros2
+topic echo``, the monitor, Foxglove) receives ordinary messages.
+
+Encoding: classic CDR (XCDR1) as Fast DDS sends ROS 2 messages, a 4-byte
+encapsulation header (``00 01 00 00``: little endian), then the fields in
+order, each aligned to its size counted from the end of that header; strings
+are a uint32 length (with the NUL), the bytes and a NUL; sequences a uint32
+count then the elements. Readers accept both byte orders and raise
+:class:`ValueError` naming the problem for anything else (foreign or
+truncated data). Tests check every function against rclpy's own
+serialization.
+"""
+
+import struct
+
+ENCAPSULATION_LE = b"\x00\x01\x00\x00"
+_HEADER = 4  # encapsulation bytes before the payload; alignment counts from here
+
+_FLOAT64 = struct.Struct("<d")
+_TIME = struct.Struct("<iI")
+
+
+def float64(value):
+    """``std_msgs/msg/Float64`` with ``data = value``."""
+    return ENCAPSULATION_LE + _FLOAT64.pack(value)
+
+
+def clock(nanoseconds):
+    """``rosgraph_msgs/msg/Clock`` at ``nanoseconds`` (a non-negative int) of simulated time."""
+    return ENCAPSULATION_LE + _TIME.pack(nanoseconds // 1_000_000_000, nanoseconds % 1_000_000_000)
+
+
+def _byte_order(data, what):
+    if len(data) < _HEADER or data[0] != 0 or data[1] not in (0, 1):
+        raise ValueError(f"{what}: not a classic CDR message (encapsulation {bytes(data[:_HEADER]).hex()})")
+    return "<" if data[1] == 1 else ">"
+
+
+def read_float64(data):
+    """The ``data`` field of a serialized ``std_msgs/msg/Float64``."""
+    order = _byte_order(data, "Float64")
+    if len(data) < _HEADER + 8:
+        raise ValueError(f"Float64: {len(data)} bytes, truncated")
+    return struct.unpack_from(order + "d", data, _HEADER)[0]
+
+
+def _string(text):
+    """A CDR string without trailing padding (uint32 length including the NUL, bytes, NUL)."""
+    raw = text.encode()
+    return struct.pack("<I", len(raw) + 1) + raw + b"\0"
+
+
+def _pad(offset, size):
+    return -offset % size
+
+
+class JointStateEncoder:
+    """``sensor_msgs/msg/JointState`` bytes for a fixed list of joint names (no efforts).
+
+    The names are encoded once; :meth:`encode` adds the header and the
+    position and velocity arrays of one state.
+    """
+
+    def __init__(self, names):
+        self.names = list(names)
+        block = struct.pack("<I", len(self.names))
+        for name in self.names:
+            block += b"\0" * _pad(len(block), 4) + _string(name)
+        self._names = block + b"\0" * _pad(len(block), 4)  # starts and ends 4-aligned
+        n = len(self.names)
+        # Position count, doubles, velocity count, doubles, effort count (0). A count sits wherever
+        # 4-aligned; the doubles after it start 8-aligned, so there are 4 padding bytes between the two
+        # when the count starts 8-aligned. After n doubles the velocity count always does.
+        self._arrays = {4: struct.Struct(f"<I{n}dI4x{n}dI"), 0: struct.Struct(f"<I4x{n}dI4x{n}dI")}
+
+    def encode(self, stamp_ns, frame_id, positions, velocities):
+        """Bytes of ``header.stamp = stamp_ns`` (ns, non-negative), ``header.frame_id``, and the two arrays."""
+        n = len(self.names)
+        if len(positions) != n or len(velocities) != n:
+            raise ValueError(f"JointState for joints {self.names}: got {len(positions)} positions and "
+                             f"{len(velocities)} velocities")
+        head = _TIME.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000) + _string(frame_id)
+        head += b"\0" * _pad(len(head), 4) + self._names
+        return ENCAPSULATION_LE + head + self._arrays[len(head) % 8].pack(n, *positions, n, *velocities, 0)
+
+
+def read_joint_state(data):
+    """``(frame_id, positions, velocities)`` of a serialized ``sensor_msgs/msg/JointState``.
+
+    ``positions`` and ``velocities`` are tuples of floats; names, stamp and
+    efforts are skipped.
+    """
+    order = _byte_order(data, "JointState")
+    view = memoryview(data)[_HEADER:]
+    offset = 8  # stamp: int32 sec, uint32 nanosec
+
+    def uint32():
+        nonlocal offset
+        offset += _pad(offset, 4)
+        value = struct.unpack_from(order + "I", view, offset)[0]
+        offset += 4
+        return value
+
+    def string():
+        nonlocal offset
+        length = uint32()
+        if length == 0 or offset + length > len(view):
+            raise ValueError(f"JointState: string of {length} bytes at offset {offset} does not fit")
+        text = bytes(view[offset:offset + length - 1]).decode()
+        offset += length
+        return text
+
+    def doubles():
+        nonlocal offset
+        count = uint32()
+        if 8 * count > len(view) - offset:
+            raise ValueError(f"JointState: {count} doubles at offset {offset} do not fit in {len(data)} bytes")
+        if count:
+            offset += _pad(offset, 8)
+        values = struct.unpack_from(f"{order}{count}d", view, offset)
+        offset += 8 * count
+        return values
+
+    try:
+        frame_id = string()
+        for _ in range(uint32()):
+            string()
+        positions = doubles()
+        velocities = doubles()
+    except struct.error as exc:
+        raise ValueError(f"JointState: {len(data)} bytes, truncated ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"JointState: frame_id is not UTF-8 ({exc})") from None
+    return frame_id, positions, velocities
