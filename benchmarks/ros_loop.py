@@ -7,16 +7,19 @@ pendulum policy (about 3000 steps each) run
 * through ROS with the simulator, controller and evaluator nodes in one
   process on one EventsExecutor;
 * through ROS with the simulator and the controller as separate processes
-  (the evaluator in this one): the ``ros`` evaluator's real layout.
+  (the evaluator in this one): the ``ros`` evaluator's real layout;
+* the same, with all three processes pinned to one CPU (the nodes'
+  ``cpu`` parameter): the pair works in turns, so nothing runs in parallel
+  anyway, and every message then wakes a thread on a CPU that is awake.
 
 Every step is a round trip (state -> controller -> command -> simulator) plus
 the reward, applied force and /clock messages. Run::
 
     python benchmarks/ros_loop.py [--episodes 5] [--benchmark pendulum]
 
-It checks that the three give the same returns and step counts, and prints
-steps/s and how many times faster the batch engine is. Target: >= 3000 steps/s across processes on a
-quiet 2-core machine.
+It checks that all give the same returns and step counts, and prints steps/s
+and how many times faster the batch engine is. Target: >= 3000 steps/s
+across processes on a quiet 2-core machine.
 """
 
 import argparse
@@ -30,6 +33,7 @@ import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from mcsps_ros.nodes.common import pin_to_cpu
 from mcsps_ros.nodes.controller import ControllerNode
 from mcsps_ros.nodes.ros_evaluator import RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode
@@ -73,15 +77,19 @@ def one_process(problem, params, episodes, key, namespace):
             n.destroy_node()
 
 
-def separate_processes(problem, params, episodes, key, namespace):
-    """Simulator and controller as their own processes (the environment passed through unchanged)."""
-    ros_args = ["--ros-args", "-r", f"__ns:={namespace}", "-p", f"benchmark:={problem.name}"]
+def separate_processes(problem, params, episodes, key, namespace, cpu=-1):
+    """Simulator and controller as their own processes (the environment passed through unchanged).
+
+    ``cpu >= 0`` pins both and this process to that CPU (for good: run it last).
+    """
+    ros_args = ["--ros-args", "-r", f"__ns:={namespace}", "-p", f"benchmark:={problem.name}", "-p", f"cpu:={cpu}"]
     procs = [subprocess.Popen([sys.executable, "-m", f"mcsps_ros.nodes.{name}", *ros_args, *extra],
                               env=os.environ.copy(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
              for name, extra in (("simulator", ["-p", "mode:=lockstep"]), ("controller", []))]
     executor = rclpy.experimental.EventsExecutor()
     node = Node("ros_loop", namespace=namespace)
     executor.add_node(node)
+    pin_to_cpu(cpu, "ros_loop")
     try:
         rollouts = RosRollouts(problem, node, executor)
         rollouts.wait_ready(30.0)
@@ -102,6 +110,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--benchmark", default="pendulum", choices=("pendulum", "mountain_car", "acrobot"))
     parser.add_argument("--episodes", type=int, default=5, help="timed episodes per setup")
+    parser.add_argument("--cpu", type=int, default=0, help="CPU of the pinned setup")
     args = parser.parse_args(argv)
 
     problem = make_problem(args.benchmark)
@@ -128,15 +137,17 @@ def main(argv=None):
         rows.append(("ROS, 3 nodes in 1 process", *one_process(problem, params, episodes, key, "/ros_loop_one")))
         rows.append(("ROS, simulator + controller as 2 processes",
                      *separate_processes(problem, params, episodes, key, "/ros_loop_two")))
+        rows.append((f"ROS, the same 3 processes on CPU {args.cpu} (cpu:={args.cpu})",
+                     *separate_processes(problem, params, episodes, key, "/ros_loop_pinned", args.cpu)))
     finally:
         rclpy.try_shutdown()
 
     print(f"{args.benchmark}: {len(timed)} episodes, {steps} steps (lockstep: one round trip per step)")
-    print(f"{'setup':45s} {'steps/s':>12s} {'batch / this':>13s}")
+    print(f"{'setup':50s} {'steps/s':>12s} {'batch / this':>13s}")
     for name, seconds, result in rows:
         same = np.array_equal(result.steps, batch.steps) and np.allclose(result.totals, batch.totals)
         rate = steps / seconds
-        print(f"{name:45s} {rate:12,.0f} {batch_rate / rate:13,.0f}" + ("" if same else "  MISMATCH"))
+        print(f"{name:50s} {rate:12,.0f} {batch_rate / rate:13,.0f}" + ("" if same else "  MISMATCH"))
         if not same:
             return 1
     return 0

@@ -7,6 +7,7 @@
   ros__parameters:
     # ---- every node ---------------------------------------------------------------------------------
     benchmark: pendulum            # plant + policy: inverted pendulum, Gibbs RBF policy (30 parameters)
+    cpu: -1                        # pin the process to this CPU (-1: any); lockstep + ros evaluator: 0 for all three
 
     # ---- optimizer: the search (the paper's protocol) -------------------------------------------
     seed: 0                        # run seed: swarm, training and re-test random streams

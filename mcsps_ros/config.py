@@ -102,6 +102,10 @@ def _protocol(index):
 
 SHARED = {
     "benchmark": Param("str", "pendulum", "benchmark: pendulum, mountain_car or acrobot", choices=tuple(sorted(PROBLEMS))),
+    "cpu": Param("int", -1, "pin the whole process (DDS threads included) to this CPU; -1: leave it to the OS. "
+                 "A lockstep simulator, its controller and a ros-evaluator optimizer on one CPU run about 1.5x "
+                 "faster: they work in turns, and waking an idle (virtual) CPU costs more than a step",
+                 low=-1, high=4095),
 }
 
 SCHEMA = {

@@ -130,3 +130,32 @@ def test_shipped_params_file_with_command_line_overrides(tmp_path):
                        "-p", "retest_trajectories:=5", "-p", "swarm.size:=4", "-p", "bag_path:=none", timeout=60)
     assert res.returncode == 0, res.stderr
     assert "MCSPS on mountain_car: 4 particles, 1 iterations, M = 2, best re-tested on 5 trajectories" in res.stderr
+
+
+def thread_cpus(pid):
+    """Every thread of process ``pid`` -> the CPUs it may run on (Linux's Cpus_allowed_list)."""
+    cpus = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{tid}/status") as f:
+            cpus[tid] = next(line.split(":")[1].strip() for line in f if line.startswith("Cpus_allowed_list"))
+    return cpus
+
+
+def test_cpu_pins_every_thread_of_the_node_and_a_missing_cpu_is_refused(ros, tmp_path):
+    cpu = max(os.sched_getaffinity(0))  # a CPU this machine has; on one CPU the test still checks the mask
+    ns = unique_namespace()
+    proc = start_node("controller", ns, "-p", f"cpu:={cpu}", log_dir=str(tmp_path))
+    probe = Probe(ros, ns, {})
+    try:
+        client = probe.node.create_client(GetParameters, f"{ns}/controller/get_parameters")
+        assert spin_until(ros.executor, client.service_is_ready, TIMEOUT), output(proc)
+        cpus = thread_cpus(proc.pid)
+        assert len(cpus) > 3  # rclpy's and the DDS middleware's threads, not just the main one
+        assert set(cpus.values()) == {str(cpu)}, cpus
+    finally:
+        probe.close()
+        assert stop(proc) == [0]
+    res = run_node_cmd("simulator", "-p", "cpu:=4095", timeout=60)
+    assert res.returncode == 2 and "parameter 'cpu' = 4095: this process may only run on CPUs" in res.stderr, res.stderr
+    res = run_node_cmd("optimizer", "-p", "cpu:=-2", timeout=60)
+    assert res.returncode == 2 and "'cpu' = -2 must be >= -1" in res.stderr, res.stderr

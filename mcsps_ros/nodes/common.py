@@ -6,6 +6,7 @@ interruptible option; ``spin()``, ``spin_until_future_complete`` in loops and
 the ``MultiThreadedExecutor`` are not used anywhere.
 """
 
+import os
 import signal
 import sys
 import time
@@ -43,7 +44,8 @@ def declare_parameters(node, kind):
 
     ``benchmark`` comes first because the protocol defaults depend on it.
     Values from params files were checked before rclpy read them; this
-    checks the final values (``-p`` overrides included) the same way.
+    checks the final values (``-p`` overrides included) the same way, and
+    applies ``cpu`` (:func:`pin_to_cpu`).
     """
     source = f"node {node.get_fully_qualified_name()}"
     values = {}
@@ -58,7 +60,27 @@ def declare_parameters(node, kind):
             raise config.ConfigError(f"{source}: parameter '{name}': {exc}") from None
         config.check_value(kind, name, value, source)
         values[name] = value
+    pin_to_cpu(values["cpu"], source)
     return values
+
+
+def pin_to_cpu(cpu, source):
+    """Run every thread of this process on CPU ``cpu`` (-1: leave placement to the OS).
+
+    All threads, because the DDS middleware's receive threads, started with
+    the node, carry each message; threads started later inherit the mask.
+    """
+    if cpu < 0:
+        return
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise config.ConfigError(f"{source}: parameter 'cpu' = {cpu}: this process may only run on CPUs "
+                                 f"{', '.join(map(str, allowed))}")
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), {cpu})
+        except ProcessLookupError:
+            pass  # the thread has ended since the listing
 
 
 def policy_request(params):
@@ -151,5 +173,5 @@ def run_node(prog, make_node, argv=None, body=None):
     return status
 
 
-__all__ = ["STREAM_QOS", "LATCHED_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "policy_request", "resolve",
-           "spin_until", "spin_forever", "run_node"]
+__all__ = ["STREAM_QOS", "LATCHED_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "pin_to_cpu", "policy_request",
+           "resolve", "spin_until", "spin_forever", "run_node"]

@@ -114,6 +114,9 @@ class OptimizerNode(Node):
             rollouts = RosRollouts(self.problem, self, executor, EVALUATION_CONTROLLER, p["episode_timeout"])
             self.get_logger().info(f"ros evaluator: waiting up to {p['startup_timeout']:.0f} s for the simulator "
                                    f"and {rollouts.controller}")
+            if p["cpu"] < 0:
+                self.get_logger().info("ros evaluator: lockstep runs about 1.4x faster with the simulator, the "
+                                       "controller and this optimizer on one CPU: start all three with -p cpu:=0")
             try:
                 rollouts.wait_ready(p["startup_timeout"])
             except RosEvaluationError as exc:
