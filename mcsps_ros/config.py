@@ -103,8 +103,8 @@ def _protocol(index):
 SHARED = {
     "benchmark": Param("str", "pendulum", "benchmark: pendulum, mountain_car or acrobot", choices=tuple(sorted(PROBLEMS))),
     "cpu": Param("int", -1, "pin the whole process (DDS threads included) to this CPU; -1: leave it to the OS. "
-                 "A lockstep simulator, its controller and a ros-evaluator optimizer on one CPU run about 1.5x "
-                 "faster: they work in turns, and waking an idle (virtual) CPU costs more than a step",
+                 "A lockstep simulator, its controller and a ros-evaluator optimizer on one CPU run about 1.4x "
+                 "faster: they work in turns, and on virtual machines waking a thread on an idle CPU is slow",
                  low=-1, high=4095),
 }
 

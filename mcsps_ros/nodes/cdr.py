@@ -2,8 +2,8 @@
 
 rclpy converts every message between a Python object and a C struct in
 Python-level code: about 13 us to build and publish a ``JointState`` and
-another 13 us to deserialize one, which is most of the CPU a lockstep step
-costs (``benchmarks/ros_loop.py``). The simulator and the controller therefore
+another 13 us to deserialize one, most of the Python work of a lockstep step
+(``benchmarks/ros_loop.py``). The simulator and the controller therefore
 publish the per-step topics as serialized bytes (``publisher.publish(bytes)``)
 and read them with ``create_subscription(..., raw=True)``, using the functions
 here. What goes over the wire is unchanged: any other subscriber (``ros2

@@ -10,10 +10,10 @@ Modes (parameter ``mode``):
   and ``/clock`` advances by dt, so the graph can run on simulated time.
 
 The physics is the core's (``problem.plant.step``); this node only carries
-messages (the per-step ones as CDR bytes, :mod:`.cdr`, which is much cheaper
-than rclpy's message objects). Every state says which ``(key, episode, step)`` it is in its
-``header.frame_id`` (:func:`mcsps_ros.topics.state_tag`), which is what lets
-the controller draw the same action toss as the batch engine.
+messages (the per-step ones as CDR bytes, :mod:`.cdr`: much cheaper than
+rclpy's message objects). Every state says which ``(key, episode, step)`` it
+is in its ``header.frame_id`` (:func:`mcsps_ros.topics.state_tag`), which is
+what lets the controller draw the same action toss as the batch engine.
 """
 
 import json
