@@ -1,6 +1,7 @@
 """The simulator/controller loop as separate processes: lockstep equals the batch engine; realtime keeps dt."""
 
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -145,16 +146,28 @@ def test_malformed_bytes_on_the_loop_topics_are_ignored_with_a_warning(ros, tmp_
     procs = [start_node("simulator", ns, "-p", "mode:=lockstep", log_dir=str(tmp_path)),
              start_node("controller", ns, log_dir=str(tmp_path))]
     probe = Probe(ros, ns, {})
+    simulator, controller = procs
+
+    def publish_until_logged(publisher, junk, proc, warning):
+        # A reader drops what a writer sends before it has matched that writer: repeat until heard.
+        deadline = time.monotonic() + TIMEOUT
+        while warning not in " ".join(output(proc)):
+            assert time.monotonic() < deadline, f"the {proc.node_name} never logged {warning!r}: {output(proc)}"
+            publisher.publish(junk)
+            probe.wait(lambda: False, 0.2)
+
     try:
         state_pub = probe.node.create_publisher(JointState, topics.STATE, STREAM_QOS)
         command_pub = probe.node.create_publisher(Float64, topics.COMMAND, STREAM_QOS)
-        assert probe.wait(lambda: state_pub.get_subscription_count() > 0 and command_pub.get_subscription_count() > 0,
-                          TIMEOUT)
         good_state = cdr.JointStateEncoder(["pole"]).encode(0, "mcsps:1:2:3", [0.0], [0.0])
         # (DDS pads payloads to 4 bytes: whole words keep the sizes in the warnings predictable.)
-        for junk in (b"\x00\x07\x00\x00" + good_state[4:], good_state[:28]):
-            state_pub.publish(junk)
-        command_pub.publish(b"\x00\x01\x00\x00\x00\x00\xf0\x3f")  # half a double
+        publish_until_logged(state_pub, b"\x00\x07\x00\x00" + good_state[4:], controller,
+                             "ignoring a malformed state: JointState: not a classic CDR message (encapsulation 00070000)")
+        publish_until_logged(state_pub, good_state[:28], controller,
+                             "ignoring a malformed state: JointState: 28 bytes, truncated")
+        publish_until_logged(command_pub, b"\x00\x01\x00\x00\x00\x00\xf0\x3f", simulator,  # half a double
+                             "ignoring a command that is not a Float64: Float64: 8 bytes, truncated")
+        # Both still run, and run an episode exactly as before.
         rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0)
         rollouts.wait_ready(TIMEOUT)
         got = rollouts.rollout(params[None, :], np.array([[3]]), KEY)
@@ -164,10 +177,6 @@ def test_malformed_bytes_on_the_loop_topics_are_ignored_with_a_warning(ros, tmp_
         probe.close()
         codes = stop(*procs)
     assert codes == [0, 0]
-    simulator_log, controller_log = (" ".join(output(p)) for p in procs)
-    assert "ignoring a command that is not a Float64: Float64: 8 bytes, truncated" in simulator_log
-    assert "ignoring a malformed state: JointState: not a classic CDR message (encapsulation 00070000)" in controller_log
-    assert "ignoring a malformed state: JointState: 28 bytes, truncated" in controller_log
 
 
 def test_pairs_side_by_side_in_their_own_namespaces(ros, tmp_path):

@@ -19,13 +19,13 @@ import time
 
 import numpy as np
 from rcl_interfaces.srv import GetParameters, SetParameters
-from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String, UInt64MultiArray
 
 from .. import topics
 from ..problems import Rollouts
 from ..search import MonteCarloEvaluator
+from . import cdr
 from .common import STREAM_QOS, policy_request, resolve, spin_until
 
 
@@ -184,7 +184,11 @@ class RosRollouts:
                 raise RosEvaluationError(
                     f"episode {episode} (key {key}) stalled at step {len(self.rewards)}: no message for "
                     f"{silent:.1f} s; {ended}{self._missing()}")
-        self.rewards = [deserialize_message(b, Float64).data for b in self.rewards[:self.end["steps"]]]
+        try:
+            self.rewards = [cdr.read_float64(b) for b in self.rewards[:self.end["steps"]]]
+        except ValueError as exc:
+            raise RosEvaluationError(f"episode {episode}: a message on the reward topic is not a Float64 "
+                                     f"({exc})") from None
         total = float(sum(self.rewards))
         if abs(total - self.end["return"]) > 1e-9 * max(1.0, abs(total)):
             raise RosEvaluationError(f"episode {episode}: rewards sum to {total}, the simulator says "
