@@ -125,8 +125,8 @@ SCHEMA = {
                                      "personal best's estimate", choices=PERSONAL_BEST_MODES),
         "evaluator": Param("str", "batch", "batch: compiled rollouts in-process; ros: episodes through the "
                            "simulator and controller nodes in lockstep", choices=EVALUATORS),
-        "episode_timeout": Param("float", 5.0, "ros evaluator: seconds without any message from the simulator "
-                                 "before the episode is declared failed (s)", low=0.01, high=3600.0),
+        "episode_timeout": Param("float", 5.0, "ros evaluator: seconds without a step (a reward) before the "
+                                 "episode is declared failed (s)", low=0.01, high=3600.0),
         "startup_timeout": Param("float", 30.0, "ros evaluator: seconds to wait for the simulator and controller "
                                  "to appear (s)", low=0.1, high=3600.0),
         "bag_path": Param("str", "", "MCAP of the final best policy; empty: bags/<benchmark>_best_<seed>.mcap; "

@@ -6,10 +6,13 @@ import time
 import numpy as np
 import pytest
 from rosgraph_msgs.msg import Clock
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from mcsps_ros import topics
+from mcsps_ros.nodes.controller import ControllerNode
 from mcsps_ros.nodes.ros_evaluator import RosRollouts
+from mcsps_ros.nodes.simulator import SimulatorNode
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
 from ros_helpers import STREAM_QOS, Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
@@ -177,6 +180,69 @@ def test_malformed_bytes_on_the_loop_topics_are_ignored_with_a_warning(ros, tmp_
         probe.close()
         codes = stop(*procs)
     assert codes == [0, 0]
+
+
+class SimulatorMissingTheFirstReset(SimulatorNode):
+    """Drops its first reset, as a simulator does whose reader has not matched the evaluator's writer yet."""
+
+    dropped = False
+
+    def _on_reset(self, msg):
+        if not self.dropped:
+            self.dropped = True
+            return
+        super()._on_reset(msg)
+
+
+class SimulatorUnheardAtFirst(SimulatorNode):
+    """Runs its first episode, but its start event and first 50 rewards go nowhere (writers not matched yet)."""
+
+    runs = 0
+
+    def start_episode(self, key, episode):
+        self.runs += 1
+        super().start_episode(key, episode)
+
+    def _publish_event(self, event, **fields):
+        if self.runs > 1 or event != "start":
+            super()._publish_event(event, **fields)
+
+    def _advance(self, command):
+        if self.runs > 1 or self.step_index >= 50:
+            return super()._advance(command)
+        publish, self.reward_pub.publish = self.reward_pub.publish, lambda data: None
+        try:
+            return super()._advance(command)
+        finally:
+            self.reward_pub.publish = publish
+
+
+@pytest.mark.parametrize("simulator", [SimulatorMissingTheFirstReset, SimulatorUnheardAtFirst])
+def test_an_episode_whose_first_step_never_comes_is_started_again(ros, simulator):
+    ns = unique_namespace()
+    problem = make_problem("pendulum")
+    params = policy(problem)
+    lockstep = [Parameter("mode", value="lockstep")]
+    nodes = [simulator(namespace=ns, context=ros.context, parameter_overrides=lockstep),
+             ControllerNode(namespace=ns, context=ros.context)]
+    for node in nodes:
+        ros.executor.add_node(node)
+    probe = Probe(ros, ns, {})
+    try:
+        rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0, record=True)
+        rollouts.wait_ready(TIMEOUT)
+        episodes = np.array([[7, 8]])
+        got = rollouts.rollout(params[None, :], episodes, KEY, record=True)
+        want = problem.rollout(params[None, :], episodes, KEY, record=True)
+        assert rollouts.restarts == 1  # the first episode, once
+        np.testing.assert_array_equal(got.steps, want.steps)
+        np.testing.assert_array_equal(got.totals, want.totals)
+        for name in ("states", "commands", "applied", "rewards"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=1e-12, err_msg=name)
+    finally:
+        probe.close()
+        for node in nodes:
+            ros.drop(node)
 
 
 def test_pairs_side_by_side_in_their_own_namespaces(ros, tmp_path):

@@ -10,8 +10,12 @@ it in the core's :class:`~mcsps_ros.search.MonteCarloEvaluator`, so episodes
 are numbered, keyed and counted exactly as in the batch evaluator: the same
 run gives the same estimates through either.
 
-If the simulator or the controller stops answering for ``episode_timeout``
-seconds, :class:`RosEvaluationError` says which one is missing.
+If the episode makes no step (no reward arrives) for ``episode_timeout``
+seconds, :class:`RosEvaluationError` says which node is missing. An episode
+that has not made its first step after :data:`RESTART_AFTER` seconds is
+started again: right after discovery a reader can still drop what a writer it
+has not matched yet sends (the reset, the first state, the start event), and
+a seeded episode can be replayed exactly.
 """
 
 import json
@@ -27,6 +31,9 @@ from ..problems import Rollouts
 from ..search import MonteCarloEvaluator
 from . import cdr
 from .common import STREAM_QOS, policy_request, resolve, spin_until
+
+
+RESTART_AFTER = 1.0  # s without a first step before the reset is sent again (a healthy pair answers in ms)
 
 
 class RosEvaluationError(RuntimeError):
@@ -63,47 +70,50 @@ class RosRollouts:
                            node.create_subscription(Float64, topics.APPLIED, self._on_applied, STREAM_QOS)]
         self._loaded = None       # parameters the controller holds (as far as we set them)
         self.wrong_benchmark = None  # what the simulator says it simulates, if not our problem
+        self.restarts = 0         # episodes started again because their first step never came
+        self.last_step = time.monotonic()  # when the last reward (or the episode's first reset) came
         self._clear(None)
-        self.last_message = time.monotonic()
 
     def __getattr__(self, name):
         # Fitness, metric, noisy, n_parameters, check_parameters...: the core problem's.
         return getattr(self.problem, name)
 
     # -- callbacks: collect one episode ----------------------------------------------------
+    # Per-step messages count only after the episode's start event: the simulator sends that first, so
+    # whatever an abandoned earlier start of the same episode still had in flight is left out.
     def _clear(self, seed):
         self.seed = seed
+        self.started = False
         self.end = None
         self.rewards, self.states, self.commands, self.applied = [], [], [], []
 
-    def _heard(self):
-        self.last_message = time.monotonic()
-
     def _on_reward(self, serialized):
-        self._heard()
-        self.rewards.append(serialized)
+        if self.started:
+            self.last_step = time.monotonic()
+            self.rewards.append(serialized)
 
     def _on_command(self, msg):
-        self._heard()
-        self.commands.append(msg.data)
+        if self.started:
+            self.commands.append(msg.data)
 
     def _on_applied(self, msg):
-        self.applied.append(msg.data)
+        if self.started:
+            self.applied.append(msg.data)
 
     def _on_state(self, msg):
-        self._heard()
         tag = topics.parse_state_tag(msg.header.frame_id)
-        if tag is not None and tag[:2] == self.seed:
+        if self.started and tag is not None and tag[:2] == self.seed:
             self.states.append(topics.joints_to_state(msg.position, msg.velocity))
 
     def _on_episode(self, msg):
-        self._heard()
         event = json.loads(msg.data)
         if (event.get("key"), event.get("episode")) != self.seed:
             return
         if event.get("benchmark") != self.problem.name:
             self.wrong_benchmark = event.get("benchmark")
-        if event.get("event") == "end":
+        if event.get("event") == "start":
+            self.started = True
+        elif event.get("event") == "end" and self.started:
             self.end = event
 
     # -- the loop ----------------------------------------------------------------------------
@@ -168,22 +178,31 @@ class RosRollouts:
         Rewards on the reward topic are summed (the episode's ``end`` event
         gives its step count, and its total cross-checks the sum).
         """
-        self._clear((int(key), int(episode)))
-        self._heard()
-        self.reset_pub.publish(UInt64MultiArray(data=[int(key), int(episode)]))
+        seed = (int(key), int(episode))
+        self._clear(seed)
+        self.last_step = sent = time.monotonic()  # restarts below do not move the stall clock
+        resets = 1
+        self.reset_pub.publish(UInt64MultiArray(data=list(seed)))
         while not self._episode_complete():
             self.executor.spin_once(timeout_sec=0.05)
             if self.wrong_benchmark is not None:
                 raise RosEvaluationError(f"the simulator runs {self.wrong_benchmark!r}, the optimizer optimises "
                                          f"{self.problem.name!r}: give both the same benchmark")
-            silent = time.monotonic() - self.last_message
+            now = time.monotonic()
+            silent = now - self.last_step
             if silent > self.episode_timeout:
                 ended = ("" if self.end is None else
                          f"the simulator ended it after {self.end['steps']} steps but only {len(self.rewards)} "
                          f"rewards arrived; ")
                 raise RosEvaluationError(
-                    f"episode {episode} (key {key}) stalled at step {len(self.rewards)}: no message for "
-                    f"{silent:.1f} s; {ended}{self._missing()}")
+                    f"episode {episode} (key {key}) stalled at step {len(self.rewards)}: no step for "
+                    f"{silent:.1f} s ({resets} reset(s) sent); {ended}{self._missing()}")
+            if not self.rewards and now - sent > RESTART_AFTER:
+                self._clear(seed)
+                sent = now
+                resets += 1
+                self.restarts += 1
+                self.reset_pub.publish(UInt64MultiArray(data=list(seed)))
         try:
             self.rewards = [cdr.read_float64(b) for b in self.rewards[:self.end["steps"]]]
         except ValueError as exc:
