@@ -198,6 +198,8 @@ class RosRollouts:
                     f"episode {episode} (key {key}) stalled at step {len(self.rewards)}: no step for "
                     f"{silent:.1f} s ({resets} reset(s) sent); {ended}{self._missing()}")
             if not self.rewards and now - sent > RESTART_AFTER:
+                self.node.get_logger().warning(f"episode {episode} (key {key}): no first step after "
+                                               f"{RESTART_AFTER:.1f} s, sending its reset again")
                 self._clear(seed)
                 sent = now
                 resets += 1
