@@ -38,10 +38,13 @@ import numpy as np
 
 from . import __version__
 from .plants import PLANTS
-from .topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, DEFAULT_NAMESPACE, EPISODE, JOINTS, REWARD, STATE,
-                     joints_to_state, state_to_joints)
+from .topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, COMMAND_JOINT, DEFAULT_NAMESPACE, EPISODE, JOINTS, REWARD,
+                     STATE,
+                     joints_to_state, state_tag, state_to_joints)
 
-FORMAT = "mcsps_ros/recording/1"
+FORMAT = "mcsps_ros/recording/2"   # 2: commands are tagged JointStates (effort[0]), states carry their tags
+FORMATS_READ = ("mcsps_ros/recording/1", FORMAT)
+LEGACY_COMMAND = ("command", "std_msgs/msg/Float64")  # format 1
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 METADATA_NAME = "mcsps"
 RESERVED_METADATA = ("format", "benchmark", "namespace", "package_version", "dt", "state_names", "state_units",
@@ -94,7 +97,7 @@ LATCHED_QOS = _qos_yaml(1, 1)
 CHANNELS = {
     CLOCK: ("rosgraph_msgs/msg/Clock", CLOCK_QOS),
     STATE: ("sensor_msgs/msg/JointState", STREAM_QOS),
-    COMMAND: ("std_msgs/msg/Float64", STREAM_QOS),
+    COMMAND: ("sensor_msgs/msg/JointState", STREAM_QOS),   # effort[0]; files of format 1 hold a Float64
     APPLIED: ("std_msgs/msg/Float64", STREAM_QOS),
     REWARD: ("std_msgs/msg/Float64", STREAM_QOS),
     EPISODE: ("std_msgs/msg/String", STREAM_QOS),
@@ -161,6 +164,7 @@ class McapRecorder:
         self.benchmark = benchmark
         self.namespace = normalise_namespace(namespace)
         self.joint_names = list(JOINTS[benchmark])
+        self.command_joint = COMMAND_JOINT[benchmark]
         self.closed = False
         self.stopped_by_signal = False
         self._lock = threading.Lock()
@@ -221,16 +225,20 @@ class McapRecorder:
         finally:
             self._release()
 
-    def write_step(self, t_ns, state, command=None, applied=None, reward=None):
+    def write_step(self, t_ns, state, command=None, applied=None, reward=None, tag=""):
         """Write ``/clock`` and the state at ``t_ns`` (ns), then the step's command, applied force/torque
-        (N or N m) and reward, each if given (leave them out for an episode's last state)."""
+        (N or N m) and reward, each if given (leave them out for an episode's last state). ``tag`` is the
+        state's ``frame_id`` (:func:`mcsps_ros.topics.state_tag`); the command carries it too, as live."""
         positions, velocities = state_to_joints(self.benchmark, state)
         stamp = _stamp(t_ns)
         items = [(CLOCK, t_ns, {"clock": stamp}),
-                 (STATE, t_ns, {"header": {"stamp": stamp, "frame_id": ""}, "name": self.joint_names,
+                 (STATE, t_ns, {"header": {"stamp": stamp, "frame_id": tag}, "name": self.joint_names,
                                 "position": positions, "velocity": velocities, "effort": []})]
+        if command is not None:
+            items.append((COMMAND, t_ns, {"header": {"stamp": stamp, "frame_id": tag}, "name": [self.command_joint],
+                                          "position": [], "velocity": [], "effort": [float(command)]}))
         items += [(name, t_ns, {"data": float(value)})
-                  for name, value in ((COMMAND, command), (APPLIED, applied), (REWARD, reward)) if value is not None]
+                  for name, value in ((APPLIED, applied), (REWARD, reward)) if value is not None]
         self._write(items)
 
     def write_episode_event(self, t_ns, event):
@@ -252,9 +260,10 @@ class McapRecorder:
         common = {"episode": int(episode), "key": int(key)}
         self.write_episode_event(start_ns, {"event": "start", **common})
         for t in range(n):
-            self.write_step(start_ns + t * step, states[t], commands[t], applied[t], rewards[t])
+            self.write_step(start_ns + t * step, states[t], commands[t], applied[t], rewards[t],
+                            state_tag(key, episode, t))
         end_ns = start_ns + n * step
-        self.write_step(end_ns, states[n])
+        self.write_step(end_ns, states[n], tag=state_tag(key, episode, n, final=True))
         total = float(np.sum(rewards[:n])) if total is None else float(total)
         self.write_episode_event(end_ns, {"event": "end", **common, "steps": n, "return": total, **extra})
         return end_ns + step
@@ -457,7 +466,7 @@ def read_messages(path):
     if statistics is not None and statistics.message_count != len(messages):
         raise RecordingError(f"{path}: corrupt MCAP file ({len(messages)} messages, statistics say "
                              f"{statistics.message_count})")
-    if metadata is None or metadata.get("format") != FORMAT:
+    if metadata is None or metadata.get("format") not in FORMATS_READ:
         raise RecordingError(f"{path}: not an mcsps_ros recording (no '{METADATA_NAME}' metadata of format {FORMAT})")
     metadata = _decode_metadata(metadata)
     state_topic = topic_name(metadata["namespace"], STATE)
@@ -486,7 +495,7 @@ def read_recording(path):
     episodes, policies, current, params = [], [], None, None
     for m in messages:
         name = relative.get(m.topic)
-        if name is None or m.type_name != CHANNELS[name][0]:
+        if name is None or m.type_name != CHANNELS[name][0] and (name, m.type_name) != LEGACY_COMMAND:
             continue  # someone else's topic: not part of the recording
         msg = decoders[m.type_name](m.data)
         if name == BEST_POLICY:
@@ -508,7 +517,12 @@ def read_recording(path):
             current["states"].append(joints_to_state(msg.position, msg.velocity))
             current["times"].append(m.log_time)
         else:
-            current[name].append(msg.data)
+            if name == COMMAND and m.type_name == CHANNELS[COMMAND][0]:
+                if len(msg.effort) != 1:
+                    raise RecordingError(f"{path}: a command at {m.log_time} ns has {len(msg.effort)} efforts, not 1")
+                current[name].append(msg.effort[0])
+            else:
+                current[name].append(msg.data)
     if current is not None:
         episodes.append(_finish(path, current, None))
     return Recording(path, metadata, episodes, policies, messages)

@@ -14,7 +14,8 @@ REWARD = "reward"               # std_msgs/msg/Float64: reward of the step just 
 EPISODE = "episode"             # std_msgs/msg/String: JSON {"event": "start"|"end", "episode", "key", ...}
 CLOCK = "/clock"                # rosgraph_msgs/msg/Clock (lockstep mode), always global
 # Controller -> simulator
-COMMAND = "command"             # std_msgs/msg/Float64: action in {-1, 0, 1} or torque (N m)
+COMMAND = "command"             # sensor_msgs/msg/JointState: effort[0] = action in {-1, 0, 1} or torque (N m),
+                                # header.frame_id = the tag of the state it answers (see COMMAND_JOINT)
 # Optimizer -> world
 PROGRESS = "progress"           # std_msgs/msg/Float64MultiArray: PROGRESS_FIELDS
 SWARM_FITNESS = "swarm_fitness"  # std_msgs/msg/Float64MultiArray: stored estimate of each personal best
@@ -41,7 +42,12 @@ def joints_to_state(positions, velocities):
     return [float(v) for v in positions] + [float(v) for v in velocities]
 
 
-# Anyone -> simulator: start a seeded episode (std_msgs/msg/UInt64MultiArray, data = [key, episode]).
+# The joint a command acts on (its only name entry): the pendulum's cart pushes the pole, the car's engine
+# drives the car, the acrobot's motor sits at the elbow.
+COMMAND_JOINT = {"pendulum": "pole", "mountain_car": "car", "acrobot": "elbow"}
+
+# Anyone -> simulator: start a seeded episode (std_msgs/msg/UInt64MultiArray, data = [key, episode] or
+# [key, episode, request]; the simulator echoes ``request`` in that episode's events).
 RESET = "reset"
 # Parameter of the controller that holds the policy (double array); set it with SetParameters.
 POLICY_PARAMETER = "policy_parameters"
@@ -50,7 +56,10 @@ POLICY_PARAMETER = "policy_parameters"
 # controller in another process draws its action toss for exactly that
 # (key, episode, step) whatever the delivery timing: "mcsps:<key>:<episode>:<step>"
 # with ":final" appended on the last state of an episode (no command is expected).
+# A command carries the tag of the state it answers (never ":final"), so the
+# simulator applies it to that step only.
 STATE_TAG_PREFIX = "mcsps"
+TAG_MAX = 2 ** 63 - 1   # keys and episode indices are 63-bit (the generator's counters); steps too
 
 
 def state_tag(key, episode, step, final=False):
@@ -60,11 +69,23 @@ def state_tag(key, episode, step, final=False):
 
 
 def parse_state_tag(frame_id):
-    """``(key, episode, step, final)`` from a :func:`state_tag`, or ``None`` for a foreign frame_id."""
+    """``(key, episode, step, final)`` of a :func:`state_tag`; ``None`` for a foreign (untagged) frame_id.
+
+    A frame_id that starts with ``mcsps:`` but is not a valid tag (missing or
+    extra fields, signs, numbers above :data:`TAG_MAX`) raises ``ValueError``
+    naming the problem: it claims to be a tag, so it is never read as none.
+    """
+    if not frame_id.startswith(STATE_TAG_PREFIX + ":"):
+        return None
     parts = frame_id.split(":")
-    if len(parts) not in (4, 5) or parts[0] != STATE_TAG_PREFIX or (len(parts) == 5 and parts[4] != "final"):
-        return None
-    try:
-        return int(parts[1]), int(parts[2]), int(parts[3]), len(parts) == 5
-    except ValueError:
-        return None
+    final = len(parts) == 5 and parts[4] == "final"
+    if len(parts) != 4 and not final:
+        raise ValueError(f"state tag {frame_id[:80]!r} is not mcsps:<key>:<episode>:<step>[:final]")
+    numbers = parts[1:4]
+    # isdigit() alone accepts other scripts' digits; int() of those too. Plain ASCII only.
+    if not all(n.isascii() and n.isdigit() for n in numbers):
+        raise ValueError(f"state tag {frame_id[:80]!r}: key, episode and step must be non-negative integers")
+    values = [int(n) if len(n) <= 19 else TAG_MAX + 1 for n in numbers]  # 19 digits hold 2**63
+    if max(values) > TAG_MAX:
+        raise ValueError(f"state tag {frame_id[:80]!r}: numbers must be below 2**63")
+    return values[0], values[1], values[2], final

@@ -42,7 +42,20 @@ def test_read_joint_state_reads_rclpy_bytes(names, frame_id):
     positions, velocities = values(names, 2.0), values(names, -0.5)
     # Efforts and odd name lengths too: the reader must skip what the simulator never sends.
     data = serialize_message(joint_state(frame_id, names, positions, velocities, efforts=values(names, 9.0)))
-    assert cdr.read_joint_state(data) == (frame_id, tuple(positions), tuple(velocities))
+    efforts = tuple(values(names, 9.0))
+    assert cdr.read_joint_state(data) == (1_500_000_007, frame_id, tuple(positions), tuple(velocities), efforts)
+    assert cdr.read_frame_id(data) == frame_id
+
+
+@pytest.mark.parametrize("frame_id", FRAME_IDS)
+@pytest.mark.parametrize("lengths", [(0, 0, 1), (1, 1, 0), (2, 2, 1), (0, 3, 0), (3, 0, 2), (1, 0, 1)])
+def test_any_array_lengths_encode_as_rclpy_reads_them(frame_id, lengths):
+    # The simulator sends positions and velocities, the controller a single effort (its command).
+    names = ("elbow",)
+    arrays = [[(k + 1) * 0.5 + i for i in range(n)] for k, n in enumerate(lengths)]
+    data = cdr.JointStateEncoder(names).encode(42, frame_id, *arrays)
+    assert deserialize_message(data, JointState) == joint_state(frame_id, names, arrays[0], arrays[1], 42, arrays[2])
+    assert cdr.read_joint_state(data) == (42, frame_id, *map(tuple, arrays))
 
 
 def test_float64_and_clock_round_trip():
@@ -60,12 +73,12 @@ def test_big_endian_messages_are_read():
     payload = (struct.pack(">iII", 1, 2, 2) + b"f\0" + b"\0\0" + struct.pack(">II", 1, 2) + b"j\0" + b"\0\0"
                + struct.pack(">Id", 1, 0.5) + struct.pack(">I", 1) + b"\0" * 4 + struct.pack(">d", -0.5)
                + struct.pack(">I", 0))
-    assert cdr.read_joint_state(b"\x00\x00\x00\x00" + payload) == ("f", (0.5,), (-0.5,))
+    assert cdr.read_joint_state(b"\x00\x00\x00\x00" + payload) == (1_000_000_002, "f", (0.5,), (-0.5,), ())
 
 
 def test_every_truncation_and_foreign_encoding_is_a_value_error():
     data = cdr.JointStateEncoder(("shoulder", "elbow")).encode(0, "mcsps:1:2:3", [1.0, 2.0], [3.0, 4.0])
-    for n in range(len(data) - 4):  # the last 4 bytes are the (unread) empty effort sequence
+    for n in range(len(data)):
         with pytest.raises(ValueError, match="JointState"):
             cdr.read_joint_state(data[:n])
     with pytest.raises(ValueError, match="encapsulation 00070000"):
@@ -77,8 +90,6 @@ def test_every_truncation_and_foreign_encoding_is_a_value_error():
     for n in range(12):
         with pytest.raises(ValueError, match="Float64"):
             cdr.read_float64(cdr.float64(1.0)[:n])
-
-
-def test_encoder_rejects_a_state_of_the_wrong_size():
-    with pytest.raises(ValueError, match="2 positions"):
-        cdr.JointStateEncoder(("pole",)).encode(0, "", [1.0, 2.0], [1.0])
+    for n in range(16):
+        with pytest.raises(ValueError, match="Header"):
+            cdr.read_frame_id(data[:n])

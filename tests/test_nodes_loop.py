@@ -139,8 +139,6 @@ def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path
 
 def test_malformed_bytes_on_the_loop_topics_are_ignored_with_a_warning(ros, tmp_path):
     # The pair reads state and command as raw CDR: foreign or cut-off bytes must not stop either node.
-    from std_msgs.msg import Float64
-
     from mcsps_ros.nodes import cdr
 
     ns = unique_namespace()
@@ -161,15 +159,14 @@ def test_malformed_bytes_on_the_loop_topics_are_ignored_with_a_warning(ros, tmp_
 
     try:
         state_pub = probe.node.create_publisher(JointState, topics.STATE, STREAM_QOS)
-        command_pub = probe.node.create_publisher(Float64, topics.COMMAND, STREAM_QOS)
+        command_pub = probe.node.create_publisher(JointState, topics.COMMAND, STREAM_QOS)
         good_state = cdr.JointStateEncoder(["pole"]).encode(0, "mcsps:1:2:3", [0.0], [0.0])
         # (DDS pads payloads to 4 bytes: whole words keep the sizes in the warnings predictable.)
         publish_until_logged(state_pub, b"\x00\x07\x00\x00" + good_state[4:], controller,
-                             "ignoring a malformed state: JointState: not a classic CDR message (encapsulation 00070000)")
-        publish_until_logged(state_pub, good_state[:28], controller,
-                             "ignoring a malformed state: JointState: 28 bytes, truncated")
-        publish_until_logged(command_pub, b"\x00\x01\x00\x00\x00\x00\xf0\x3f", simulator,  # half a double
-                             "ignoring a command that is not a Float64: Float64: 8 bytes, truncated")
+                             "on state: JointState: not a classic CDR message (encapsulation 00070000)")
+        publish_until_logged(state_pub, good_state[:28], controller, "on state: JointState: 28 bytes, truncated")
+        publish_until_logged(command_pub, b"\x00\x01\x00\x00\x00\x00\xf0\x3f", simulator,  # half a stamp
+                             "on command: JointState: 8 bytes, truncated")
         # Both still run, and run an episode exactly as before.
         rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0)
         rollouts.wait_ready(TIMEOUT)
@@ -199,9 +196,9 @@ class SimulatorUnheardAtFirst(SimulatorNode):
 
     runs = 0
 
-    def start_episode(self, key, episode):
+    def start_episode(self, key, episode, request=None):
         self.runs += 1
-        super().start_episode(key, episode)
+        super().start_episode(key, episode, request)
 
     def _publish_event(self, event, **fields):
         if self.runs > 1 or event != "start":

@@ -8,7 +8,6 @@ import pytest
 from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
 
 from mcsps_ros import topics
 from mcsps_ros.problems import make_problem
@@ -34,7 +33,7 @@ def test_controller_refuses_bad_swaps_and_keeps_the_old_policy(ros, tmp_path):
     ns = unique_namespace()
     problem = make_problem("pendulum")
     proc = start_node("controller", ns, log_dir=str(tmp_path))
-    probe = Probe(ros, ns, {topics.COMMAND: Float64})
+    probe = Probe(ros, ns, {topics.COMMAND: JointState})
     node = probe.node
     try:
         setter = node.create_client(SetParameters, f"{ns}/controller/set_parameters")
@@ -69,18 +68,25 @@ def test_controller_refuses_bad_swaps_and_keeps_the_old_policy(ros, tmp_path):
             msg.header.frame_id = topics.state_tag(key, episode, step)
             state_pub.publish(msg)
         assert probe.wait(lambda: len(probe.messages[topics.COMMAND]) >= len(states), TIMEOUT)
-        got = [m.data for m in probe.messages[topics.COMMAND]]
-        want = [problem.command(good, s, key, episode, t) for t, s in enumerate(states)]
+        got = [m.effort.tolist() for m in probe.messages[topics.COMMAND]]
+        want = [[problem.command(good, s, key, episode, t)] for t, s in enumerate(states)]
         assert got == want
+        # Each command carries the tag of the state it answers, and names the joint it acts on.
+        assert [m.header.frame_id for m in probe.messages[topics.COMMAND]] == [
+            topics.state_tag(key, episode, t) for t in range(len(states))]
+        assert {tuple(m.name) for m in probe.messages[topics.COMMAND]} == {("pole",)}
         # The check can tell policies apart: the start-up policy (zeros) would answer differently.
         zeros = np.zeros(problem.n_parameters)
-        assert want != [problem.command(zeros, s, key, episode, t) for t, s in enumerate(states)]
-        # The final state of an episode gets no command.
-        msg = JointState(name=["pole"], position=[0.0], velocity=[0.0])
-        msg.header.frame_id = topics.state_tag(key, episode, 12, final=True)
-        state_pub.publish(msg)
-        probe.wait(lambda: False, 0.5)
-        assert len(probe.messages[topics.COMMAND]) == len(states)
+        assert want != [[problem.command(zeros, s, key, episode, t)] for t, s in enumerate(states)]
+        # The final state of an episode gets no command: the next command answers the state after it
+        # (one writer's messages arrive in order).
+        for frame_id in (topics.state_tag(key, episode, 12, final=True), topics.state_tag(key, episode + 1, 0)):
+            msg = JointState(name=["pole"], position=[0.0], velocity=[0.0])
+            msg.header.frame_id = frame_id
+            state_pub.publish(msg)
+        assert probe.wait(lambda: len(probe.messages[topics.COMMAND]) > len(states), TIMEOUT)
+        assert [m.header.frame_id for m in probe.messages[topics.COMMAND][len(states):]] == [
+            topics.state_tag(key, episode + 1, 0)]
     finally:
         probe.close()
         stop(proc)

@@ -62,11 +62,27 @@ def _pad(offset, size):
     return -offset % size
 
 
+def _arrays(start, counts):
+    """A Struct of float64 sequences after a 4-aligned ``start`` offset (mod 8): each is a uint32 count,
+    4 padding bytes where the doubles would otherwise start 4 bytes off an 8-byte boundary, the doubles."""
+    fmt, offset = "<", start
+    for n in counts:
+        fmt += "I"
+        offset += 4
+        if n and offset % 8:
+            fmt += "4x"
+            offset += 4
+        fmt += f"{n}d"
+        offset += 8 * n
+    return struct.Struct(fmt)
+
+
 class JointStateEncoder:
-    """``sensor_msgs/msg/JointState`` bytes for a fixed list of joint names (no efforts).
+    """``sensor_msgs/msg/JointState`` bytes for a fixed list of joint names.
 
     The names are encoded once; :meth:`encode` adds the header and the
-    position and velocity arrays of one state.
+    position, velocity and effort arrays (any lengths; the simulator sends
+    positions and velocities, the controller one effort).
     """
 
     def __init__(self, names):
@@ -75,28 +91,25 @@ class JointStateEncoder:
         for name in self.names:
             block += b"\0" * _pad(len(block), 4) + _string(name)
         self._names = block + b"\0" * _pad(len(block), 4)  # starts and ends 4-aligned
-        n = len(self.names)
-        # Position count, doubles, velocity count, doubles, effort count (0). A count sits wherever
-        # 4-aligned; the doubles after it start 8-aligned, so there are 4 padding bytes between the two
-        # when the count starts 8-aligned. After n doubles the velocity count always does.
-        self._arrays = {4: struct.Struct(f"<I{n}dI4x{n}dI"), 0: struct.Struct(f"<I4x{n}dI4x{n}dI")}
+        self._structs = {}  # (head length mod 8, array lengths) -> Struct
 
-    def encode(self, stamp_ns, frame_id, positions, velocities):
-        """Bytes of ``header.stamp = stamp_ns`` (ns, non-negative), ``header.frame_id``, and the two arrays."""
-        n = len(self.names)
-        if len(positions) != n or len(velocities) != n:
-            raise ValueError(f"JointState for joints {self.names}: got {len(positions)} positions and "
-                             f"{len(velocities)} velocities")
+    def encode(self, stamp_ns, frame_id, positions=(), velocities=(), efforts=()):
+        """Bytes of ``header.stamp = stamp_ns`` (ns, non-negative), ``header.frame_id``, and the three arrays."""
         head = _TIME.pack(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000) + _string(frame_id)
         head += b"\0" * _pad(len(head), 4) + self._names
-        return ENCAPSULATION_LE + head + self._arrays[len(head) % 8].pack(n, *positions, n, *velocities, 0)
+        shape = (len(head) % 8, len(positions), len(velocities), len(efforts))
+        arrays = self._structs.get(shape)
+        if arrays is None:
+            arrays = self._structs[shape] = _arrays(shape[0], shape[1:])
+        return ENCAPSULATION_LE + head + arrays.pack(shape[1], *positions, shape[2], *velocities, shape[3],
+                                                     *efforts)
 
 
 def read_joint_state(data):
-    """``(frame_id, positions, velocities)`` of a serialized ``sensor_msgs/msg/JointState``.
+    """``(stamp_ns, frame_id, positions, velocities, efforts)`` of a serialized ``sensor_msgs/msg/JointState``.
 
-    ``positions`` and ``velocities`` are tuples of floats; names, stamp and
-    efforts are skipped.
+    The arrays are tuples of floats; names are skipped. ``ValueError`` names
+    what is wrong with bytes that are not such a message.
     """
     order = _byte_order(data, "JointState")
     view = memoryview(data)[_HEADER:]
@@ -130,13 +143,30 @@ def read_joint_state(data):
         return values
 
     try:
+        sec, nanosec = struct.unpack_from(order + "iI", view, 0)
         frame_id = string()
         for _ in range(uint32()):
             string()
         positions = doubles()
         velocities = doubles()
+        efforts = doubles()
     except struct.error as exc:
         raise ValueError(f"JointState: {len(data)} bytes, truncated ({exc})") from None
     except UnicodeDecodeError as exc:
         raise ValueError(f"JointState: frame_id is not UTF-8 ({exc})") from None
-    return frame_id, positions, velocities
+    return sec * 1_000_000_000 + nanosec, frame_id, positions, velocities, efforts
+
+
+def read_frame_id(data):
+    """Just the ``header.frame_id`` of serialized bytes of a message that starts with a ``std_msgs/Header``
+    (cheaper than :func:`read_joint_state` for a listener that only needs the tag)."""
+    order = _byte_order(data, "Header")
+    if len(data) < _HEADER + 12:
+        raise ValueError(f"Header: {len(data)} bytes, truncated")
+    length = struct.unpack_from(order + "I", data, _HEADER + 8)[0]
+    if length == 0 or _HEADER + 12 + length > len(data):
+        raise ValueError(f"Header: frame_id of {length} bytes does not fit in {len(data)} bytes")
+    try:
+        return bytes(data[_HEADER + 12:_HEADER + 11 + length]).decode()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"Header: frame_id is not UTF-8 ({exc})") from None

@@ -9,20 +9,24 @@ running.
 
 The Gibbs policy's toss for the state at ``step`` of ``episode`` is
 ``uniform01(key, episode, step, PURPOSE_ACTION)``, read from the state's tag,
-exactly as in the batch engine. A state without a tag (a foreign publisher)
-uses key 0, episode 0 and a local step counter. The final state of an
-episode gets no command. States and commands travel as CDR bytes
-(:mod:`.cdr`): rclpy's message objects would cost most of a lockstep step.
+exactly as in the batch engine, and the command (a ``JointState`` whose
+``effort[0]`` is the action or torque) carries the same tag, so the simulator
+applies it to that step only. A state without a tag (a foreign publisher)
+uses key 0, episode 0 and a local step counter and gets an untagged command.
+The final state of an episode gets no command. States that are not states of
+this benchmark (wrong lengths, non-finite values, a malformed tag) are
+dropped with a logged reason (:mod:`.inbound`). States and commands travel as
+CDR bytes (:mod:`.cdr`): rclpy's message objects would cost most of a
+lockstep step.
 """
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
 
 from .. import config, topics
 from ..problems import make_problem
-from . import cdr
+from . import cdr, inbound
 from .common import STREAM_QOS, declare_parameters, run_node
 
 
@@ -46,8 +50,11 @@ class ControllerNode(Node):
         # Compile (or load) the policy kernel now, not on the first state of an episode.
         self.problem.command(self.params, self.problem.plant.initial_state(0, 0), 0, 0, 0)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.command_pub = self.create_publisher(Float64, topics.COMMAND, STREAM_QOS)
-        self.create_subscription(JointState, topics.STATE, self._on_state, STREAM_QOS, raw=True)
+        self.command_pub = self.create_publisher(JointState, topics.COMMAND, STREAM_QOS)
+        self.command_encoder = cdr.JointStateEncoder([topics.COMMAND_JOINT[self.benchmark]])
+        self.drops = inbound.DropLog(self.get_logger())
+        self.create_subscription(JointState, topics.STATE, inbound.guarded(self.drops, topics.STATE, self._on_state),
+                                 STREAM_QOS, raw=True)
         self.untagged_step = 0
         self.get_logger().info(f"{self.benchmark} controller, {self.problem.n_parameters} policy parameters")
 
@@ -64,21 +71,18 @@ class ControllerNode(Node):
         return SetParametersResult(successful=True)
 
     def _on_state(self, serialized):
-        try:
-            frame_id, positions, velocities = cdr.read_joint_state(serialized)
-        except ValueError as exc:
-            self.get_logger().warning(f"ignoring a malformed state: {exc}")
-            return
-        tag = topics.parse_state_tag(frame_id)
-        if tag is None:
+        state = inbound.state(serialized, self.benchmark)
+        if state.tag is None:
             key, episode, step, final = 0, 0, self.untagged_step, False
             self.untagged_step += 1
+            frame_id = ""
         else:
-            key, episode, step, final = tag
+            key, episode, step, final = state.tag
+            frame_id = state.frame_id
         if final:
             return
-        state = topics.joints_to_state(positions, velocities)
-        self.command_pub.publish(cdr.float64(self.problem.command(self.params, state, key, episode, step)))
+        command = self.problem.command(self.params, state.values, key, episode, step)
+        self.command_pub.publish(self.command_encoder.encode(max(state.stamp_ns, 0), frame_id, efforts=(command,)))
 
 
 def main(argv=None):

@@ -3,22 +3,23 @@
 :class:`RosRollouts` has the core problem's ``rollout`` signature, but runs
 each episode through ROS: it swaps the policy into the controller
 (SetParameters on ``policy_parameters``), starts the seeded episode on the
-simulator's ``reset`` topic, lets the pair run in lockstep and scores the
-episode from the ``reward`` topic. Everything else (fitness, metric,
-parameter checks) is the core problem's, and :func:`make_ros_evaluator` wraps
-it in the core's :class:`~mcsps_ros.search.MonteCarloEvaluator`, so episodes
-are numbered, keyed and counted exactly as in the batch evaluator: the same
-run gives the same estimates through either.
+simulator's ``reset`` topic, lets the pair run in lockstep and takes the
+episode's step count and return from the simulator's ``end`` event.
+Everything else (fitness, metric, parameter checks) is the core problem's,
+and :func:`make_ros_evaluator` wraps it in the core's
+:class:`~mcsps_ros.search.MonteCarloEvaluator`, so episodes are numbered,
+keyed and counted exactly as in the batch evaluator: the same run gives the
+same estimates through either.
 
-If the episode makes no step (no reward arrives) for ``episode_timeout``
-seconds, :class:`RosEvaluationError` says which node is missing. An episode
-that has not made its first step after :data:`RESTART_AFTER` seconds is
-started again: right after discovery a reader can still drop what a writer it
-has not matched yet sends (the reset, the first state, the start event), and
-a seeded episode can be replayed exactly.
+One episode is the small state machine of :class:`EpisodeRun`. Each reset
+carries a request number that the simulator echoes in the episode's events,
+so an event of an earlier, abandoned start is never taken for the current
+one; commands carry the tag of the state they answer, so the simulator never
+applies a stale one. A seeded episode can therefore simply be started again
+whenever it is lost (a reset dropped right after discovery, another node
+resetting the simulator), and the result is the same.
 """
 
-import json
 import time
 
 import numpy as np
@@ -29,15 +30,84 @@ from std_msgs.msg import Float64, String, UInt64MultiArray
 from .. import topics
 from ..problems import Rollouts
 from ..search import MonteCarloEvaluator
-from . import cdr
+from . import cdr, inbound
 from .common import STREAM_QOS, policy_request, resolve, spin_until
 
 
-RESTART_AFTER = 1.0  # s without a first step before the reset is sent again (a healthy pair answers in ms)
+RESTART_AFTER = 1.0  # s without progress before the reset is sent again (a healthy pair steps in under 1 ms)
 
 
 class RosEvaluationError(RuntimeError):
     """An episode through ROS could not be run (a node is missing, refused the policy, or went silent)."""
+
+
+class EpisodeRun:
+    """One seeded episode through the pair, as a state machine a reader can follow::
+
+        WAITING --start event of this request--> RUNNING --end event of this request--> DONE
+           ^                                                  |
+           +---- restart: new request number, reset sent -----+   (from WAITING or RUNNING)
+
+    Restart when the simulator starts an episode nobody here asked for (someone
+    else reset it) or after :data:`RESTART_AFTER` seconds without progress (a
+    reset or the start event was lost). Progress is a step: a state of this
+    episode after step 0 (the simulator publishes start event and initial state
+    on its own, only a step needs the controller too), so restarts cannot keep
+    a dead pair alive: it fails after ``timeout`` seconds without a step. Start
+    events of this episode's earlier requests are late echoes of abandoned
+    starts: ignored.
+    """
+
+    WAITING, RUNNING, DONE = "waiting for the start", "running", "done"
+
+    def __init__(self, key, episode, first_request, send_reset, timeout, now):
+        self.key, self.episode = key, episode
+        self.first_request = self.request = first_request
+        self.send_reset = send_reset
+        self.timeout = timeout
+        self.phase = self.WAITING
+        self.end = None
+        self.restarts = 0
+        self.steps_seen = 0          # states of this episode after a step (for the error message)
+        self.progress_at = self.sent_at = now
+        self.send_reset(self.key, self.episode, self.request)
+
+    def _restart(self, now):
+        self.request += 1
+        self.phase = self.WAITING
+        self.restarts += 1
+        self.sent_at = now
+        self.send_reset(self.key, self.episode, self.request)
+
+    def on_event(self, event, now):
+        """A checked episode event from the simulator; returns True when it started this run (again)."""
+        ours = (event["key"], event["episode"]) == (self.key, self.episode)
+        request = event.get("request")
+        if event["event"] == "start":
+            if ours and request == self.request:
+                self.phase = self.RUNNING
+                return True
+            if not (ours and request is not None and self.first_request <= request < self.request):
+                if self.phase != self.DONE:
+                    self._restart(now)   # the simulator now plays something else: ask again at once
+        elif ours and request == self.request and self.phase == self.RUNNING:
+            self.phase, self.end, self.progress_at = self.DONE, event, now
+        return False
+
+    def on_state(self, tag, now):
+        if tag is not None and (tag[0], tag[1]) == (self.key, self.episode) and tag[2] > 0:
+            self.steps_seen += 1
+            self.progress_at = now
+
+    def tick(self, now):
+        """Time passes: restart after RESTART_AFTER without progress; True once ``timeout`` has passed."""
+        if self.phase == self.DONE:
+            return False
+        if now - self.progress_at > self.timeout:
+            return True
+        if now - max(self.progress_at, self.sent_at) > RESTART_AFTER:
+            self._restart(now)
+        return False
 
 
 class RosRollouts:
@@ -47,7 +117,7 @@ class RosRollouts:
     (and, for a single-process graph, the simulator and controller too).
     Topic names resolve in ``node``'s namespace; ``controller`` names the
     controller node (relative: in that namespace). ``record=True`` also
-    subscribes to the state, command and applied topics so that rollouts can
+    subscribes to the command, applied and reward topics so that rollouts can
     return the per-step arrays like ``problem.rollout(record=True)``.
     """
 
@@ -58,65 +128,75 @@ class RosRollouts:
         self.episode_timeout = float(episode_timeout)
         self.controller = resolve(node, controller)
         self.record = record
+        self.drops = inbound.DropLog(node.get_logger())
         self.reset_pub = node.create_publisher(UInt64MultiArray, topics.RESET, STREAM_QOS)
         self.param_client = node.create_client(SetParameters, f"{self.controller}/set_parameters")
-        # Rewards arrive serialized and are decoded once the episode is over: while it runs, the
-        # evaluator's process (often on the same cores as the pair) does as little as possible.
-        self._subs = [node.create_subscription(Float64, topics.REWARD, self._on_reward, STREAM_QOS, raw=True),
-                      node.create_subscription(String, topics.EPISODE, self._on_episode, STREAM_QOS)]
+
+        def subscribe(msg_type, name, callback):
+            return node.create_subscription(msg_type, name, inbound.guarded(self.drops, name, callback), STREAM_QOS,
+                                            raw=True)
+
+        # States arrive serialized and only their tag is read: while an episode runs, the evaluator's
+        # process (often on the same cores as the pair) does as little as possible.
+        self._subs = [subscribe(JointState, topics.STATE, self._on_state),
+                      subscribe(String, topics.EPISODE, self._on_episode)]
         if record:
-            self._subs += [node.create_subscription(JointState, topics.STATE, self._on_state, STREAM_QOS),
-                           node.create_subscription(Float64, topics.COMMAND, self._on_command, STREAM_QOS),
-                           node.create_subscription(Float64, topics.APPLIED, self._on_applied, STREAM_QOS)]
-        self._loaded = None       # parameters the controller holds (as far as we set them)
+            self._subs += [subscribe(JointState, topics.COMMAND, self._on_command),
+                           subscribe(Float64, topics.APPLIED, self._on_applied),
+                           subscribe(Float64, topics.REWARD, self._on_reward)]
+        self._loaded = None          # parameters the controller holds (as far as we set them)
         self.wrong_benchmark = None  # what the simulator says it simulates, if not our problem
-        self.restarts = 0         # episodes started again because their first step never came
-        self.last_step = time.monotonic()  # when the last reward (or the episode's first reset) came
-        self._clear(None)
+        self.restarts = 0            # episodes started again (lost resets, other nodes' resets)
+        self.next_request = 1        # request numbers of resets, never reused
+        self.run = None              # the EpisodeRun in progress
+        self._collected = None       # record=True: per-step values of the current start
 
     def __getattr__(self, name):
         # Fitness, metric, noisy, n_parameters, check_parameters...: the core problem's.
         return getattr(self.problem, name)
 
-    # -- callbacks: collect one episode ----------------------------------------------------
-    # Per-step messages count only after the episode's start event: the simulator sends that first, so
-    # whatever an abandoned earlier start of the same episode still had in flight is left out.
-    def _clear(self, seed):
-        self.seed = seed
-        self.started = False
-        self.end = None
-        self.rewards, self.states, self.commands, self.applied = [], [], [], []
+    # -- callbacks: everything from the wire is checked by inbound first -----------------------------
+    def _on_episode(self, serialized):
+        event = inbound.episode_event(inbound.message(serialized, String).data, self.problem.max_steps)
+        run = self.run
+        if run is None:
+            return
+        if (event["key"], event["episode"], event.get("request")) == (run.key, run.episode, run.request) \
+                and event["benchmark"] != self.problem.name:
+            self.wrong_benchmark = event["benchmark"]
+            return
+        if run.on_event(event, time.monotonic()) and self.record:
+            self._collected = {"states": {}, "commands": {}, "applied": [], "rewards": []}
+
+    def _on_state(self, serialized):
+        if self.run is None:
+            return
+        if self.record:
+            state = inbound.state(serialized, self.problem.name)
+            tag = state.tag
+            if self._collected is not None and tag is not None and tag[:2] == (self.run.key, self.run.episode):
+                self._collected["states"][tag[2]] = state.values
+        else:
+            try:
+                tag = topics.parse_state_tag(cdr.read_frame_id(serialized))
+            except ValueError as exc:
+                raise inbound.Rejected(str(exc)) from None
+        self.run.on_state(tag, time.monotonic())
+
+    def _on_command(self, serialized):
+        command = inbound.command(serialized, self.problem.plant)
+        if self._collected is not None and command.tag is not None and command.tag[:2] == (self.run.key,
+                                                                                              self.run.episode):
+            self._collected["commands"][command.tag[2]] = command.value
+
+    def _on_applied(self, serialized):
+        if self._collected is not None and self.run.phase == EpisodeRun.RUNNING:
+            self._collected["applied"].append(inbound.float64(serialized, "applied force/torque"))
 
     def _on_reward(self, serialized):
-        if self.started:
-            self.last_step = time.monotonic()
-            self.rewards.append(serialized)
+        if self._collected is not None and self.run.phase == EpisodeRun.RUNNING:
+            self._collected["rewards"].append(inbound.float64(serialized, "reward"))
 
-    def _on_command(self, msg):
-        if self.started:
-            self.commands.append(msg.data)
-
-    def _on_applied(self, msg):
-        if self.started:
-            self.applied.append(msg.data)
-
-    def _on_state(self, msg):
-        tag = topics.parse_state_tag(msg.header.frame_id)
-        if self.started and tag is not None and tag[:2] == self.seed:
-            self.states.append(topics.joints_to_state(msg.position, msg.velocity))
-
-    def _on_episode(self, msg):
-        event = json.loads(msg.data)
-        if (event.get("key"), event.get("episode")) != self.seed:
-            return
-        if event.get("benchmark") != self.problem.name:
-            self.wrong_benchmark = event.get("benchmark")
-        if event.get("event") == "start":
-            self.started = True
-        elif event.get("event") == "end" and self.started:
-            self.end = event
-
-    # -- the loop ----------------------------------------------------------------------------
     def _missing(self):
         """Which node of the pair the graph no longer shows (for error messages)."""
         gone = []
@@ -165,56 +245,49 @@ class RosRollouts:
             raise RosEvaluationError(f"controller {self.controller} refused the policy: {result.reason}")
         self._loaded = np.array(params, dtype=np.float64)
 
-    def _episode_complete(self):
-        if self.end is None or len(self.rewards) < self.end["steps"]:
+    def _send_reset(self, key, episode, request):
+        self.reset_pub.publish(UInt64MultiArray(data=[key, episode, request]))
+
+    def _complete(self):
+        """The episode has ended and, when recording, every per-step value of it has arrived."""
+        run = self.run
+        if run.phase != EpisodeRun.DONE:
             return False
-        steps = self.end["steps"]
-        return not self.record or (len(self.states) >= steps + 1 and len(self.applied) >= steps
-                                   and len(self.commands) >= steps)
+        if not self.record:
+            return True
+        steps, c = run.end["steps"], self._collected
+        return (len(c["states"]) >= steps + 1 and len(c["commands"]) >= steps and len(c["applied"]) >= steps
+                and len(c["rewards"]) >= steps)
 
     def run_episode(self, key, episode):
-        """Run one seeded episode with the loaded policy; returns ``(total, steps)``.
-
-        Rewards on the reward topic are summed (the episode's ``end`` event
-        gives its step count, and its total cross-checks the sum).
-        """
-        seed = (int(key), int(episode))
-        self._clear(seed)
-        self.last_step = sent = time.monotonic()  # restarts below do not move the stall clock
-        resets = 1
-        self.reset_pub.publish(UInt64MultiArray(data=list(seed)))
-        while not self._episode_complete():
-            self.executor.spin_once(timeout_sec=0.05)
-            if self.wrong_benchmark is not None:
-                raise RosEvaluationError(f"the simulator runs {self.wrong_benchmark!r}, the optimizer optimises "
-                                         f"{self.problem.name!r}: give both the same benchmark")
-            now = time.monotonic()
-            silent = now - self.last_step
-            if silent > self.episode_timeout:
-                ended = ("" if self.end is None else
-                         f"the simulator ended it after {self.end['steps']} steps but only {len(self.rewards)} "
-                         f"rewards arrived; ")
-                raise RosEvaluationError(
-                    f"episode {episode} (key {key}) stalled at step {len(self.rewards)}: no step for "
-                    f"{silent:.1f} s ({resets} reset(s) sent); {ended}{self._missing()}")
-            if not self.rewards and now - sent > RESTART_AFTER:
-                self.node.get_logger().warning(f"episode {episode} (key {key}): no first step after "
-                                               f"{RESTART_AFTER:.1f} s, sending its reset again")
-                self._clear(seed)
-                sent = now
-                resets += 1
-                self.restarts += 1
-                self.reset_pub.publish(UInt64MultiArray(data=list(seed)))
+        """Run one seeded episode with the loaded policy; returns ``(total, steps)`` from its end event."""
+        self._collected = None
+        self.run = run = EpisodeRun(int(key), int(episode), self.next_request, self._send_reset,
+                                    self.episode_timeout, time.monotonic())
         try:
-            self.rewards = [cdr.read_float64(b) for b in self.rewards[:self.end["steps"]]]
-        except ValueError as exc:
-            raise RosEvaluationError(f"episode {episode}: a message on the reward topic is not a Float64 "
-                                     f"({exc})") from None
-        total = float(sum(self.rewards))
-        if abs(total - self.end["return"]) > 1e-9 * max(1.0, abs(total)):
-            raise RosEvaluationError(f"episode {episode}: rewards sum to {total}, the simulator says "
-                                     f"{self.end['return']}")
-        return total, int(self.end["steps"])
+            while not self._complete():
+                self.executor.spin_once(timeout_sec=0.05)
+                if self.wrong_benchmark is not None:
+                    raise RosEvaluationError(f"the simulator runs {self.wrong_benchmark!r}, the optimizer optimises "
+                                             f"{self.problem.name!r}: give both the same benchmark")
+                if run.tick(time.monotonic()):
+                    raise RosEvaluationError(
+                        f"episode {episode} (key {key}) stalled ({run.phase}, {run.steps_seen} states seen): no "
+                        f"progress for {self.episode_timeout:.1f} s ({run.restarts + 1} reset(s) sent); "
+                        f"{self._missing()}")
+        finally:
+            self.next_request = run.request + 1
+            self.restarts += run.restarts
+        if run.restarts:
+            self.node.get_logger().warning(f"episode {episode} (key {key}) was started {run.restarts + 1} times "
+                                           f"(a reset or start event was lost, or another node reset the simulator)")
+        steps, total = int(run.end["steps"]), float(run.end["return"])
+        if self.record:
+            rewards = self._collected["rewards"][:steps]
+            if abs(sum(rewards) - total) > 1e-9 * max(1.0, abs(total)):
+                raise RosEvaluationError(f"episode {episode}: rewards sum to {sum(rewards)}, the simulator says "
+                                         f"{total}")
+        return total, steps
 
     def rollout(self, params, episodes, key, record=False):
         """As ``problem.rollout``: episode ``episodes[p, m]`` with policy ``params[p]``, through ROS."""
@@ -232,10 +305,11 @@ class RosRollouts:
             for m, episode in enumerate(episodes[p]):
                 totals[p, m], steps[p, m] = self.run_episode(key, episode)
                 if record:
-                    t = steps[p, m]
-                    for array, values, n in zip(per_step, (self.states, self.commands, self.applied,
-                                                           self.rewards), (t + 1, t, t, t)):
-                        array[p, m, :n] = np.asarray(values[:n])
+                    t, c = steps[p, m], self._collected
+                    per_step[0][p, m, :t + 1] = [c["states"][i] for i in range(t + 1)]
+                    per_step[1][p, m, :t] = [c["commands"][i] for i in range(t)]
+                    per_step[2][p, m, :t] = c["applied"][:t]
+                    per_step[3][p, m, :t] = c["rewards"][:t]
         if record:
             return Rollouts(totals, steps, *per_step)
         return Rollouts(totals, steps)

@@ -6,27 +6,33 @@ Modes (parameter ``mode``):
   steps the plant with the last command received, like a real plant; episodes
   follow one another from ``first_episode`` under rollout ``key``.
 * ``lockstep``: nothing moves until a seeded episode is requested on the
-  ``reset`` topic; then every command advances the plant by exactly one step
-  and ``/clock`` advances by dt, so the graph can run on simulated time.
+  ``reset`` topic; then every command that answers the current state (its
+  ``frame_id`` carries that state's tag) advances the plant by exactly one
+  step and ``/clock`` advances by dt, so the graph can run on simulated time.
+  Any other command (untagged, stale, for another episode) is dropped and
+  counted in the episode's end event.
 
 The physics is the core's (``problem.plant.step``); this node only carries
 messages (the per-step ones as CDR bytes, :mod:`.cdr`: much cheaper than
 rclpy's message objects). Every state says which ``(key, episode, step)`` it
 is in its ``header.frame_id`` (:func:`mcsps_ros.topics.state_tag`), which is
 what lets the controller draw the same action toss as the batch engine.
+Everything read from the wire goes through :mod:`.inbound` first.
+
+Recording (``record_path``): each step and event is written to the file
+before it is published, so whatever a subscriber has seen is in the file.
 """
 
 import json
-import math
 
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String, UInt64MultiArray
 
-from .. import config, topics
+from .. import topics
 from ..problems import make_problem
-from . import cdr
+from . import cdr, inbound
 from .common import CLOCK_QOS, STREAM_QOS, declare_parameters, run_node
 
 
@@ -52,14 +58,19 @@ class SimulatorNode(Node):
         self.applied_pub = self.create_publisher(Float64, topics.APPLIED, STREAM_QOS)
         self.episode_pub = self.create_publisher(String, topics.EPISODE, STREAM_QOS)
         self.clock_pub = self.create_publisher(Clock, topics.CLOCK, CLOCK_QOS) if self.lockstep else None
-        self.create_subscription(Float64, topics.COMMAND, self._on_command, STREAM_QOS, raw=True)
-        self.create_subscription(UInt64MultiArray, topics.RESET, self._on_reset, STREAM_QOS)
+        self.drops = inbound.DropLog(self.get_logger())
+        self.create_subscription(JointState, topics.COMMAND,
+                                 inbound.guarded(self.drops, topics.COMMAND, self._on_command), STREAM_QOS, raw=True)
+        self.create_subscription(UInt64MultiArray, topics.RESET,
+                                 inbound.guarded(self.drops, topics.RESET, self._on_reset), STREAM_QOS, raw=True)
 
         self.recorder = self._open_recorder(p["record_path"])
         self.sim_ns = 0           # simulated time since start (lockstep: advanced by dt per step)
         self.running = False      # an episode is in progress
         self.command = 0.0        # realtime: the command held until the next one arrives
         self.key = self.episode = self.step_index = 0
+        self.request = None       # the reset's request number, echoed in the episode's events
+        self.commands_dropped = 0  # in the current episode: commands that answered no waiting state
         self.state = None
         self.total = 0.0
         if not self.lockstep:
@@ -68,9 +79,10 @@ class SimulatorNode(Node):
         self.get_logger().info(f"{self.benchmark} simulator in {p['mode']} mode, dt {self.plant.dt} s")
 
     # -- episodes -------------------------------------------------------------
-    def start_episode(self, key, episode):
+    def start_episode(self, key, episode, request=None):
         """Start episode ``episode`` of rollout ``key`` (any episode in progress is abandoned)."""
         self.key, self.episode, self.step_index, self.total = int(key), int(episode), 0, 0.0
+        self.request, self.commands_dropped = request, 0
         self.state = self.plant.initial_state(self.key, self.episode)
         self.running = True
         self._publish_event("start", state=[float(v) for v in self.state])
@@ -81,12 +93,16 @@ class SimulatorNode(Node):
         before, before_ns = self.state, self.sim_ns
         self.state, reward, done, applied = self.plant.step(self.state, command, self.key, self.episode,
                                                             self.step_index)
-        if self.recorder is not None:
-            self.recorder.write_step(before_ns, before, command, applied, reward)
         self.step_index += 1
         self.total += reward
         self.sim_ns += self.dt_ns
         final = done or self.step_index >= self.problem.max_steps
+        if self.recorder is not None:
+            self.recorder.write_step(before_ns, before, command, applied, reward,
+                                     topics.state_tag(self.key, self.episode, self.step_index - 1))
+            if final:
+                self.recorder.write_step(self.sim_ns, self.state,
+                                         tag=topics.state_tag(self.key, self.episode, self.step_index, True))
         # The state first: it is the controller's cue, the rest is off the round trip's critical path.
         self._publish_state(final)
         if self.clock_pub is not None:
@@ -95,9 +111,8 @@ class SimulatorNode(Node):
         self.reward_pub.publish(cdr.float64(reward))
         if final:
             self.running = False
-            if self.recorder is not None:
-                self.recorder.write_step(self.sim_ns, self.state)
-            self._publish_event("end", steps=self.step_index, terminated=bool(done), **{"return": self.total})
+            self._publish_event("end", steps=self.step_index, terminated=bool(done),
+                                commands_dropped=self.commands_dropped, **{"return": self.total})
 
     # -- ROS side ---------------------------------------------------------------
     def _publish_state(self, final):
@@ -108,31 +123,29 @@ class SimulatorNode(Node):
 
     def _publish_event(self, event, **fields):
         body = {"event": event, "benchmark": self.benchmark, "key": self.key, "episode": self.episode, **fields}
-        self.episode_pub.publish(String(data=json.dumps(body)))
+        if self.request is not None:
+            body["request"] = self.request
         if self.recorder is not None:
             self.recorder.write_episode_event(self.sim_ns, body)
+        self.episode_pub.publish(String(data=json.dumps(body)))
 
     def _on_command(self, serialized):
-        try:
-            command = cdr.read_float64(serialized)
-        except ValueError as exc:
-            self.get_logger().warning(f"ignoring a command that is not a Float64: {exc}")
-            return
-        if not math.isfinite(command):
-            self.get_logger().warning(f"ignoring non-finite command {command}")
-            return
+        command = inbound.command(serialized, self.plant)
         if not self.lockstep:
-            self.command = command
-        elif self.running:
-            self._advance(command)
-        # Lockstep between episodes: no state is waiting for this command, so it is dropped.
-
-    def _on_reset(self, msg):
-        if len(msg.data) != 2 or msg.data[0] > config.INT64_MAX or msg.data[1] > config.INT64_MAX:
-            # The counter-based generator takes 63-bit keys and episode indices.
-            self.get_logger().error(f"reset needs data = [key, episode], both below 2**63, got {list(msg.data)}")
+            self.command = command.value  # a real plant holds whatever it was told last
             return
-        self.start_episode(msg.data[0], msg.data[1])
+        waiting = (self.key, self.episode, self.step_index) if self.running else None
+        if command.tag is None or command.tag != waiting:
+            # Stale (an abandoned start of this episode, an earlier episode) or foreign: applying it
+            # would shift the episode by a step, so only the answer to the waiting state counts.
+            self.commands_dropped += self.running
+            raise inbound.Rejected(f"lockstep applies only the command that answers the waiting state "
+                                   f"{'none' if waiting is None else topics.state_tag(*waiting)}, this one "
+                                   f"answers {'no state' if command.tag is None else topics.state_tag(*command.tag)}")
+        self._advance(command.value)
+
+    def _on_reset(self, serialized):
+        self.start_episode(*inbound.reset(inbound.message(serialized, UInt64MultiArray).data))
 
     def _tick(self):
         if self.running:
