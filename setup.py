@@ -26,7 +26,7 @@ setup(
         "ros": ["ros-jazzy-rclpy", "ros-jazzy-common-interfaces", "ros-jazzy-rmw-fastrtps-cpp",
                 "mcap>=1.1", "mcap-ros2-support>=0.5"],
         "plots": ["matplotlib>=3.7"],
-        "test": ["pytest>=7", "psutil>=5", "rosbags>=0.9", "matplotlib>=3.7", "mcap>=1.1",
+        "test": ["pytest>=7", "psutil>=5", "hypothesis>=6", "rosbags>=0.9", "matplotlib>=3.7", "mcap>=1.1",
                  "mcap-ros2-support>=0.5"],
     },
     zip_safe=True,

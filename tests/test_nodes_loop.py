@@ -1,5 +1,6 @@
 """The simulator/controller loop as separate processes: lockstep equals the batch engine; realtime keeps dt."""
 
+import json
 import signal
 import time
 
@@ -8,8 +9,10 @@ import pytest
 from rosgraph_msgs.msg import Clock
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 
 from mcsps_ros import topics
+from mcsps_ros.nodes import inbound
 from mcsps_ros.nodes.controller import ControllerNode
 from mcsps_ros.nodes.ros_evaluator import RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode
@@ -240,6 +243,101 @@ def test_an_episode_whose_first_step_never_comes_is_started_again(ros, simulator
         probe.close()
         for node in nodes:
             ros.drop(node)
+
+
+class SimulatorStallingItsFirstRun(SimulatorNode):
+    """Its first run goes unannounced (start event lost) and stalls at step 50 with that step's command held
+    back; when the evaluator starts the episode again, the held command arrives late, as an abandoned run's
+    in-flight command does."""
+
+    runs = 0
+    held = []
+
+    def start_episode(self, key, episode, request=None):
+        self.runs += 1
+        super().start_episode(key, episode, request)
+        if self.runs == 2:
+            late = inbound.guarded(self.drops, topics.COMMAND, self._on_command)
+            for serialized in self.held:
+                late(serialized)
+
+    def _publish_event(self, event, **fields):
+        if self.runs > 1 or event != "start":
+            super()._publish_event(event, **fields)
+
+    def _on_command(self, serialized):
+        if self.runs == 1 and self.step_index >= 50:
+            self.held.append(serialized)
+            return
+        super()._on_command(serialized)
+
+
+def test_a_restart_while_the_abandoned_run_is_going_gives_the_batch_episode(ros):
+    ns = unique_namespace()
+    problem = make_problem("pendulum")
+    params = policy(problem)
+    episodes = np.array([[int(np.argmax(problem.rollout(params[None, :], np.arange(40)[None, :], KEY).steps[0]))]])
+    want = problem.rollout(params[None, :], episodes, KEY, record=True)
+    assert want.steps[0, 0] > 60  # the stall at step 50 is inside the episode
+    simulator = SimulatorStallingItsFirstRun(namespace=ns, context=ros.context,
+                                             parameter_overrides=[Parameter("mode", value="lockstep")])
+    nodes = [simulator, ControllerNode(namespace=ns, context=ros.context)]
+    for node in nodes:
+        ros.executor.add_node(node)
+    probe = Probe(ros, ns, {topics.EPISODE: String})
+    try:
+        rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0, record=True)
+        rollouts.wait_ready(TIMEOUT)
+        got = rollouts.rollout(params[None, :], episodes, KEY, record=True)
+        assert rollouts.restarts == 1 and len(simulator.held) == 1
+        # The late command answered step 50 of the abandoned run: refused, and counted in the end event.
+        assert simulator.drops.dropped == {topics.COMMAND: 1}
+        assert probe.wait(lambda: any('"end"' in m.data for m in probe.messages[topics.EPISODE]), TIMEOUT)
+        ends = [json.loads(m.data) for m in probe.messages[topics.EPISODE] if '"end"' in m.data]
+        assert [e["commands_dropped"] for e in ends] == [1]
+        np.testing.assert_array_equal(got.steps, want.steps)
+        np.testing.assert_array_equal(got.totals, want.totals)
+        for name in ("states", "commands", "applied", "rewards"):
+            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=1e-12, err_msg=name)
+    finally:
+        probe.close()
+        for node in nodes:
+            ros.drop(node)
+
+
+def test_lockstep_pairs_side_by_side_keep_their_own_simulated_time(ros, tmp_path):
+    # /clock is global by convention; each pair remaps it into its namespace, as msg_docs/simulator.md says.
+    pairs = {}
+    for benchmark in ("acrobot", "pendulum"):
+        ns = unique_namespace()
+        remap = ["-p", f"benchmark:={benchmark}", "-r", f"/clock:={ns}/clock"]
+        pairs[ns] = (make_problem(benchmark), [start_node("simulator", ns, "-p", "mode:=lockstep", *remap,
+                                                          log_dir=str(tmp_path)),
+                                               start_node("controller", ns, *remap, log_dir=str(tmp_path))])
+    probes, loops = [], []
+    try:
+        for ns, (problem, _) in pairs.items():
+            probe = Probe(ros, ns, {f"{ns}/clock": Clock})
+            probes.append(probe)
+            loops.append((problem, probe, RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0)))
+        for _, _, rollouts in loops:
+            rollouts.wait_ready(TIMEOUT)
+        # Interleaved episodes: both simulators advance their time while the other one does.
+        for episode in range(3):
+            for problem, _, rollouts in loops:
+                rollouts.rollout(np.zeros((1, problem.n_parameters)), np.array([[episode]]), KEY)
+        for (problem, probe, _), ns in zip(loops, pairs):
+            clocks = probe.messages[f"{ns}/clock"]
+            assert probe.wait(lambda: len(clocks) > 10, 5.0)
+            times = [m.clock.sec * 10 ** 9 + m.clock.nanosec for m in clocks]
+            dt_ns = round(problem.plant.dt * 1e9)
+            assert all(b > a for a, b in zip(times, times[1:])), ns  # one simulator's time, never another's
+            assert all(t % dt_ns == 0 for t in times)
+    finally:
+        for probe in probes:
+            probe.close()
+        codes = stop(*(p for _, procs in pairs.values() for p in procs))
+    assert codes == [0, 0, 0, 0]
 
 
 def test_pairs_side_by_side_in_their_own_namespaces(ros, tmp_path):

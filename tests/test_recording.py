@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from mcsps_ros import __version__
+from mcsps_ros import topics as topics_module
 from mcsps_ros.problems import make_problem
 from mcsps_ros.recording import (DEFINITIONS, FORMAT, McapRecorder, RecordingError, read_recording,
                                  record_best_policy)
@@ -87,7 +88,7 @@ def test_rosbags_reads_the_same_with_the_jazzy_types(recorded):
         for connection, t_ns, raw in reader.messages():
             topics.setdefault(connection.topic, []).append((t_ns, jazzy.deserialize_cdr(raw, connection.msgtype)))
     assert types == {"/clock": "rosgraph_msgs/msg/Clock", "/robot1/state": "sensor_msgs/msg/JointState",
-                     "/robot1/command": "std_msgs/msg/Float64", "/robot1/applied": "std_msgs/msg/Float64",
+                     "/robot1/command": "sensor_msgs/msg/JointState", "/robot1/applied": "std_msgs/msg/Float64",
                      "/robot1/reward": "std_msgs/msg/Float64", "/robot1/episode": "std_msgs/msg/String",
                      "/robot1/best_policy": "std_msgs/msg/Float64MultiArray"}
     assert qos["/robot1/best_policy"].durability.name == "TRANSIENT_LOCAL"
@@ -97,7 +98,15 @@ def test_rosbags_reads_the_same_with_the_jazzy_types(recorded):
     assert np.array_equal(policy.data, params)
     states = np.array([np.concatenate([m.position, m.velocity]) for _, m in topics["/robot1/state"]])
     assert np.array_equal(states, np.concatenate([e[0] for e in expected]))
-    for name, column in (("command", 1), ("applied", 2), ("reward", 3)):
+    commands = [m for _, m in topics["/robot1/command"]]
+    assert np.array_equal([m.effort[0] for m in commands], np.concatenate([e[1] for e in expected]))
+    assert all(len(m.effort) == 1 for m in commands)
+    # States carry their tags and each command the tag of the state it answers, as live.
+    tags = [m.header.frame_id for _, m in topics["/robot1/state"]]
+    assert tags == [topics_module.state_tag(KEY, i, t, final=t == len(e[1]))
+                    for i, e in enumerate(expected) for t in range(len(e[1]) + 1)]
+    assert [m.header.frame_id for m in commands] == [tag for tag in tags if not tag.endswith(":final")]
+    for name, column in (("applied", 2), ("reward", 3)):
         got = np.array([m.data for _, m in topics[f"/robot1/{name}"]])
         assert np.array_equal(got, np.concatenate([e[column] for e in expected])), name
     # Header stamps and /clock carry the log time (simulated ns).
