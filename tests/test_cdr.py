@@ -43,7 +43,8 @@ def test_read_joint_state_reads_rclpy_bytes(names, frame_id):
     # Efforts and odd name lengths too: the reader must skip what the simulator never sends.
     data = serialize_message(joint_state(frame_id, names, positions, velocities, efforts=values(names, 9.0)))
     efforts = tuple(values(names, 9.0))
-    assert cdr.read_joint_state(data) == (1_500_000_007, frame_id, tuple(positions), tuple(velocities), efforts)
+    assert cdr.read_joint_state(data) == (1_500_000_007, frame_id, names, tuple(positions), tuple(velocities),
+                                          efforts)
     assert cdr.read_frame_id(data) == frame_id
 
 
@@ -55,7 +56,7 @@ def test_any_array_lengths_encode_as_rclpy_reads_them(frame_id, lengths):
     arrays = [[(k + 1) * 0.5 + i for i in range(n)] for k, n in enumerate(lengths)]
     data = cdr.JointStateEncoder(names).encode(42, frame_id, *arrays)
     assert deserialize_message(data, JointState) == joint_state(frame_id, names, arrays[0], arrays[1], 42, arrays[2])
-    assert cdr.read_joint_state(data) == (42, frame_id, *map(tuple, arrays))
+    assert cdr.read_joint_state(data) == (42, frame_id, names, *map(tuple, arrays))
 
 
 def test_float64_and_clock_round_trip():
@@ -73,7 +74,7 @@ def test_big_endian_messages_are_read():
     payload = (struct.pack(">iII", 1, 2, 2) + b"f\0" + b"\0\0" + struct.pack(">II", 1, 2) + b"j\0" + b"\0\0"
                + struct.pack(">Id", 1, 0.5) + struct.pack(">I", 1) + b"\0" * 4 + struct.pack(">d", -0.5)
                + struct.pack(">I", 0))
-    assert cdr.read_joint_state(b"\x00\x00\x00\x00" + payload) == (1_000_000_002, "f", (0.5,), (-0.5,), ())
+    assert cdr.read_joint_state(b"\x00\x00\x00\x00" + payload) == (1_000_000_002, "f", ("j",), (0.5,), (-0.5,), ())
 
 
 def test_every_truncation_and_foreign_encoding_is_a_value_error():

@@ -48,7 +48,7 @@ JOINT_STATES = st.builds(
 RESETS = st.builds(lambda data: UInt64MultiArray(data=data), st.lists(st.integers(0, 2 ** 64 - 1), max_size=4))
 EVENT_FIELDS = st.fixed_dictionaries(
     {"event": st.sampled_from(["start", "end", "pause"]),
-     "benchmark": st.sampled_from(["pendulum", "acrobot", ""]),
+     "benchmark": st.sampled_from(["pendulum", "acrobot", ""]), "mode": st.sampled_from(["lockstep", "realtime"]),
      "key": st.integers(-1, 2 ** 64), "episode": st.integers(-1, 2 ** 64)},
     optional={"request": st.integers(-1, 2 ** 64), "steps": st.integers(-1, 4000), "return": FLOATS,
               "terminated": st.booleans(), "state": st.lists(FLOATS, max_size=4)})

@@ -63,6 +63,15 @@ def test_states_that_are_not_states_of_the_benchmark_are_refused(data, benchmark
         inbound.state(data, benchmark)
 
 
+def test_joint_names_given_must_be_the_benchmarks():
+    assert inbound.state(joint_state("", [0.0], [0.0], names=["pole"]), "pendulum").values == [0.0, 0.0]
+    with pytest.raises(inbound.Rejected, match=r"joints \['car'\] is not for this node's benchmark \(joints \['pole'\]"):
+        inbound.state(joint_state("", [0.0], [0.0], names=["car"]), "pendulum")
+    assert inbound.command(joint_state(efforts=[0.5], names=["elbow"]), PLANTS["acrobot"]).value == 0.5
+    with pytest.raises(inbound.Rejected, match=r"a command of joints \['pole'\]"):
+        inbound.command(joint_state(efforts=[1.0], names=["pole"]), PLANTS["mountain_car"])
+
+
 def test_commands_carry_the_tag_of_the_state_they_answer():
     data = cdr.JointStateEncoder(["pole"]).encode(5, "mcsps:1:2:3", efforts=(-1.0,))
     assert inbound.command(data, PLANTS["pendulum"]) == inbound.Command(5, (1, 2, 3), -1.0)
@@ -99,23 +108,23 @@ def test_resets():
             inbound.reset(data)
 
 
-END = {"event": "end", "benchmark": "pendulum", "key": 1, "episode": 2, "steps": 30, "return": -1.0,
+END = {"event": "end", "benchmark": "pendulum", "mode": "lockstep", "key": 1, "episode": 2, "steps": 30, "return": -1.0,
        "terminated": True, "request": 4}
 
 
 def test_episode_events_are_checked_field_by_field():
     assert inbound.episode_event(json.dumps(END), 3000) == END
-    start = {"event": "start", "benchmark": "acrobot", "key": 0, "episode": 0, "state": [1, 2, 3, 4]}
+    start = {"event": "start", "benchmark": "acrobot", "mode": "realtime", "key": 0, "episode": 0, "state": [1, 2, 3, 4]}
     assert inbound.episode_event(json.dumps(start), 2000) == start
     bad = [("not json", "not JSON"), ("[1, 2]", "JSON object"), ("{}", "'event'"), ("null", "JSON object"),
            ("[" * 100000, "too long"), ('"' + "x" * 70000 + '"', "too long")]
-    for field, value, reason in (("event", "middle", "'event'"), ("benchmark", 3, "'benchmark'"),
+    for field, value, reason in (("event", "middle", "'event'"), ("benchmark", 3, "'benchmark'"), ("mode", None, "'mode'"),
                                  ("key", -1, "'key'"), ("key", 2 ** 63, "'key'"), ("episode", "2", "'episode'"),
                                  ("steps", 0, "'steps'"), ("steps", 3001, "'steps'"), ("steps", True, "'steps'"),
                                  ("return", float("nan"), "'return'"), ("return", "x", "'return'"),
                                  ("terminated", 1, "'terminated'"), ("request", -3, "'request'")):
         bad.append((json.dumps({**END, field: value}), reason))
-    bad.append(('{"event": "end", "benchmark": "pendulum", "key": 1, "episode": 2}', "'steps'"))
+    bad.append(('{"event": "end", "benchmark": "pendulum", "mode": "lockstep", "key": 1, "episode": 2}', "'steps'"))
     for text, reason in bad:
         with pytest.raises(inbound.Rejected, match=reason):
             inbound.episode_event(text, 3000)

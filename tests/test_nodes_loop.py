@@ -111,6 +111,23 @@ def test_realtime_mode_publishes_at_dt(ros, tmp_path):
     assert code == 0
 
 
+def test_a_realtime_pair_of_two_benchmarks_says_so(tmp_path):
+    # The car simulator's states name the joint `car`, the pendulum controller's commands `pole`: each
+    # node refuses the other's messages and says why, instead of driving the wrong plant silently.
+    ns = unique_namespace()
+    sim = start_node("simulator", ns, "-p", "benchmark:=mountain_car", "-p", "speed:=10.0", log_dir=str(tmp_path))
+    ctl = start_node("controller", ns, "-p", "benchmark:=pendulum", log_dir=str(tmp_path))
+    says = "a state of joints ['car'] is not for this node's benchmark (joints ['pole'])"
+    try:
+        deadline = time.monotonic() + TIMEOUT
+        while says not in output(ctl)[1]:
+            assert time.monotonic() < deadline and ctl.poll() is None, output(ctl)
+            time.sleep(0.1)  # polling a log file: the wait ends on the event, the deadline only bounds it
+    finally:
+        codes = stop(sim, ctl)
+    assert codes == [0, 0]
+
+
 def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path):
     from mcsps_ros.recording import read_recording
 

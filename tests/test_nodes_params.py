@@ -56,6 +56,11 @@ def test_controller_refuses_bad_swaps_and_keeps_the_old_policy(ros, tmp_path):
         wrong_type = call(ros, setter, set_request("fast", Parameter.Type.STRING)).results[0]
         assert not wrong_type.successful
 
+        # Both outcomes are logged by the controller.
+        assert probe.wait(lambda: "policy swapped (1 swaps so far)" in output(proc)[1]
+                          and "policy swap refused, the old policy keeps running" in output(proc)[1]
+                          and "expects 30 parameters" in output(proc)[1], TIMEOUT), output(proc)
+
         request = GetParameters.Request(names=[topics.POLICY_PARAMETER])
         held = np.array(call(ros, getter, request).values[0].double_array_value)
         np.testing.assert_array_equal(held, good)

@@ -145,16 +145,18 @@ def test_optimizer_with_no_arguments_runs_the_paper_protocol(tmp_path):
     assert took < 45, took
 
 
-@pytest.mark.parametrize("simulated, controlled, says", [
-    ("mountain_car", "mountain_car", "controller {ns}/controller controls 'mountain_car', the optimizer optimises "
-                                     "'pendulum'"),
-    ("mountain_car", "pendulum", "the simulator runs 'mountain_car', the optimizer optimises 'pendulum'"),
+@pytest.mark.parametrize("simulated, mode, controlled, says", [
+    ("mountain_car", "lockstep", "mountain_car", "controller {ns}/controller controls 'mountain_car', the optimizer "
+                                                 "optimises 'pendulum'"),
+    ("mountain_car", "lockstep", "pendulum", "the simulator runs 'mountain_car', the optimizer optimises 'pendulum'"),
+    # A realtime simulator would play the episode at wall-clock speed, holding commands: refused, not slow.
+    ("pendulum", "realtime", "pendulum", "the simulator runs in 'realtime' mode; the ros evaluator needs"),
 ])
-def test_a_pair_for_another_benchmark_is_refused(tmp_path, simulated, controlled, says):
+def test_a_pair_that_cannot_serve_the_evaluator_is_refused(tmp_path, simulated, mode, controlled, says):
     # Pendulum and mountain car policies have the same size: only the benchmark names tell them apart.
     ns = unique_namespace()
     logs = str(tmp_path)
-    pair = [start_node("simulator", ns, "-p", "mode:=lockstep", "-p", f"benchmark:={simulated}", log_dir=logs),
+    pair = [start_node("simulator", ns, "-p", f"mode:={mode}", "-p", f"benchmark:={simulated}", log_dir=logs),
             start_node("controller", ns, "-p", f"benchmark:={controlled}", log_dir=logs)]
     opt = start_node("optimizer", ns, *ros_args({**TINY, "evaluator": "ros", "bag_path": "none"}), log_dir=logs)
     try:

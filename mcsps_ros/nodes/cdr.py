@@ -106,10 +106,9 @@ class JointStateEncoder:
 
 
 def read_joint_state(data):
-    """``(stamp_ns, frame_id, positions, velocities, efforts)`` of a serialized ``sensor_msgs/msg/JointState``.
-
-    The arrays are tuples of floats; names are skipped. ``ValueError`` names
-    what is wrong with bytes that are not such a message.
+    """``(stamp_ns, frame_id, names, positions, velocities, efforts)`` of a serialized
+    ``sensor_msgs/msg/JointState``: names a tuple of strings, the arrays tuples of floats. ``ValueError``
+    names what is wrong with bytes that are not such a message.
     """
     order = _byte_order(data, "JointState")
     view = memoryview(data)[_HEADER:]
@@ -145,8 +144,7 @@ def read_joint_state(data):
     try:
         sec, nanosec = struct.unpack_from(order + "iI", view, 0)
         frame_id = string()
-        for _ in range(uint32()):
-            string()
+        names = tuple(string() for _ in range(uint32()))
         positions = doubles()
         velocities = doubles()
         efforts = doubles()
@@ -154,7 +152,7 @@ def read_joint_state(data):
         raise ValueError(f"JointState: {len(data)} bytes, truncated ({exc})") from None
     except UnicodeDecodeError as exc:
         raise ValueError(f"JointState: frame_id is not UTF-8 ({exc})") from None
-    return sec * 1_000_000_000 + nanosec, frame_id, positions, velocities, efforts
+    return sec * 1_000_000_000 + nanosec, frame_id, names, positions, velocities, efforts
 
 
 def read_frame_id(data):

@@ -56,6 +56,7 @@ class ControllerNode(Node):
         self.create_subscription(JointState, topics.STATE, inbound.guarded(self.drops, topics.STATE, self._on_state),
                                  STREAM_QOS, raw=True)
         self.untagged_step = 0
+        self.swaps = 0
         self.get_logger().info(f"{self.benchmark} controller, {self.problem.n_parameters} policy parameters")
 
     def _on_set_parameters(self, parameters):
@@ -65,9 +66,13 @@ class ControllerNode(Node):
             try:
                 params = self.problem.check_parameters(parameter.value)[0]
             except ValueError as exc:
+                self.get_logger().warning(f"policy swap refused, the old policy keeps running: {exc}")
                 return SetParametersResult(successful=False, reason=str(exc))
             # Refusals happen before this line, so a refused swap leaves the old policy in place.
             self.params = params.copy()
+            self.swaps += 1
+            # The ros evaluator swaps for every particle: one line per 5 s, with the count.
+            self.get_logger().info(f"policy swapped ({self.swaps} swaps so far)", throttle_duration_sec=5.0)
         return SetParametersResult(successful=True)
 
     def _on_state(self, serialized):

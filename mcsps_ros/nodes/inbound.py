@@ -62,12 +62,21 @@ def _finite(values, what):
             raise Rejected(f"{what} has a non-finite entry {v!r}")
 
 
+def _names(names, want, what):
+    # Names are optional (a hand-written message may leave them out); given, they must be ours, which
+    # is how a pair of two different benchmarks shows up instead of running silently.
+    if names and tuple(names) != tuple(want):
+        raise Rejected(f"{what} of joints {list(names)[:4]} is not for this node's benchmark (joints {list(want)}): "
+                       f"do the simulator and the controller run the same benchmark?")
+
+
 def state(data, benchmark):
     """A :class:`State` of ``benchmark`` from the serialized ``JointState`` bytes ``data``."""
     try:
-        stamp, frame_id, positions, velocities, _ = cdr.read_joint_state(data)
+        stamp, frame_id, names, positions, velocities, _ = cdr.read_joint_state(data)
     except ValueError as exc:
         raise Rejected(str(exc)) from None
+    _names(names, topics.JOINTS[benchmark], "a state")
     n = len(topics.JOINTS[benchmark])
     if len(positions) != n or len(velocities) != n:
         raise Rejected(f"a {benchmark} state has {n} position(s) and {n} velocit{'y' if n == 1 else 'ies'}, got "
@@ -97,9 +106,10 @@ def command_problem(plant, value):
 def command(data, plant):
     """A :class:`Command` for ``plant`` from serialized ``JointState`` bytes (``effort = [command]``)."""
     try:
-        stamp, frame_id, _, _, efforts = cdr.read_joint_state(data)
+        stamp, frame_id, names, _, _, efforts = cdr.read_joint_state(data)
     except ValueError as exc:
         raise Rejected(str(exc)) from None
+    _names(names, (topics.COMMAND_JOINT[plant.name],), "a command")
     if len(efforts) != 1:
         raise Rejected(f"a command has exactly one effort (the action or torque), got {len(efforts)}")
     why = command_problem(plant, efforts[0])
@@ -133,8 +143,8 @@ def _integer(event, name, low, high):
 def episode_event(text, max_steps):
     """A checked episode event (a dict) from the JSON ``text`` of the ``episode`` topic.
 
-    Start and end events carry ``benchmark`` (a string), ``key`` and
-    ``episode`` (63-bit) and optionally ``request``; an end event also
+    Start and end events carry ``benchmark`` and ``mode`` (strings), ``key``
+    and ``episode`` (63-bit) and optionally ``request``; an end event also
     ``steps`` (1 .. ``max_steps``), a finite ``return`` and ``terminated``.
     """
     if len(text) > 1 << 16:
@@ -147,8 +157,9 @@ def episode_event(text, max_steps):
         raise Rejected(f"episode event must be a JSON object, got {type(event).__name__}")
     if event.get("event") not in ("start", "end"):
         raise Rejected(f"episode event 'event' must be 'start' or 'end', got {event.get('event')!r}")
-    if not isinstance(event.get("benchmark"), str):
-        raise Rejected(f"episode event 'benchmark' must be a string, got {event.get('benchmark')!r}")
+    for name in ("benchmark", "mode"):
+        if not isinstance(event.get(name), str):
+            raise Rejected(f"episode event {name!r} must be a string, got {event.get(name)!r}")
     _integer(event, "key", 0, topics.TAG_MAX)
     _integer(event, "episode", 0, topics.TAG_MAX)
     if "request" in event:

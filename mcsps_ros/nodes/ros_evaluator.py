@@ -145,7 +145,7 @@ class RosRollouts:
                            subscribe(Float64, topics.APPLIED, self._on_applied),
                            subscribe(Float64, topics.REWARD, self._on_reward)]
         self._loaded = None          # parameters the controller holds (as far as we set them)
-        self.wrong_benchmark = None  # what the simulator says it simulates, if not our problem
+        self.mismatch = None         # why the simulator cannot serve this evaluator (benchmark, mode)
         self.restarts = 0            # episodes started again (lost resets, other nodes' resets)
         self.next_request = 1        # request numbers of resets, never reused
         self.run = None              # the EpisodeRun in progress
@@ -161,10 +161,16 @@ class RosRollouts:
         run = self.run
         if run is None:
             return
-        if (event["key"], event["episode"], event.get("request")) == (run.key, run.episode, run.request) \
-                and event["benchmark"] != self.problem.name:
-            self.wrong_benchmark = event["benchmark"]
-            return
+        if (event["key"], event["episode"], event.get("request")) == (run.key, run.episode, run.request):
+            if event["benchmark"] != self.problem.name:
+                self.mismatch = (f"the simulator runs {event['benchmark']!r}, the optimizer optimises "
+                                 f"{self.problem.name!r}: give both the same benchmark")
+                return
+            if event["mode"] != "lockstep":
+                # A realtime simulator plays at wall-clock speed and holds commands: not the batch episode.
+                self.mismatch = (f"the simulator runs in {event['mode']!r} mode; the ros evaluator needs "
+                                 f"`simulator --ros-args -p mode:=lockstep`")
+                return
         if run.on_event(event, time.monotonic()) and self.record:
             self._collected = {"states": {}, "commands": {}, "applied": [], "rewards": []}
 
@@ -267,9 +273,8 @@ class RosRollouts:
         try:
             while not self._complete():
                 self.executor.spin_once(timeout_sec=0.05)
-                if self.wrong_benchmark is not None:
-                    raise RosEvaluationError(f"the simulator runs {self.wrong_benchmark!r}, the optimizer optimises "
-                                             f"{self.problem.name!r}: give both the same benchmark")
+                if self.mismatch is not None:
+                    raise RosEvaluationError(self.mismatch)
                 if run.tick(time.monotonic()):
                     raise RosEvaluationError(
                         f"episode {episode} (key {key}) stalled ({run.phase}, {run.steps_seen} states seen): no "

@@ -46,7 +46,8 @@ class SimulatorNode(Node):
         self.benchmark = p["benchmark"]
         self.problem = make_problem(self.benchmark)
         self.plant = self.problem.plant
-        self.lockstep = p["mode"] == "lockstep"
+        self.mode = p["mode"]
+        self.lockstep = self.mode == "lockstep"
         self.loop = p["loop"]
         self.dt_ns = int(round(self.plant.dt * 1e9))
         self.state_encoder = cdr.JointStateEncoder(topics.JOINTS[self.benchmark])
@@ -81,12 +82,16 @@ class SimulatorNode(Node):
     # -- episodes -------------------------------------------------------------
     def start_episode(self, key, episode, request=None):
         """Start episode ``episode`` of rollout ``key`` (any episode in progress is abandoned)."""
+        if self.state is not None:
+            self.sim_ns += self.dt_ns  # one dt after the last state published, as in the recordings
         self.key, self.episode, self.step_index, self.total = int(key), int(episode), 0, 0.0
         self.request, self.commands_dropped = request, 0
         self.state = self.plant.initial_state(self.key, self.episode)
         self.running = True
         self._publish_event("start", state=[float(v) for v in self.state])
         self._publish_state(final=False)
+        if self.clock_pub is not None:
+            self.clock_pub.publish(cdr.clock(self.sim_ns))  # the time of the initial state
 
     def _advance(self, command):
         """One plant step under ``command`` (the action or torque) at the current (key, episode, step)."""
@@ -122,7 +127,8 @@ class SimulatorNode(Node):
                                                                                              self.state)))
 
     def _publish_event(self, event, **fields):
-        body = {"event": event, "benchmark": self.benchmark, "key": self.key, "episode": self.episode, **fields}
+        body = {"event": event, "benchmark": self.benchmark, "mode": self.mode, "key": self.key,
+                "episode": self.episode, **fields}
         if self.request is not None:
             body["request"] = self.request
         if self.recorder is not None:
