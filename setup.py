@@ -18,6 +18,8 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/msg_docs", glob("msg_docs/*.md")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
+        (f"share/{PACKAGE}/bags", glob("bags/example_*.mcap") + ["bags/README.md"]),
     ],
     # ROS itself (rclpy, messages) comes from the ROS install on the colcon route and
     # from the `ros` extra (PyPI wheels) on the pip route.

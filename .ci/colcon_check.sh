@@ -51,6 +51,10 @@ for f in "$WORK"/src/mcsps_ros/msg_docs/*.md; do
     [ -e "$f" ] || continue
     [ -f "$SHARE/msg_docs/$(basename "$f")" ] || fail "share/mcsps_ros/msg_docs/$(basename "$f") was not installed"
 done
+for f in launch/train.launch.py launch/train_ros.launch.py launch/replay.launch.py bags/example_pendulum.mcap \
+         bags/example_mountain_car.mcap bags/example_acrobot.mcap; do
+    [ -f "$SHARE/$f" ] || fail "share/mcsps_ros/$f was not installed"
+done
 for exe in optimizer simulator controller monitor replay; do
     [ -x "$INSTALL/mcsps_ros/lib/mcsps_ros/$exe" ] || fail "lib/mcsps_ros/$exe was not installed"
 done
@@ -98,6 +102,8 @@ for exe in optimizer simulator controller monitor replay train; do
     [ -x "$WORK/pipvenv/bin/$exe" ] || fail "pip route: bin/$exe missing (install_scripts leaked into the wheel?)"
 done
 [ ! -e "$WORK/pipvenv/lib/mcsps_ros" ] || fail "pip route: executables went to lib/mcsps_ros"
-[ -f "$WORK/pipvenv/share/mcsps_ros/config/pendulum.yaml" ] || fail "pip route: share/mcsps_ros/config missing"
+for f in config/pendulum.yaml launch/train.launch.py bags/example_acrobot.mcap; do
+    [ -f "$WORK/pipvenv/share/mcsps_ros/$f" ] || fail "pip route: share/mcsps_ros/$f missing"
+done
 (cd "$WORK" && "$PYTHON" -c "import mcsps_ros") || fail "the running environment lost mcsps_ros"
 say "pip route OK"
