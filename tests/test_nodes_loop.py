@@ -9,7 +9,7 @@ import pytest
 from rosgraph_msgs.msg import Clock
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
+from std_msgs.msg import Float64MultiArray, String
 
 from mcsps_ros import topics
 from mcsps_ros.nodes import inbound
@@ -18,6 +18,7 @@ from mcsps_ros.nodes.ros_evaluator import RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
+from mcsps_ros.nodes.common import LATCHED_QOS
 from ros_helpers import STREAM_QOS, Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
 
 TIMEOUT = 30.0
@@ -137,17 +138,38 @@ def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path
     path = tmp_path / "live.mcap"
     procs = [start_node("simulator", ns, "-p", "mode:=lockstep", "-p", f"record_path:={path}", log_dir=str(tmp_path)),
              start_node("controller", ns, log_dir=str(tmp_path))]
-    probe = Probe(ros, ns, {})
+    probe = Probe(ros, ns, {topics.STATE: JointState, topics.EPISODE: String})
     try:
+        # The optimizer's latched best policy goes into the recording too (a short one first: refused).
+        best_pub = probe.node.create_publisher(Float64MultiArray, topics.BEST_POLICY, LATCHED_QOS)
+        best_pub.publish(Float64MultiArray(data=[1.0, 2.0]))
+        assert probe.wait(lambda: "a policy of this benchmark has 30 parameters, got 2" in output(procs[0])[1],
+                          TIMEOUT), output(procs[0])
+        best_pub.publish(Float64MultiArray(data=params.tolist()))
         rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=10.0, record=True)
         rollouts.wait_ready(TIMEOUT)
         published = rollouts.rollout(params[None, :], np.array([[4, 9]]), KEY, record=True)
+        assert probe.wait(lambda: sum('"end"' in m.data for m in probe.messages[topics.EPISODE]) == 2, TIMEOUT)
     finally:
         probe.close()
         codes = stop(*procs, sig=signal.SIGTERM)
     assert codes[0] == 0, output(procs[0])
     recording = read_recording(path)
     assert [(e.key, e.episode) for e in recording.episodes] == [(KEY, 4), (KEY, 9)]
+    assert len(recording.policies) == 1 and np.array_equal(recording.policies[0], params)
+    # The same fields, stamps and tags as live.
+    live_states = probe.messages[topics.STATE]
+    recorded = [m for m in recording.messages if m.topic == f"{ns}/state"]
+    assert len(recorded) == len(live_states) == sum(e.steps + 1 for e in recording.episodes)
+    from rclpy.serialization import deserialize_message
+    for live, raw in zip(live_states, recorded):
+        rec = deserialize_message(raw.data, JointState)
+        assert (rec.header, list(rec.name), list(rec.position), list(rec.velocity)) == (
+            live.header, list(live.name), list(live.position), list(live.velocity))
+    live_events = [json.loads(m.data) for m in probe.messages[topics.EPISODE]]
+    assert [e.end_event for e in recording.episodes] == [e for e in live_events if e["event"] == "end"]
+    step_ns = round(problem.plant.dt * 1e9)
+    assert recording.episodes[1].times_ns[0] == recording.episodes[0].times_ns[-1] + step_ns
     for m, e in enumerate(recording.episodes):
         t = int(published.steps[0, m])
         assert e.complete and e.steps == t and e.total == published.totals[0, m]

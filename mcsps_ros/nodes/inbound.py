@@ -188,6 +188,15 @@ def message(data, msg_type):
         raise Rejected(f"not a {msg_type.__name__} message ({exc})") from None
 
 
+def policy(values, n_parameters):
+    """Policy parameters from a ``best_policy`` message's data: ``n_parameters`` finite numbers."""
+    values = list(values)
+    if len(values) != n_parameters:
+        raise Rejected(f"a policy of this benchmark has {n_parameters} parameters, got {len(values)}")
+    _finite(values, "the policy")
+    return values
+
+
 def float64(data, what):
     """A finite ``std_msgs/msg/Float64`` value from serialized bytes (``what`` names the topic's meaning)."""
     try:

@@ -28,12 +28,12 @@ import json
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, String, UInt64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
 
 from .. import topics
 from ..problems import make_problem
 from . import cdr, inbound
-from .common import CLOCK_QOS, STREAM_QOS, declare_parameters, run_node
+from .common import CLOCK_QOS, LATCHED_QOS, STREAM_QOS, declare_parameters, run_node
 
 
 class SimulatorNode(Node):
@@ -66,6 +66,12 @@ class SimulatorNode(Node):
                                  inbound.guarded(self.drops, topics.RESET, self._on_reset), STREAM_QOS, raw=True)
 
         self.recorder = self._open_recorder(p["record_path"])
+        if self.recorder is not None:
+            # The recording's policy channel holds what the optimizer publishes as its best (latched): the
+            # policy a display pair plays.
+            self.create_subscription(Float64MultiArray, topics.BEST_POLICY,
+                                     inbound.guarded(self.drops, topics.BEST_POLICY, self._on_best_policy),
+                                     LATCHED_QOS, raw=True)
         self.sim_ns = 0           # simulated time since start (lockstep: advanced by dt per step)
         self.running = False      # an episode is in progress
         self.command = 0.0        # realtime: the command held until the next one arrives
@@ -149,6 +155,10 @@ class SimulatorNode(Node):
                                    f"{'none' if waiting is None else topics.state_tag(*waiting)}, this one "
                                    f"answers {'no state' if command.tag is None else topics.state_tag(*command.tag)}")
         self._advance(command.value)
+
+    def _on_best_policy(self, serialized):
+        params = inbound.policy(inbound.message(serialized, Float64MultiArray).data, self.problem.n_parameters)
+        self.recorder.write_policy(self.sim_ns, params)
 
     def _on_reset(self, serialized):
         self.start_episode(*inbound.reset(inbound.message(serialized, UInt64MultiArray).data))
