@@ -39,6 +39,7 @@ setup(
             f"simulator = {PACKAGE}.nodes.simulator:main",
             f"controller = {PACKAGE}.nodes.controller:main",
             f"monitor = {PACKAGE}.nodes.monitor:main",
+            f"fleet = {PACKAGE}.nodes.fleet:main",
             f"replay = {PACKAGE}.replay:main",
             f"experiment = {PACKAGE}.experiment:main",
             f"report = {PACKAGE}.report:main",

@@ -10,16 +10,20 @@ pendulum policy (about 3000 steps each) run
   (the evaluator in this one): the ``ros`` evaluator's real layout;
 * the same, with all three processes pinned to one CPU (the nodes'
   ``cpu`` parameter): the pair works in turns, so nothing runs in parallel
-  anyway, and every message then wakes a thread on a CPU that is awake.
+  anyway, and every message then wakes a thread on a CPU that is awake;
+* a fleet of 1, 2 and 4 pairs (``--pairs``), each pair its own two processes
+  in its own namespace, the episodes handed to whichever pair is free
+  (``RosRollouts(pairs=...)``, as ``optimizer -p pairs:=[...]`` does).
 
 Every step is a round trip (state -> controller -> command -> simulator) plus
 the reward, applied force and /clock messages. Run::
 
-    python benchmarks/ros_loop.py [--episodes 5] [--benchmark pendulum]
+    python benchmarks/ros_loop.py [--episodes 5] [--benchmark pendulum] [--pairs 1,2,4]
 
-It checks that all give the same returns and step counts, and prints steps/s
-and how many times faster the batch engine is. Target: >= 3000 steps/s
-across processes on a quiet 2-core machine.
+It checks that all give the same returns and step counts, and prints steps/s,
+how many times faster the batch engine is and, for the fleet, the speed-up
+over one pair. Target: >= 3000 steps/s across processes on a quiet 2-core
+machine.
 """
 
 import argparse
@@ -35,6 +39,7 @@ from rclpy.parameter import Parameter
 
 from mcsps_ros.nodes.common import pin_to_cpu
 from mcsps_ros.nodes.controller import ControllerNode
+from mcsps_ros.nodes.fleet import pair_commands
 from mcsps_ros.nodes.ros_evaluator import RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode
 from mcsps_ros.problems import make_problem
@@ -50,9 +55,10 @@ def trained_policy(problem, seed=0, iterations=150):
 
 
 def through_ros(rollouts, params, episodes, key):
-    """(seconds, Rollouts) of the episodes through a ready RosRollouts."""
-    rollouts.set_policy(params)
-    rollouts.run_episode(key, episodes[0])  # warm-up: first messages, JIT dispatch
+    """(seconds, Rollouts) of ``episodes[1:]`` through a ready RosRollouts (``episodes[0]`` warms up every pair:
+    first messages, JIT dispatch, the policy swapped in)."""
+    rollouts.rollout(np.repeat(params[None, :], len(rollouts.pairs), axis=0),
+                     np.full((len(rollouts.pairs), 1), episodes[0]), key)
     start = time.perf_counter()
     result = rollouts.rollout(params[None, :], episodes[None, 1:], key)
     return time.perf_counter() - start, result
@@ -77,21 +83,32 @@ def one_process(problem, params, episodes, key, namespace):
             n.destroy_node()
 
 
-def separate_processes(problem, params, episodes, key, namespace, cpu=-1):
+def separate_processes(problem, params, episodes, key, namespace, cpu=-1, n_pairs=None):
     """Simulator and controller as their own processes (the environment passed through unchanged).
 
-    ``cpu >= 0`` pins both and this process to that CPU (for good: run it last).
+    ``cpu >= 0`` pins both and this process to that CPU (for good: run it last). ``n_pairs``: a fleet of that
+    many pairs as ``fleet`` starts them (``<namespace>/p<i>``, /clock remapped), instead of one pair in
+    ``namespace``.
     """
-    ros_args = ["--ros-args", "-r", f"__ns:={namespace}", "-p", f"benchmark:={problem.name}", "-p", f"cpu:={cpu}"]
-    procs = [subprocess.Popen([sys.executable, "-m", f"mcsps_ros.nodes.{name}", *ros_args, *extra],
-                              env=os.environ.copy(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-             for name, extra in (("simulator", ["-p", "mode:=lockstep"]), ("controller", []))]
+    if n_pairs is None:
+        namespaces, pairs = [namespace], None
+        commands = [[sys.executable, "-m", f"mcsps_ros.nodes.{name}", "--ros-args", "-r", f"__ns:={namespace}",
+                     "-p", f"benchmark:={problem.name}", "-p", f"cpu:={cpu}", *extra]
+                    for name, extra in (("simulator", ["-p", "mode:=lockstep"]), ("controller", []))]
+    else:
+        commands, pairs = [], []
+        for i in range(n_pairs):
+            ns, pair = pair_commands(i, problem.name, f"{namespace}/p")
+            commands += pair
+            pairs.append(ns)
+    procs = [subprocess.Popen(c, env=os.environ.copy(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for c in commands]
     executor = rclpy.experimental.EventsExecutor()
     node = Node("ros_loop", namespace=namespace)
     executor.add_node(node)
     pin_to_cpu(cpu, "ros_loop")
     try:
-        rollouts = RosRollouts(problem, node, executor)
+        rollouts = RosRollouts(problem, node, executor, pairs=pairs)
         rollouts.wait_ready(30.0)
         return through_ros(rollouts, params, episodes, key)
     finally:
@@ -111,6 +128,8 @@ def main(argv=None):
     parser.add_argument("--benchmark", default="pendulum", choices=("pendulum", "mountain_car", "acrobot"))
     parser.add_argument("--episodes", type=int, default=5, help="timed episodes per setup")
     parser.add_argument("--cpu", type=int, default=0, help="CPU of the pinned setup")
+    parser.add_argument("--pairs", default="1,2,4", help="fleet sizes to time (comma-separated; empty: none)")
+    parser.add_argument("--fleet-episodes", type=int, default=8, help="timed episodes per fleet size")
     args = parser.parse_args(argv)
 
     problem = make_problem(args.benchmark)
@@ -132,11 +151,19 @@ def main(argv=None):
         batch_rate = max(batch_rate, big.steps.sum() / (time.perf_counter() - start))
     rows = [("batch engine (compiled, in-process)", steps / batch_rate, batch)]
 
+    sizes = [int(n) for n in args.pairs.split(",") if n]
+    fleet_episodes = np.arange(2000, 2000 + args.fleet_episodes + 1, dtype=np.int64)
+    fleet_batch = problem.rollout(params[None, :], fleet_episodes[None, 1:], key)
+    fleet_rows = []
     rclpy.init()
     try:
         rows.append(("ROS, 3 nodes in 1 process", *one_process(problem, params, episodes, key, "/ros_loop_one")))
         rows.append(("ROS, simulator + controller as 2 processes",
                      *separate_processes(problem, params, episodes, key, "/ros_loop_two")))
+        for n in sizes:
+            fleet_rows.append((f"ROS, a fleet of {n} pair(s), {2 * n} processes",
+                               *separate_processes(problem, params, fleet_episodes, key, f"/ros_loop_fleet{n}",
+                                                   n_pairs=n)))
         rows.append((f"ROS, the same 3 processes on CPU {args.cpu} (cpu:={args.cpu})",
                      *separate_processes(problem, params, episodes, key, "/ros_loop_pinned", args.cpu)))
     finally:
@@ -144,13 +171,26 @@ def main(argv=None):
 
     print(f"{args.benchmark}: {len(timed)} episodes, {steps} steps (lockstep: one round trip per step)")
     print(f"{'setup':50s} {'steps/s':>12s} {'batch / this':>13s}")
+    status = 0
     for name, seconds, result in rows:
         same = np.array_equal(result.steps, batch.steps) and np.allclose(result.totals, batch.totals)
         rate = steps / seconds
         print(f"{name:50s} {rate:12,.0f} {batch_rate / rate:13,.0f}" + ("" if same else "  MISMATCH"))
-        if not same:
-            return 1
-    return 0
+        status |= not same
+    if fleet_rows:
+        fleet_steps = int(fleet_batch.steps.sum())
+        print(f"\nfleet: {len(fleet_episodes) - 1} episodes, {fleet_steps} steps, one episode per free pair")
+        print(f"{'setup':50s} {'steps/s':>12s} {'vs 1 pair':>13s}")
+        single = None
+        for name, seconds, result in fleet_rows:
+            same = np.array_equal(result.steps, fleet_batch.steps) and np.allclose(result.totals, fleet_batch.totals)
+            rate = fleet_steps / seconds
+            single = single or (rate if name.startswith("ROS, a fleet of 1 ") else None)
+            ratio = f"{rate / single:13.2f}" if single else f"{'':13s}"
+            print(f"{name:50s} {rate:12,.0f} {ratio}" + ("" if same else "  MISMATCH"))
+            status |= not same
+    print(f"(machine: {os.cpu_count()} CPUs)")
+    return int(status)
 
 
 if __name__ == "__main__":

@@ -45,7 +45,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Param:
-    """One parameter: ``kind`` in int/float/str/bool/float_list, a check, a default and its meaning.
+    """One parameter: ``kind`` in int/float/str/bool/float_list/str_list, a check, a default and its meaning.
 
     ``default`` may be a callable of the benchmark name (protocol values differ per benchmark).
     ``dynamic`` parameters may change while the node runs; the others are read-only.
@@ -79,6 +79,11 @@ class Param:
         elif self.kind == "bool":
             if not isinstance(value, bool):
                 return "must be true or false"
+        elif self.kind == "str_list":
+            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v for v in value):
+                return "must be a list of non-empty strings"
+            if len(set(value)) != len(value):
+                return "must not name the same one twice"
         elif self.kind == "float_list":
             if not isinstance(value, (list, tuple)) or not value:
                 return "must be a non-empty list of floating-point numbers"
@@ -127,6 +132,9 @@ SCHEMA = {
                            "simulator and controller nodes in lockstep", choices=EVALUATORS),
         "episode_timeout": Param("float", 5.0, "ros evaluator: seconds without a step (a reward) before the "
                                  "episode is declared failed (s)", low=0.01, high=3600.0),
+        "pairs": Param("str_list", None, "ros evaluator: namespaces of the simulator/controller pairs to run "
+                       "episodes on, one episode per free pair (e.g. [/mcsps/p0, /mcsps/p1], as `fleet` starts "
+                       "them); unset: the one pair in the optimizer's namespace"),
         "startup_timeout": Param("float", 30.0, "ros evaluator: seconds to wait for the simulator and controller "
                                  "to appear (s)", low=0.1, high=3600.0),
         "bag_path": Param("str", "", "MCAP of the final best policy; empty: bags/<benchmark>_best_<seed>.mcap; "

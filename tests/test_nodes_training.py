@@ -148,9 +148,9 @@ def test_optimizer_with_no_arguments_runs_the_paper_protocol(tmp_path):
 @pytest.mark.parametrize("simulated, mode, controlled, says", [
     ("mountain_car", "lockstep", "mountain_car", "controller {ns}/controller controls 'mountain_car', the optimizer "
                                                  "optimises 'pendulum'"),
-    ("mountain_car", "lockstep", "pendulum", "the simulator runs 'mountain_car', the optimizer optimises 'pendulum'"),
+    ("mountain_car", "lockstep", "pendulum", "the simulator of {ns} runs 'mountain_car', the optimizer optimises 'pendulum'"),
     # A realtime simulator would play the episode at wall-clock speed, holding commands: refused, not slow.
-    ("pendulum", "realtime", "pendulum", "the simulator runs in 'realtime' mode; the ros evaluator needs"),
+    ("pendulum", "realtime", "pendulum", "the simulator of {ns} runs in 'realtime' mode; the ros evaluator needs"),
 ])
 def test_a_pair_that_cannot_serve_the_evaluator_is_refused(tmp_path, simulated, mode, controlled, says):
     # Pendulum and mountain car policies have the same size: only the benchmark names tell them apart.

@@ -21,9 +21,11 @@ import json
 import os
 
 import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor
 from rcl_interfaces.srv import SetParameters
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .. import config, topics
@@ -50,6 +52,7 @@ class OptimizerNode(Node):
         kwargs.setdefault("namespace", topics.DEFAULT_NAMESPACE)
         super().__init__("optimizer", **kwargs)
         self.p = p = declare_parameters(self, "optimizer")
+        p["pairs"] = self._declare_pairs()
         self.problem = make_problem(p["benchmark"])
         try:
             self.search = MonteCarloSwarmPolicySearch(
@@ -65,11 +68,24 @@ class OptimizerNode(Node):
         self.best_position = None
         self.pushed = None  # the best last sent to the display controller
 
+    def _declare_pairs(self):
+        """The ``pairs`` parameter (a string array without default: unset means this namespace's pair)."""
+        spec = config.SCHEMA["optimizer"]["pairs"]
+        value = self.declare_parameter("pairs", Parameter.Type.STRING_ARRAY,
+                                       ParameterDescriptor(description=spec.doc, read_only=True)).value
+        if value is None:
+            return []
+        config.check_value("optimizer", "pairs", list(value), f"node {self.get_fully_qualified_name()}")
+        return [resolve(self, ns).rstrip("/") or "/" for ns in value]
+
+    def _evaluation_controllers(self):
+        return [f"{ns.rstrip('/')}/{EVALUATION_CONTROLLER}" for ns in self.p["pairs"] or [self.get_namespace()]]
+
     def _display_client(self, name):
         if not name:
             return None
         target = resolve(self, name)
-        if self.p["evaluator"] == "ros" and target == resolve(self, EVALUATION_CONTROLLER):
+        if self.p["evaluator"] == "ros" and target in self._evaluation_controllers():
             # Pushing the best there would race with the evaluator's own swaps.
             self.get_logger().info(f"not pushing bests into {target}: the ros evaluator uses it")
             return None
@@ -111,9 +127,11 @@ class OptimizerNode(Node):
         """Run the search to the end; returns the exit status."""
         p = self.p
         if p["evaluator"] == "ros":
-            rollouts = RosRollouts(self.problem, self, executor, EVALUATION_CONTROLLER, p["episode_timeout"])
-            self.get_logger().info(f"ros evaluator: waiting up to {p['startup_timeout']:.0f} s for the simulator "
-                                   f"and {rollouts.controller}")
+            rollouts = RosRollouts(self.problem, self, executor, EVALUATION_CONTROLLER, p["episode_timeout"],
+                                   pairs=p["pairs"])
+            names = ", ".join(pair.name for pair in rollouts.pairs)
+            self.get_logger().info(f"ros evaluator: waiting up to {p['startup_timeout']:.0f} s for the "
+                                   f"simulator/controller pair{'s' if len(rollouts.pairs) > 1 else ''} in {names}")
             if p["cpu"] < 0:
                 self.get_logger().info("ros evaluator: lockstep runs about 1.4x faster with the simulator, the "
                                        "controller and this optimizer on one CPU: start all three with -p cpu:=0")

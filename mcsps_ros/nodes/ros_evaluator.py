@@ -31,7 +31,7 @@ from .. import topics
 from ..problems import Rollouts
 from ..search import MonteCarloEvaluator
 from . import cdr, inbound
-from .common import STREAM_QOS, policy_request, resolve, spin_until
+from .common import STREAM_QOS, policy_request, spin_until
 
 
 RESTART_AFTER = 1.0  # s without progress before the reset is sent again (a healthy pair steps in under 1 ms)
@@ -110,50 +110,53 @@ class EpisodeRun:
         return False
 
 
-class RosRollouts:
-    """A core problem whose ``rollout`` goes through the simulator and controller nodes.
+class PairFailed(RuntimeError):
+    """A pair stopped answering (dead or silent): the evaluator drops it and gives its episode to another."""
 
-    ``node`` is the client node, ``executor`` the executor that spins it
-    (and, for a single-process graph, the simulator and controller too).
-    Topic names resolve in ``node``'s namespace; ``controller`` names the
-    controller node (relative: in that namespace). ``record=True`` also
-    subscribes to the command, applied and reward topics so that rollouts can
-    return the per-step arrays like ``problem.rollout(record=True)``.
+
+class Pair:
+    """One simulator/controller pair in ``namespace``: its topics and services, and the episode it runs.
+
+    Life of a job (one seeded episode of one policy): swap the policy into the
+    controller if it holds another (SetParameters, answered asynchronously),
+    then run the episode (:class:`EpisodeRun`). :meth:`poll` reports the
+    result once complete, raises :class:`PairFailed` when the pair goes silent
+    and :class:`RosEvaluationError` when it can never serve (wrong benchmark or
+    mode, a refused policy).
     """
 
-    def __init__(self, problem, node, executor, controller="controller", episode_timeout=5.0, record=False):
-        self.problem = problem
-        self.node = node
-        self.executor = executor
-        self.episode_timeout = float(episode_timeout)
-        self.controller = resolve(node, controller)
-        self.record = record
-        self.drops = inbound.DropLog(node.get_logger())
-        self.reset_pub = node.create_publisher(UInt64MultiArray, topics.RESET, STREAM_QOS)
+    def __init__(self, problem, node, namespace, controller, episode_timeout, record, drops):
+        self.problem, self.node, self.record = problem, node, record
+        self.namespace = namespace.rstrip("/") or ""
+        self.name = self.namespace or "/"
+        self.episode_timeout = episode_timeout
+        self.controller = controller if controller.startswith("/") else f"{self.namespace}/{controller}"
+        self.reset_pub = node.create_publisher(UInt64MultiArray, self.topic(topics.RESET), STREAM_QOS)
         self.param_client = node.create_client(SetParameters, f"{self.controller}/set_parameters")
 
         def subscribe(msg_type, name, callback):
-            return node.create_subscription(msg_type, name, inbound.guarded(self.drops, name, callback), STREAM_QOS,
-                                            raw=True)
+            return node.create_subscription(msg_type, self.topic(name), inbound.guarded(drops, self.topic(name),
+                                                                                      callback), STREAM_QOS, raw=True)
 
         # States arrive serialized and only their tag is read: while an episode runs, the evaluator's
         # process (often on the same cores as the pair) does as little as possible.
-        self._subs = [subscribe(JointState, topics.STATE, self._on_state),
-                      subscribe(String, topics.EPISODE, self._on_episode)]
+        self.subs = [subscribe(JointState, topics.STATE, self._on_state),
+                     subscribe(String, topics.EPISODE, self._on_episode)]
         if record:
-            self._subs += [subscribe(JointState, topics.COMMAND, self._on_command),
-                           subscribe(Float64, topics.APPLIED, self._on_applied),
-                           subscribe(Float64, topics.REWARD, self._on_reward)]
-        self._loaded = None          # parameters the controller holds (as far as we set them)
+            self.subs += [subscribe(JointState, topics.COMMAND, self._on_command),
+                          subscribe(Float64, topics.APPLIED, self._on_applied),
+                          subscribe(Float64, topics.REWARD, self._on_reward)]
+        self.loaded = None           # parameters the controller holds (as far as we set them)
         self.mismatch = None         # why the simulator cannot serve this evaluator (benchmark, mode)
         self.restarts = 0            # episodes started again (lost resets, other nodes' resets)
         self.next_request = 1        # request numbers of resets, never reused
+        self.job = None              # (index, key, episode, params) being run
+        self.swap = None             # (future, sent at) of a pending SetParameters
         self.run = None              # the EpisodeRun in progress
-        self._collected = None       # record=True: per-step values of the current start
+        self.collected = None        # record=True: per-step values of the current start
 
-    def __getattr__(self, name):
-        # Fitness, metric, noisy, n_parameters, check_parameters...: the core problem's.
-        return getattr(self.problem, name)
+    def topic(self, name):
+        return f"{self.namespace}/{name}"
 
     # -- callbacks: everything from the wire is checked by inbound first -----------------------------
     def _on_episode(self, serialized):
@@ -163,16 +166,16 @@ class RosRollouts:
             return
         if (event["key"], event["episode"], event.get("request")) == (run.key, run.episode, run.request):
             if event["benchmark"] != self.problem.name:
-                self.mismatch = (f"the simulator runs {event['benchmark']!r}, the optimizer optimises "
-                                 f"{self.problem.name!r}: give both the same benchmark")
+                self.mismatch = (f"the simulator of {self.name} runs {event['benchmark']!r}, the optimizer "
+                                 f"optimises {self.problem.name!r}: give both the same benchmark")
                 return
             if event["mode"] != "lockstep":
                 # A realtime simulator plays at wall-clock speed and holds commands: not the batch episode.
-                self.mismatch = (f"the simulator runs in {event['mode']!r} mode; the ros evaluator needs "
-                                 f"`simulator --ros-args -p mode:=lockstep`")
+                self.mismatch = (f"the simulator of {self.name} runs in {event['mode']!r} mode; the ros evaluator "
+                                 f"needs `simulator --ros-args -p mode:=lockstep`")
                 return
         if run.on_event(event, time.monotonic()) and self.record:
-            self._collected = {"states": {}, "commands": {}, "applied": [], "rewards": []}
+            self.collected = {"states": {}, "commands": {}, "applied": [], "rewards": []}
 
     def _on_state(self, serialized):
         if self.run is None:
@@ -180,8 +183,8 @@ class RosRollouts:
         if self.record:
             state = inbound.state(serialized, self.problem.name)
             tag = state.tag
-            if self._collected is not None and tag is not None and tag[:2] == (self.run.key, self.run.episode):
-                self._collected["states"][tag[2]] = state.values
+            if self.collected is not None and tag is not None and tag[:2] == (self.run.key, self.run.episode):
+                self.collected["states"][tag[2]] = state.values
         else:
             try:
                 tag = topics.parse_state_tag(cdr.read_frame_id(serialized))
@@ -191,44 +194,40 @@ class RosRollouts:
 
     def _on_command(self, serialized):
         command = inbound.command(serialized, self.problem.plant)
-        if self._collected is not None and command.tag is not None and command.tag[:2] == (self.run.key,
-                                                                                              self.run.episode):
-            self._collected["commands"][command.tag[2]] = command.value
+        if self.collected is not None and command.tag is not None and command.tag[:2] == (self.run.key,
+                                                                                             self.run.episode):
+            self.collected["commands"][command.tag[2]] = command.value
 
     def _on_applied(self, serialized):
-        if self._collected is not None and self.run.phase == EpisodeRun.RUNNING:
-            self._collected["applied"].append(inbound.float64(serialized, "applied force/torque"))
+        if self.collected is not None and self.run.phase == EpisodeRun.RUNNING:
+            self.collected["applied"].append(inbound.float64(serialized, "applied force/torque"))
 
     def _on_reward(self, serialized):
-        if self._collected is not None and self.run.phase == EpisodeRun.RUNNING:
-            self._collected["rewards"].append(inbound.float64(serialized, "reward"))
+        if self.collected is not None and self.run.phase == EpisodeRun.RUNNING:
+            self.collected["rewards"].append(inbound.float64(serialized, "reward"))
 
-    def _missing(self):
+    # -- readiness --------------------------------------------------------------------------------------
+    def ready(self):
+        return (self.reset_pub.get_subscription_count() > 0 and self.param_client.service_is_ready()
+                and all(s.get_publisher_count() > 0 for s in self.subs))
+
+    def missing(self):
         """Which node of the pair the graph no longer shows (for error messages)."""
         gone = []
-        if self.node.count_subscribers(resolve(self.node, topics.RESET)) == 0:
-            gone.append(f"the simulator (nobody subscribes to {resolve(self.node, topics.RESET)})")
-        if self.node.count_publishers(resolve(self.node, topics.COMMAND)) == 0:
-            gone.append(f"the controller {self.controller} (nobody publishes {resolve(self.node, topics.COMMAND)})")
+        if self.node.count_subscribers(self.topic(topics.RESET)) == 0:
+            gone.append(f"the simulator (nobody subscribes to {self.topic(topics.RESET)})")
+        if self.node.count_publishers(self.topic(topics.COMMAND)) == 0:
+            gone.append(f"the controller {self.controller} (nobody publishes {self.topic(topics.COMMAND)})")
         return " and ".join(gone) or "no node is missing from the graph, but none answered"
 
-    def wait_ready(self, timeout):
-        """Wait until the simulator and the controller are matched; :class:`RosEvaluationError` if not."""
-        ok = spin_until(self.executor, lambda: (self.reset_pub.get_subscription_count() > 0
-                                                and self.param_client.service_is_ready()
-                                                and all(s.get_publisher_count() > 0 for s in self._subs)),
-                        timeout)
-        if not ok:
-            raise RosEvaluationError(f"no simulator/controller pair answered within {timeout:.1f} s: "
-                                     f"{self._missing()}; start `simulator --ros-args -p mode:=lockstep` and "
-                                     f"`controller` with the same benchmark and namespace")
-        # Pendulum and mountain car policies both take 30 parameters: a mixed-up controller would
-        # accept every swap, so ask it what it controls.
+    def check_benchmark(self, executor, timeout):
+        """Ask the controller what it controls: pendulum and mountain car policies both take 30 parameters,
+        so a mixed-up controller would accept every swap."""
         getter = self.node.create_client(GetParameters, f"{self.controller}/get_parameters")
         try:
             future = getter.call_async(GetParameters.Request(names=["benchmark"]))
-            if not (spin_until(self.executor, getter.service_is_ready, timeout)
-                    and spin_until(self.executor, future.done, timeout)):
+            if not (spin_until(executor, getter.service_is_ready, timeout) and spin_until(executor, future.done,
+                                                                                            timeout)):
                 raise RosEvaluationError(f"controller {self.controller} did not answer GetParameters")
             benchmark = future.result().values[0].string_value
         finally:
@@ -237,62 +236,147 @@ class RosRollouts:
             raise RosEvaluationError(f"controller {self.controller} controls {benchmark!r}, the optimizer "
                                      f"optimises {self.problem.name!r}: give both the same benchmark")
 
-    def set_policy(self, params):
-        """Swap ``params`` into the controller and wait for its answer (refusals raise)."""
-        if self._loaded is not None and np.array_equal(self._loaded, params):
-            return
-        future = self.param_client.call_async(policy_request(params))
-        if not spin_until(self.executor, future.done, self.episode_timeout):
-            self.param_client.remove_pending_request(future)
-            raise RosEvaluationError(f"controller {self.controller} did not answer SetParameters within "
-                                     f"{self.episode_timeout:.1f} s: {self._missing()}")
-        result = future.result().results[0]
-        if not result.successful:
-            raise RosEvaluationError(f"controller {self.controller} refused the policy: {result.reason}")
-        self._loaded = np.array(params, dtype=np.float64)
+    # -- one job ----------------------------------------------------------------------------------------
+    def start(self, job, now):
+        """Take ``job`` = ``(index, key, episode, params)``: swap the policy in if needed, then run it."""
+        self.job = job
+        params = job[3]
+        if self.loaded is not None and np.array_equal(self.loaded, params):
+            self._begin(now)
+        else:
+            self.swap = (self.param_client.call_async(policy_request(params)), now)
+
+    def _begin(self, now):
+        _, key, episode, _ = self.job
+        self.collected = None
+        self.run = EpisodeRun(int(key), int(episode), self.next_request, self._send_reset, self.episode_timeout, now)
 
     def _send_reset(self, key, episode, request):
         self.reset_pub.publish(UInt64MultiArray(data=[key, episode, request]))
 
     def _complete(self):
         """The episode has ended and, when recording, every per-step value of it has arrived."""
-        run = self.run
-        if run.phase != EpisodeRun.DONE:
+        if self.run.phase != EpisodeRun.DONE:
             return False
         if not self.record:
             return True
-        steps, c = run.end["steps"], self._collected
+        steps, c = self.run.end["steps"], self.collected
         return (len(c["states"]) >= steps + 1 and len(c["commands"]) >= steps and len(c["applied"]) >= steps
                 and len(c["rewards"]) >= steps)
 
-    def run_episode(self, key, episode):
-        """Run one seeded episode with the loaded policy; returns ``(total, steps)`` from its end event."""
-        self._collected = None
-        self.run = run = EpisodeRun(int(key), int(episode), self.next_request, self._send_reset,
-                                    self.episode_timeout, time.monotonic())
-        try:
-            while not self._complete():
-                self.executor.spin_once(timeout_sec=0.05)
-                if self.mismatch is not None:
-                    raise RosEvaluationError(self.mismatch)
-                if run.tick(time.monotonic()):
-                    raise RosEvaluationError(
-                        f"episode {episode} (key {key}) stalled ({run.phase}, {run.steps_seen} states seen): no "
-                        f"progress for {self.episode_timeout:.1f} s ({run.restarts + 1} reset(s) sent); "
-                        f"{self._missing()}")
-        finally:
-            self.next_request = run.request + 1
-            self.restarts += run.restarts
+    def poll(self, now):
+        """``(index, total, steps, collected)`` once the job is done, else ``None``."""
+        if self.swap is not None:
+            future, sent = self.swap
+            if future.done():
+                self.swap = None
+                result = future.result().results[0]
+                if not result.successful:
+                    raise RosEvaluationError(f"controller {self.controller} refused the policy: {result.reason}")
+                self.loaded = np.array(self.job[3], dtype=np.float64)
+                self._begin(now)
+            elif now - sent > self.episode_timeout:
+                self.param_client.remove_pending_request(future)
+                self.swap = None
+                raise PairFailed(f"controller {self.controller} did not answer SetParameters within "
+                                 f"{self.episode_timeout:.1f} s: {self.missing()}")
+            return None
+        run = self.run
+        if self.mismatch is not None:
+            raise RosEvaluationError(self.mismatch)
+        if not self._complete():
+            if run.tick(now):
+                self.restarts += run.restarts
+                self.next_request = run.request + 1
+                self.run = None
+                raise PairFailed(f"episode {run.episode} (key {run.key}) stalled ({run.phase}, {run.steps_seen} "
+                                 f"states seen): no progress for {self.episode_timeout:.1f} s ({run.restarts + 1} "
+                                 f"reset(s) sent); {self.missing()}")
+            return None
+        self.restarts += run.restarts
+        self.next_request = run.request + 1
         if run.restarts:
-            self.node.get_logger().warning(f"episode {episode} (key {key}) was started {run.restarts + 1} times "
-                                           f"(a reset or start event was lost, or another node reset the simulator)")
+            self.node.get_logger().warning(f"episode {run.episode} (key {run.key}) on {self.name} was started "
+                                           f"{run.restarts + 1} times (a reset or start event was lost, or another "
+                                           f"node reset the simulator)")
         steps, total = int(run.end["steps"]), float(run.end["return"])
         if self.record:
-            rewards = self._collected["rewards"][:steps]
+            rewards = self.collected["rewards"][:steps]
             if abs(sum(rewards) - total) > 1e-9 * max(1.0, abs(total)):
-                raise RosEvaluationError(f"episode {episode}: rewards sum to {sum(rewards)}, the simulator says "
-                                         f"{total}")
-        return total, steps
+                raise RosEvaluationError(f"episode {run.episode}: rewards sum to {sum(rewards)}, the simulator of "
+                                         f"{self.name} says {total}")
+        index, self.job, self.run = self.job[0], None, None
+        return index, total, steps, self.collected
+
+    def close(self):
+        for sub in self.subs:
+            self.node.destroy_subscription(sub)
+        self.subs = []
+
+
+class RosRollouts:
+    """A core problem whose ``rollout`` goes through simulator/controller pairs, one episode per free pair.
+
+    ``node`` is the client node, ``executor`` the executor that spins it
+    (and, for a single-process graph, the simulator and controller too).
+    ``pairs``: the pairs' namespaces (default: the one pair in ``node``'s
+    namespace); ``controller`` names each pair's controller node (relative
+    names: in the pair's namespace). The episodes of one call are handed to
+    the pairs as they become free; a pair that goes silent is dropped with a
+    warning naming it and its episode is run again on another (seeded, so the
+    result is the same), so the results do not depend on how many pairs there
+    are or which ran what. ``record=True`` also subscribes to the command,
+    applied and reward topics so that rollouts can return the per-step arrays
+    like ``problem.rollout(record=True)``.
+    """
+
+    def __init__(self, problem, node, executor, controller="controller", episode_timeout=5.0, record=False,
+                 pairs=None):
+        self.problem = problem
+        self.node = node
+        self.executor = executor
+        self.record = record
+        self.drops = inbound.DropLog(node.get_logger())
+        namespaces = list(pairs) if pairs else [node.get_namespace()]
+        if len(set(namespaces)) != len(namespaces):
+            raise ValueError(f"pairs must be distinct namespaces, got {namespaces}")
+        self.pairs = [Pair(problem, node, ns, controller, float(episode_timeout), record, self.drops)
+                      for ns in namespaces]
+        self.dropped = []            # (pair, why) of pairs that went silent
+
+    def __getattr__(self, name):
+        # Fitness, metric, noisy, n_parameters, check_parameters...: the core problem's.
+        return getattr(self.problem, name)
+
+    @property
+    def controller(self):
+        """The (first) pair's controller node, for messages."""
+        return self.pairs[0].controller if self.pairs else self.dropped[0][0].controller
+
+    @property
+    def restarts(self):
+        """Episodes started again, over every pair (dropped ones included)."""
+        return sum(p.restarts for p in self.pairs) + sum(p.restarts for p, _ in self.dropped)
+
+    def wait_ready(self, timeout):
+        """Wait until every pair's simulator and controller are matched; :class:`RosEvaluationError` if not."""
+        if not spin_until(self.executor, lambda: all(p.ready() for p in self.pairs), timeout):
+            missing = "; ".join(f"{p.name}: {p.missing()}" for p in self.pairs if not p.ready())
+            raise RosEvaluationError(f"no simulator/controller pair answered within {timeout:.1f} s in {missing}; "
+                                     f"start `simulator --ros-args -p mode:=lockstep` and `controller` with the "
+                                     f"same benchmark and namespace")
+        for pair in self.pairs:
+            pair.check_benchmark(self.executor, timeout)
+
+    def _drop(self, pair, why):
+        self.node.get_logger().warning(f"dropping the pair {pair.name}: {why}; its episode runs again on another "
+                                       f"pair" if len(self.pairs) > 1 else f"the pair {pair.name} failed: {why}")
+        self.pairs.remove(pair)
+        pair.close()
+        self.dropped.append((pair, why))
+        if not self.pairs:
+            raise RosEvaluationError("no simulator/controller pair is left: " + "; ".join(
+                f"{p.name}: {w}" for p, w in self.dropped))
 
     def rollout(self, params, episodes, key, record=False):
         """As ``problem.rollout``: episode ``episodes[p, m]`` with policy ``params[p]``, through ROS."""
@@ -305,12 +389,37 @@ class RosRollouts:
         per_step = [np.zeros(episodes.shape + shape) for shape in
                     ((self.problem.max_steps + 1, len(self.problem.plant.state_names)),
                      (self.problem.max_steps,), (self.problem.max_steps,), (self.problem.max_steps,))]
-        for p, row in enumerate(params):
-            self.set_policy(row)
-            for m, episode in enumerate(episodes[p]):
-                totals[p, m], steps[p, m] = self.run_episode(key, episode)
+        pending = [((p, m), key, episodes[p, m], params[p]) for p in range(episodes.shape[0])
+                   for m in range(episodes.shape[1])]
+        busy = []
+        while pending or busy:
+            now = time.monotonic()
+            for pair in [p for p in self.pairs if p.job is None]:
+                if not pending:
+                    break
+                # A pair that holds a job's policy takes that job: no swap needed.
+                take = next((j for j in pending if pair.loaded is not None and np.array_equal(pair.loaded, j[3])),
+                            pending[0])
+                pending.remove(take)
+                pair.start(take, now)
+                busy.append(pair)
+            self.executor.spin_once(timeout_sec=0.05)
+            now = time.monotonic()
+            for pair in list(busy):
+                job = pair.job
+                try:
+                    done = pair.poll(now)
+                except PairFailed as exc:
+                    busy.remove(pair)
+                    pending.insert(0, job)
+                    self._drop(pair, str(exc))
+                    continue
+                if done is None:
+                    continue
+                busy.remove(pair)
+                (p, m), totals[p, m], steps[p, m], c = done
                 if record:
-                    t, c = steps[p, m], self._collected
+                    t = steps[p, m]
                     per_step[0][p, m, :t + 1] = [c["states"][i] for i in range(t + 1)]
                     per_step[1][p, m, :t] = [c["commands"][i] for i in range(t)]
                     per_step[2][p, m, :t] = c["applied"][:t]
