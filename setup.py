@@ -18,6 +18,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/msg_docs", glob("msg_docs/*.md")),
+        (f"share/{PACKAGE}/foxglove", glob("share/foxglove/*.json")),
     ],
     # ROS itself (rclpy, messages) comes from the ROS install on the colcon route and
     # from the `ros` extra (PyPI wheels) on the pip route.
@@ -26,8 +27,9 @@ setup(
         "ros": ["ros-jazzy-rclpy", "ros-jazzy-common-interfaces", "ros-jazzy-rmw-fastrtps-cpp",
                 "mcap>=1.1", "mcap-ros2-support>=0.5"],
         "plots": ["matplotlib>=3.7"],
+        "foxglove": ["foxglove-sdk>=0.30"],   # the bridge executable (live view in Foxglove)
         "test": ["pytest>=7", "psutil>=5", "hypothesis>=6", "rosbags>=0.9", "matplotlib>=3.7", "mcap>=1.1",
-                 "mcap-ros2-support>=0.5"],
+                 "mcap-ros2-support>=0.5", "foxglove-sdk>=0.30", "websockets>=12"],
     },
     zip_safe=True,
     entry_points={
@@ -37,6 +39,7 @@ setup(
             f"simulator = {PACKAGE}.nodes.simulator:main",
             f"controller = {PACKAGE}.nodes.controller:main",
             f"monitor = {PACKAGE}.nodes.monitor:main",
+            f"bridge = {PACKAGE}.nodes.bridge:main",
             f"replay = {PACKAGE}.replay:main",
             f"experiment = {PACKAGE}.experiment:main",
             f"report = {PACKAGE}.report:main",

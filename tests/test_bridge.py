@@ -1,0 +1,402 @@
+"""The Foxglove bridge as a process, seen through a real WebSocket client, and its layout file.
+
+The client speaks the Foxglove WebSocket protocol (JSON control messages,
+binary message frames: opcode 0x01, subscription id, log time, payload) and
+decodes each payload with rclpy, so what it sees is what the Foxglove app
+would decode; a probe subscriber in the test gets the same topics straight
+from the nodes, and the two must agree message for message.
+"""
+
+import contextlib
+import json
+import os
+import queue
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+from rclpy.serialization import deserialize_message
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
+
+from mcsps_ros import topics
+from mcsps_ros.nodes.bridge import FORWARDED, INSTALL_HINT
+from mcsps_ros.nodes.common import CLOCK_QOS, LATCHED_QOS, STREAM_QOS, UPDATE_QOS
+from mcsps_ros.recording import CHANNELS, DEFINITIONS
+from ros_helpers import Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401
+
+websockets_sync = pytest.importorskip("websockets.sync.client")
+pytest.importorskip("foxglove")
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYOUT = ROOT / "share" / "foxglove" / "mcsps_layout.json"
+# The Foxglove app offers both; the foxglove-sdk server (0.30) accepts only the first, older servers the second.
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+MESSAGE_DATA = 0x01
+STEP_TOPICS = {topics.STATE: JointState, topics.COMMAND: JointState, topics.APPLIED: Float64,
+               topics.REWARD: Float64, topics.EPISODE: String}
+
+
+def start_bridge(namespace, log_dir, *ros_args):
+    """The bridge on a free port (``--port 0``) as its own process; returns (process, port).
+
+    The port comes from the one line the bridge prints once it serves, read
+    by a thread so the wait has a deadline.
+    """
+    cmd = [sys.executable, "-m", "mcsps_ros.nodes.bridge", "--port", "0",
+           "--ros-args", "-r", f"__ns:={namespace}", *ros_args]
+    err = open(os.path.join(log_dir, "bridge.err"), "w")
+    proc = subprocess.Popen(cmd, env=os.environ.copy(), stdout=subprocess.PIPE, stderr=err, text=True,
+                            start_new_session=True)
+    lines = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()
+    try:
+        line = lines.get(timeout=60.0)
+    except queue.Empty:
+        stop(proc)
+        pytest.fail(f"the bridge printed nothing in 60 s: {Path(log_dir, 'bridge.err').read_text()}")
+    found = re.search(r"on ws://127\.0\.0\.1:(\d+)$", line.strip())
+    assert found, line
+    return proc, int(found.group(1))
+
+
+class FoxgloveClient:
+    """A Foxglove WebSocket client: records advertised channels and the payloads of subscribed ones.
+
+    A reader thread fills ``channels`` (topic -> advertised channel) and
+    ``payloads`` (topic -> message payloads in arrival order); ``closed`` is set
+    when the server ends the connection.
+    """
+
+    def __init__(self, port, timeout=30.0):
+        self._connection = contextlib.ExitStack()  # connect() as a context manager: websockets 12 .. 17+
+        self.ws = self._connection.enter_context(websockets_sync.connect(
+            f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=timeout, max_size=None))
+        self.server_info = None
+        self.channels = {}
+        self.payloads = {}
+        self.log_times = {}
+        self._topic_of_subscription = {}
+        self.closed = threading.Event()
+        self.thread = threading.Thread(target=self._read, daemon=True)
+        self.thread.start()
+
+    def _read(self):
+        try:
+            for frame in self.ws:
+                if isinstance(frame, str):
+                    message = json.loads(frame)
+                    if message["op"] == "serverInfo":
+                        self.server_info = message
+                    elif message["op"] == "advertise":
+                        for channel in message["channels"]:
+                            self.channels[channel["topic"]] = channel
+                elif frame[0] == MESSAGE_DATA:
+                    subscription, log_time = struct.unpack_from("<IQ", frame, 1)
+                    topic = self._topic_of_subscription[subscription]
+                    self.log_times[topic].append(log_time)
+                    self.payloads[topic].append(frame[13:])
+        except Exception:
+            pass  # the connection closed (the bridge stopped): the waits see it through ``closed``
+        finally:
+            self.closed.set()
+
+    def subscribe(self, topic_names):
+        """Subscribe to the advertised channels of ``topic_names`` (subscription ids 1, 2, ...)."""
+        subscriptions = []
+        for topic in topic_names:
+            subscription = len(self._topic_of_subscription) + 1
+            self.payloads[topic] = []
+            self.log_times[topic] = []
+            self._topic_of_subscription[subscription] = topic
+            subscriptions.append({"id": subscription, "channelId": self.channels[topic]["id"]})
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+
+    def decoded(self, topic, msg_class):
+        """The payloads received on ``topic`` so far, deserialised as ``msg_class``."""
+        return [deserialize_message(bytes(p), msg_class) for p in list(self.payloads.get(topic, []))]
+
+    def close(self):
+        self._connection.close()
+        self.thread.join(timeout=10.0)
+
+
+@pytest.fixture
+def pair_and_bridge(tmp_path):
+    """A lockstep simulator, a controller and the bridge in a fresh namespace (``/clock`` moved into it).
+
+    Yields (namespace, bridge process, port); the processes are stopped afterwards.
+    """
+    ns = unique_namespace()
+    clock = ("-r", f"/clock:={ns}/clock")
+    logs = str(tmp_path)
+    pair = [start_node("simulator", ns, "-p", "mode:=lockstep", *clock, log_dir=logs),
+            start_node("controller", ns, log_dir=logs)]
+    bridge = None
+    try:
+        bridge, port = start_bridge(ns, logs, *clock)
+        yield ns, bridge, port
+    finally:
+        stop(*([bridge] if bridge is not None else []))
+        codes = stop(*pair)
+        assert codes == [0, 0], [output(p) for p in pair]
+
+
+def expected_channels(ns):
+    """Topic -> type name of every channel the bridge must advertise for namespace ``ns`` (clock moved in)."""
+    return {(f"{ns}/clock" if name == topics.CLOCK else f"{ns}/{name}"): type_name
+            for name, (_, type_name, _) in FORWARDED.items()}
+
+
+def check_advertised(client, ns):
+    assert set(client.channels) == set(expected_channels(ns))
+    for topic, type_name in expected_channels(ns).items():
+        channel = client.channels[topic]
+        assert channel["encoding"] == "cdr", channel
+        assert channel["schemaEncoding"] == "ros2msg", channel
+        assert channel["schemaName"] == type_name, channel
+        assert channel["schema"] == DEFINITIONS[type_name], channel
+
+
+def episode_events(messages, key, episodes):
+    """The JSON events of ``episodes`` of rollout ``key`` among ``episode`` messages (std_msgs/String)."""
+    events = [json.loads(m.data) for m in messages]
+    return [e for e in events if e.get("key") == key and e.get("episode") in episodes]
+
+
+def states_of(messages, key, episodes):
+    """The states (and commands) whose tags belong to ``episodes`` of rollout ``key``, in arrival order."""
+    keep = []
+    for m in messages:
+        tag = topics.parse_state_tag(m.header.frame_id)
+        if tag is not None and tag[0] == key and tag[1] in episodes:
+            keep.append(m)
+    return keep
+
+
+def test_bridge_advertises_every_topic_and_forwards_the_loop_unchanged(ros, pair_and_bridge, tmp_path):
+    ns, bridge, port = pair_and_bridge
+    probe = Probe(ros, ns, STEP_TOPICS)
+    clock_probe = Probe(ros, ns, {f"{ns}/clock": Clock}, qos=CLOCK_QOS)
+    reset = probe.node.create_publisher(UInt64MultiArray, topics.RESET, STREAM_QOS)
+    client = FoxgloveClient(port)
+    try:
+        assert probe.wait(lambda: len(client.channels) == len(FORWARDED) or client.closed.is_set(), 30.0), \
+            client.channels
+        assert client.ws.subprotocol in SUBPROTOCOLS
+        assert client.server_info is not None
+        check_advertised(client, ns)
+        client.subscribe(list(client.channels))
+        assert probe.wait(lambda: reset.get_subscription_count() >= 1, 30.0), "the simulator never subscribed"
+
+        def ended(messages, key, episode):
+            return any(e["event"] == "end" for e in episode_events(messages, key, {episode}))
+
+        # Warm-up episodes until the bridge has forwarded one whole episode (every per-step topic): its
+        # subscriptions are matched with the simulator's and the controller's publishers from then on.
+        key = 7
+        warm_up = 1000
+        for attempt in range(10):
+            reset.publish(UInt64MultiArray(data=[key, warm_up + attempt]))
+            done = probe.wait(lambda: ended(client.decoded(f"{ns}/{topics.EPISODE}", String), key, warm_up + attempt)
+                              and all(client.payloads[f"{ns}/{name}"] for name in STEP_TOPICS)
+                              and ended(probe.messages[topics.EPISODE], key, warm_up + attempt), 15.0)
+            if done:
+                break
+        assert done, {topic: len(p) for topic, p in client.payloads.items()}
+
+        # The measured episodes: one after another, each reset once its predecessor has ended.
+        measured = [0, 1, 2]
+        for episode in measured:
+            reset.publish(UInt64MultiArray(data=[key, episode]))
+            assert probe.wait(lambda: ended(probe.messages[topics.EPISODE], key, episode), 30.0), episode
+        ends = [e for e in episode_events(probe.messages[topics.EPISODE], key, set(measured)) if e["event"] == "end"]
+        steps = sum(e["steps"] for e in ends)
+        assert len(ends) == len(measured) and steps > len(measured)
+        probe_states = states_of(probe.messages[topics.STATE], key, set(measured))
+        assert len(probe_states) == steps + len(measured)  # the initial state of each episode, then one per step
+
+        def bridged(name, msg_class):
+            return client.decoded(f"{ns}/{name}", msg_class)
+
+        def same_through_the_bridge():
+            return (states_of(bridged(topics.STATE, JointState), key, set(measured)) == probe_states
+                    and (states_of(bridged(topics.COMMAND, JointState), key, set(measured))
+                         == states_of(probe.messages[topics.COMMAND], key, set(measured)))
+                    and (episode_events(bridged(topics.EPISODE, String), key, set(measured))
+                         == episode_events(probe.messages[topics.EPISODE], key, set(measured)))
+                    # rewards and forces carry no tag: nothing follows the measured episodes, so compare the tails
+                    and bridged(topics.REWARD, Float64)[-steps:] == probe.messages[topics.REWARD][-steps:]
+                    and bridged(topics.APPLIED, Float64)[-steps:] == probe.messages[topics.APPLIED][-steps:]
+                    and bridged("clock", Clock)[-1:] == clock_probe.messages[f"{ns}/clock"][-1:])
+
+        assert probe.wait(same_through_the_bridge, 30.0), {
+            "states": (len(states_of(bridged(topics.STATE, JointState), key, set(measured))), len(probe_states)),
+            "rewards": (len(bridged(topics.REWARD, Float64)), len(probe.messages[topics.REWARD]))}
+        commands = states_of(probe.messages[topics.COMMAND], key, set(measured))
+        assert len(commands) == steps  # every non-final state answered
+        # /clock keeps only the latest value (depth 1): what passes is increasing simulated time.
+        times = [c.clock.sec * 10 ** 9 + c.clock.nanosec for c in bridged("clock", Clock)]
+        assert times == sorted(times) and len(set(times)) == len(times)
+        log_times = client.log_times[f"{ns}/{topics.STATE}"]
+        assert log_times == sorted(log_times)  # stamped when forwarded: the order Foxglove plots them in
+    finally:
+        probe.close()
+        clock_probe.close()
+    codes = stop(bridge, sig=signal.SIGINT)
+    assert client.closed.wait(10.0), "the connection stayed open after the bridge stopped"
+    client.close()
+    err = Path(tmp_path, "bridge.err").read_text()
+    assert codes == [0], err
+    assert "Traceback" not in err, err
+
+
+def test_training_progress_reaches_the_client_and_stays_latched(ros, pair_and_bridge, tmp_path):
+    ns, bridge, port = pair_and_bridge
+    probe = Probe(ros, ns, {topics.PROGRESS: Float64MultiArray, topics.BEST_POLICY: Float64MultiArray},
+                  qos=LATCHED_QOS)
+    fitness_probe = Probe(ros, ns, {topics.SWARM_FITNESS: Float64MultiArray}, qos=UPDATE_QOS)
+    client = FoxgloveClient(port)
+    training = [f"{ns}/{name}" for name in (topics.PROGRESS, topics.SWARM_FITNESS, topics.BEST_POLICY)]
+    try:
+        assert probe.wait(lambda: len(client.channels) == len(FORWARDED), 30.0), client.channels
+        client.subscribe(training)
+        # The ros evaluator drives the pair, so the run lasts seconds past discovery (a batch run of this
+        # size can end before the bridge has matched the optimizer, and latched data goes with the process).
+        opt = start_node("optimizer", ns, "-p", "evaluator:=ros", "-p", "iterations:=3", "-p", "swarm.size:=4",
+                         "-p", "retest_trajectories:=5", "-p", "bag_path:=none", log_dir=str(tmp_path))
+        assert probe.wait(lambda: opt.poll() is not None, 120.0), "the optimizer did not finish"
+        assert opt.returncode == 0, output(opt)
+        progress = probe.messages[topics.PROGRESS]
+        assert progress and progress[-1].data[0] == 3, progress  # the last iteration's is latched: it arrives
+
+        def bridged(name):
+            return client.decoded(f"{ns}/{name}", Float64MultiArray)
+
+        def progress_agrees():
+            seen = {m.data[0]: m for m in progress}
+            through = bridged(topics.PROGRESS)
+            return (through and through[-1] == progress[-1] and all(seen.get(m.data[0]) == m for m in through)
+                    and [m.data[0] for m in through] == sorted({m.data[0] for m in through}))
+
+        assert probe.wait(progress_agrees, 30.0), (bridged(topics.PROGRESS), progress)
+        assert probe.wait(lambda: bridged(topics.BEST_POLICY)[-1:] == probe.messages[topics.BEST_POLICY][-1:]
+                          and probe.messages[topics.BEST_POLICY], 30.0)
+        fitness = fitness_probe.messages[topics.SWARM_FITNESS]
+        through = bridged(topics.SWARM_FITNESS)
+        common = min(len(fitness), len(through))
+        assert common >= 1 and through[-common:] == fitness[-common:]
+        assert all(len(m.data) == 4 for m in through)
+
+        # A client that connects after the run still gets the last progress and best policy: the optimizer
+        # has gone, the bridge replays what it kept.
+        late = FoxgloveClient(port)
+        assert probe.wait(lambda: len(late.channels) == len(FORWARDED), 30.0)
+        late.subscribe([f"{ns}/{topics.PROGRESS}", f"{ns}/{topics.BEST_POLICY}"])
+        assert probe.wait(lambda: late.payloads[f"{ns}/{topics.PROGRESS}"]
+                          and late.payloads[f"{ns}/{topics.BEST_POLICY}"], 30.0)
+        assert late.decoded(f"{ns}/{topics.PROGRESS}", Float64MultiArray) == [progress[-1]]
+        assert late.decoded(f"{ns}/{topics.BEST_POLICY}", Float64MultiArray) == probe.messages[topics.BEST_POLICY][-1:]
+        late.close()
+    finally:
+        probe.close()
+        fitness_probe.close()
+    codes = stop(bridge, sig=signal.SIGTERM)
+    client.close()
+    err = Path(tmp_path, "bridge.err").read_text()
+    assert codes == [0], err
+    assert "Traceback" not in err, err
+
+
+def test_bridge_without_foxglove_sdk_says_how_to_install_it(tmp_path):
+    # A foxglove package that fails to import, ahead of the installed one on the path.
+    fake = tmp_path / "foxglove"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise ImportError('foxglove-sdk hidden by the test')\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    done = subprocess.run([sys.executable, "-m", "mcsps_ros.nodes.bridge"], env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [f"bridge: foxglove-sdk is not installed: {INSTALL_HINT}"]
+
+
+def test_bridge_on_a_taken_port_names_it_and_exits_2(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run([sys.executable, "-m", "mcsps_ros.nodes.bridge", "--port", str(port), "--ros-args",
+                               "-r", f"__ns:={unique_namespace()}"], env=os.environ.copy(), capture_output=True,
+                              text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert f"cannot serve on ws://127.0.0.1:{port}" in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+# ---------- the layout ----------
+
+def mosaic_leaves(node):
+    if isinstance(node, str):
+        return [node]
+    assert set(node) <= {"first", "second", "direction", "splitPercentage"}, node
+    assert node["direction"] in ("row", "column")
+    return mosaic_leaves(node["first"]) + mosaic_leaves(node["second"])
+
+
+def message_fields(type_name):
+    """Field name -> field type of the main message of ``type_name``'s definition text."""
+    main = DEFINITIONS[type_name].split("=" * 80)[0]
+    return {line.split()[1]: line.split()[0] for line in main.splitlines() if line.strip()}
+
+
+def sdk_keys(model):
+    """The JSON keys foxglove-sdk's typed layout model ``model`` (``foxglove.layouts``) writes for its config."""
+    return set(model()._to_dict())
+
+
+def test_layout_panels_plot_what_the_bridge_and_the_recordings_carry():
+    layouts = pytest.importorskip("foxglove.layouts")
+    layout = json.loads(LAYOUT.read_text())
+    # The app's exported/importable layout: panel configs by id, a mosaic tree of those ids.
+    assert set(layout) == {"configById", "globalVariables", "userNodes", "playbackConfig", "layout"}
+    panels = layout["configById"]
+    leaves = mosaic_leaves(layout["layout"])
+    assert sorted(leaves) == sorted(panels) and len(set(leaves)) == len(leaves)
+    kinds = {panel_id: panel_id.split("!")[0] for panel_id in panels}
+    assert set(kinds.values()) == {"Plot", "RawMessages"}
+
+    # Config keys as foxglove-sdk's typed layout models name them (plus the exported title key).
+    plot_keys = sdk_keys(layouts.PlotConfig) | {"foxglovePanelTitle"}
+    series_keys = sdk_keys(layouts.PlotSeries)
+    raw_keys = sdk_keys(layouts.RawMessagesConfig) | {"foxglovePanelTitle"}
+    channels = {name: type_name for name, (_, type_name, _) in FORWARDED.items()}
+    served = {(name if name.startswith("/") else f"{topics.DEFAULT_NAMESPACE}/{name}"): type_name
+              for name, type_name in channels.items()}
+    plotted = set()
+    for panel_id, config in panels.items():
+        if kinds[panel_id] == "RawMessages":
+            assert set(config) <= raw_keys, set(config) - raw_keys
+            assert config["topicPath"] == f"{topics.DEFAULT_NAMESPACE}/{topics.EPISODE}"
+            continue
+        assert set(config) <= plot_keys, set(config) - plot_keys
+        assert config["xAxisVal"] in ("timestamp", "index", "custom")
+        paths = config["paths"] + ([config["xAxisPath"]] if "xAxisPath" in config else [])
+        for path in paths:
+            assert set(path) <= series_keys, set(path) - series_keys
+            topic, field = re.fullmatch(r"(/[\w/]+)\.(\w+)(\[\d+\]|\[:\])?", path["value"]).group(1, 2)
+            assert topic in served, path
+            assert field in message_fields(served[topic]), path
+            plotted.add(path["value"])
+    for wanted in ("state.position[0]", "state.velocity[0]", "reward.data", "progress.data[1]", "progress.data[2]",
+                   "swarm_fitness.data[:]"):
+        assert f"{topics.DEFAULT_NAMESPACE}/{wanted}" in plotted, wanted
+    # The step panels read topics the MCAP recordings hold under the same names.
+    for name in (topics.STATE, topics.COMMAND, topics.APPLIED, topics.REWARD, topics.EPISODE):
+        assert CHANNELS[name][0] == channels[name]
