@@ -18,6 +18,8 @@ import struct
 import subprocess
 import sys
 import threading
+import time
+import uuid
 from pathlib import Path
 
 import pytest
@@ -128,17 +130,54 @@ class FoxgloveClient:
         self.thread.join(timeout=10.0)
 
 
-@pytest.fixture
-def pair_and_bridge(tmp_path):
+class RawProbe:
+    """A node in the test process that keeps the CDR bytes of some topics, straight from the nodes.
+
+    Raw subscriptions, decoded only when compared: a probe that deserialises in every callback falls
+    behind a lockstep pair on a loaded machine by more than the stream depth and loses messages.
+    ``topics`` maps a topic name to (message class, QoS); ``payloads`` maps it to the bytes received.
+    """
+
+    def __init__(self, env, namespace, topics):
+        self.env = env
+        self.node = env.node(f"raw_probe_{uuid.uuid4().hex[:6]}", namespace)
+        self.payloads = {name: [] for name in topics}
+        for name, (msg_class, qos) in topics.items():
+            self.node.create_subscription(msg_class, name, self.payloads[name].append, qos, raw=True)
+
+    def decoded(self, name, msg_class):
+        return [deserialize_message(bytes(p), msg_class) for p in self.payloads[name]]
+
+    def wait(self, done, timeout, every=0.05):
+        """Spin until ``done()`` or ``timeout`` s; ``done`` is checked every ``every`` s, not per message."""
+        deadline = time.monotonic() + timeout
+        check = 0.0
+        while True:
+            now = time.monotonic()
+            if now >= check:
+                if done():
+                    return True
+                check = now + every
+            if now >= deadline:
+                return False
+            self.env.executor.spin_once(timeout_sec=min(every, deadline - now))
+
+    def close(self):
+        self.env.drop(self.node)
+
+
+@contextlib.contextmanager
+def pair_and_bridge(tmp_path, benchmark):
     """A lockstep simulator, a controller and the bridge in a fresh namespace (``/clock`` moved into it).
 
-    Yields (namespace, bridge process, port); the processes are stopped afterwards.
+    Yields (namespace, bridge process, port); stops the processes afterwards (the pair must exit 0).
     """
     ns = unique_namespace()
     clock = ("-r", f"/clock:={ns}/clock")
     logs = str(tmp_path)
-    pair = [start_node("simulator", ns, "-p", "mode:=lockstep", *clock, log_dir=logs),
-            start_node("controller", ns, log_dir=logs)]
+    bench = ("-p", f"benchmark:={benchmark}")
+    pair = [start_node("simulator", ns, "-p", "mode:=lockstep", *bench, *clock, log_dir=logs),
+            start_node("controller", ns, *bench, log_dir=logs)]
     bridge = None
     try:
         bridge, port = start_bridge(ns, logs, *clock)
@@ -171,22 +210,20 @@ def episode_events(messages, key, episodes):
     return [e for e in events if e.get("key") == key and e.get("episode") in episodes]
 
 
-def states_of(messages, key, episodes):
-    """The states (and commands) whose tags belong to ``episodes`` of rollout ``key``, in arrival order."""
-    keep = []
-    for m in messages:
-        tag = topics.parse_state_tag(m.header.frame_id)
-        if tag is not None and tag[0] == key and tag[1] in episodes:
-            keep.append(m)
-    return keep
+def test_bridge_advertises_every_topic_and_forwards_the_loop_unchanged(ros, tmp_path):
+    # The mountain car with the default (all-zero) policy runs every episode to the 1500-step cap: two
+    # measured episodes are about 15,000 messages through the bridge, in a few seconds.
+    with pair_and_bridge(tmp_path, "mountain_car") as (ns, bridge, port):
+        check_loop_through_the_bridge(ros, tmp_path, ns, bridge, port)
 
 
-def test_bridge_advertises_every_topic_and_forwards_the_loop_unchanged(ros, pair_and_bridge, tmp_path):
-    ns, bridge, port = pair_and_bridge
-    probe = Probe(ros, ns, STEP_TOPICS)
-    clock_probe = Probe(ros, ns, {f"{ns}/clock": Clock}, qos=CLOCK_QOS)
+def check_loop_through_the_bridge(ros, tmp_path, ns, bridge, port):
+    step_topics = {f"{ns}/{name}": (msg_class, STREAM_QOS) for name, msg_class in STEP_TOPICS.items()}
+    clock = f"{ns}/clock"
+    probe = RawProbe(ros, ns, {**step_topics, clock: (Clock, CLOCK_QOS)})
     reset = probe.node.create_publisher(UInt64MultiArray, topics.RESET, STREAM_QOS)
     client = FoxgloveClient(port)
+    state, command, episode_topic = (f"{ns}/{name}" for name in (topics.STATE, topics.COMMAND, topics.EPISODE))
     try:
         assert probe.wait(lambda: len(client.channels) == len(FORWARDED) or client.closed.is_set(), 30.0), \
             client.channels
@@ -196,60 +233,65 @@ def test_bridge_advertises_every_topic_and_forwards_the_loop_unchanged(ros, pair
         client.subscribe(list(client.channels))
         assert probe.wait(lambda: reset.get_subscription_count() >= 1, 30.0), "the simulator never subscribed"
 
-        def ended(messages, key, episode):
-            return any(e["event"] == "end" for e in episode_events(messages, key, {episode}))
+        def ended(payloads, key, episode):
+            events = episode_events([deserialize_message(bytes(p), String) for p in payloads], key, {episode})
+            return any(e["event"] == "end" for e in events)
 
-        # Warm-up episodes until the bridge has forwarded one whole episode (every per-step topic): its
-        # subscriptions are matched with the simulator's and the controller's publishers from then on.
+        # Warm-up episodes until the bridge and the probe have each seen one whole episode on every topic:
+        # their subscriptions are matched with the simulator's and the controller's publishers from then on.
+        # An attempt can stall at step 0 while the controller is still discovering the simulator.
         key = 7
         warm_up = 1000
-        for attempt in range(10):
+        for attempt in range(8):
             reset.publish(UInt64MultiArray(data=[key, warm_up + attempt]))
-            done = probe.wait(lambda: ended(client.decoded(f"{ns}/{topics.EPISODE}", String), key, warm_up + attempt)
-                              and all(client.payloads[f"{ns}/{name}"] for name in STEP_TOPICS)
-                              and ended(probe.messages[topics.EPISODE], key, warm_up + attempt), 15.0)
+            done = probe.wait(lambda: ended(client.payloads[episode_topic], key, warm_up + attempt)
+                              and ended(probe.payloads[episode_topic], key, warm_up + attempt)
+                              and all(client.payloads[topic] and probe.payloads[topic] for topic in step_topics)
+                              and probe.payloads[clock], 15.0)
             if done:
                 break
-        assert done, {topic: len(p) for topic, p in client.payloads.items()}
+        assert done, {topic: (len(client.payloads[topic]), len(probe.payloads[topic])) for topic in step_topics}
 
-        # The measured episodes: one after another, each reset once its predecessor has ended.
-        measured = [0, 1, 2]
+        # The measured episodes, one after another, each reset once its predecessor has ended.
+        measured = [0, 1]
         for episode in measured:
             reset.publish(UInt64MultiArray(data=[key, episode]))
-            assert probe.wait(lambda: ended(probe.messages[topics.EPISODE], key, episode), 30.0), episode
-        ends = [e for e in episode_events(probe.messages[topics.EPISODE], key, set(measured)) if e["event"] == "end"]
+            assert probe.wait(lambda: ended(probe.payloads[episode_topic], key, episode), 30.0), episode
+        ends = [e for e in episode_events(probe.decoded(episode_topic, String), key, set(measured))
+                if e["event"] == "end"]
         steps = sum(e["steps"] for e in ends)
-        assert len(ends) == len(measured) and steps > len(measured)
-        probe_states = states_of(probe.messages[topics.STATE], key, set(measured))
-        assert len(probe_states) == steps + len(measured)  # the initial state of each episode, then one per step
+        assert len(ends) == len(measured) and steps == 1500 * len(measured), ends
+        # Nothing follows the measured episodes, so the tail of each topic is exactly theirs: two events per
+        # episode, the initial state of each and one state per step, one command, force and reward per step.
+        counts = {topic: steps for topic in step_topics}
+        counts[state] = steps + len(measured)
+        counts[episode_topic] = 2 * len(measured)
+        probe_states = probe.decoded(state, JointState)[-counts[state]:]
+        assert [topics.parse_state_tag(m.header.frame_id)[:3] for m in probe_states] == \
+            [(key, e["episode"], t) for e in ends for t in range(e["steps"] + 1)]
 
-        def bridged(name, msg_class):
-            return client.decoded(f"{ns}/{name}", msg_class)
+        def bytes_through_the_bridge():
+            return (all(client.payloads[topic][-n:] == probe.payloads[topic][-n:] for topic, n in counts.items())
+                    and client.payloads[clock][-1:] == probe.payloads[clock][-1:])
 
-        def same_through_the_bridge():
-            return (states_of(bridged(topics.STATE, JointState), key, set(measured)) == probe_states
-                    and (states_of(bridged(topics.COMMAND, JointState), key, set(measured))
-                         == states_of(probe.messages[topics.COMMAND], key, set(measured)))
-                    and (episode_events(bridged(topics.EPISODE, String), key, set(measured))
-                         == episode_events(probe.messages[topics.EPISODE], key, set(measured)))
-                    # rewards and forces carry no tag: nothing follows the measured episodes, so compare the tails
-                    and bridged(topics.REWARD, Float64)[-steps:] == probe.messages[topics.REWARD][-steps:]
-                    and bridged(topics.APPLIED, Float64)[-steps:] == probe.messages[topics.APPLIED][-steps:]
-                    and bridged("clock", Clock)[-1:] == clock_probe.messages[f"{ns}/clock"][-1:])
-
-        assert probe.wait(same_through_the_bridge, 30.0), {
-            "states": (len(states_of(bridged(topics.STATE, JointState), key, set(measured))), len(probe_states)),
-            "rewards": (len(bridged(topics.REWARD, Float64)), len(probe.messages[topics.REWARD]))}
-        commands = states_of(probe.messages[topics.COMMAND], key, set(measured))
-        assert len(commands) == steps  # every non-final state answered
+        assert probe.wait(bytes_through_the_bridge, 30.0), {
+            topic: (len(client.payloads[topic]), len(probe.payloads[topic])) for topic in counts}
+        # What a Foxglove client decodes from the frames is what the nodes published, in the same order.
+        for topic, n in counts.items():
+            msg_class = step_topics[topic][0]
+            assert client.decoded(topic, msg_class)[-n:] == probe.decoded(topic, msg_class)[-n:], topic
+        assert client.decoded(state, JointState)[-counts[state]:] == probe_states
+        assert (episode_events(client.decoded(episode_topic, String), key, set(measured))
+                == episode_events(probe.decoded(episode_topic, String), key, set(measured)))
+        assert [topics.parse_state_tag(m.header.frame_id)[:3] for m in client.decoded(command, JointState)[-steps:]] \
+            == [(key, e["episode"], t) for e in ends for t in range(e["steps"])]  # every non-final state answered
         # /clock keeps only the latest value (depth 1): what passes is increasing simulated time.
-        times = [c.clock.sec * 10 ** 9 + c.clock.nanosec for c in bridged("clock", Clock)]
+        times = [c.clock.sec * 10 ** 9 + c.clock.nanosec for c in client.decoded(clock, Clock)]
         assert times == sorted(times) and len(set(times)) == len(times)
-        log_times = client.log_times[f"{ns}/{topics.STATE}"]
+        log_times = client.log_times[state]
         assert log_times == sorted(log_times)  # stamped when forwarded: the order Foxglove plots them in
     finally:
         probe.close()
-        clock_probe.close()
     codes = stop(bridge, sig=signal.SIGINT)
     assert client.closed.wait(10.0), "the connection stayed open after the bridge stopped"
     client.close()
@@ -258,8 +300,12 @@ def test_bridge_advertises_every_topic_and_forwards_the_loop_unchanged(ros, pair
     assert "Traceback" not in err, err
 
 
-def test_training_progress_reaches_the_client_and_stays_latched(ros, pair_and_bridge, tmp_path):
-    ns, bridge, port = pair_and_bridge
+def test_training_progress_reaches_the_client_and_stays_latched(ros, tmp_path):
+    with pair_and_bridge(tmp_path, "pendulum") as (ns, bridge, port):
+        check_training_through_the_bridge(ros, tmp_path, ns, bridge, port)
+
+
+def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
     probe = Probe(ros, ns, {topics.PROGRESS: Float64MultiArray, topics.BEST_POLICY: Float64MultiArray},
                   qos=LATCHED_QOS)
     fitness_probe = Probe(ros, ns, {topics.SWARM_FITNESS: Float64MultiArray}, qos=UPDATE_QOS)
