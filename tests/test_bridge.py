@@ -237,17 +237,16 @@ def check_loop_through_the_bridge(ros, tmp_path, ns, bridge, port):
             events = episode_events([deserialize_message(bytes(p), String) for p in payloads], key, {episode})
             return any(e["event"] == "end" for e in events)
 
-        # Warm-up episodes until the bridge and the probe have each seen one whole episode on every topic:
-        # their subscriptions are matched with the simulator's and the controller's publishers from then on.
-        # An attempt can stall at step 0 while the controller is still discovering the simulator.
+        # Warm-up until the bridge and the probe have each received something on every topic: their
+        # subscriptions are matched with the simulator's and the controller's publishers from then on. A start
+        # can stall at step 0 while the controller is still discovering the simulator: reset again. The
+        # measured episode's reset abandons the warm-up episode wherever it is.
         key = 7
         warm_up = 1000
         for attempt in range(8):
             reset.publish(UInt64MultiArray(data=[key, warm_up + attempt]))
-            done = probe.wait(lambda: ended(client.payloads[episode_topic], key, warm_up + attempt)
-                              and ended(probe.payloads[episode_topic], key, warm_up + attempt)
-                              and all(client.payloads[topic] and probe.payloads[topic] for topic in step_topics)
-                              and probe.payloads[clock], 15.0)
+            done = probe.wait(lambda: all(client.payloads[topic] and probe.payloads[topic]
+                                          for topic in [*step_topics, clock]), 15.0)
             if done:
                 break
         assert done, {topic: (len(client.payloads[topic]), len(probe.payloads[topic])) for topic in step_topics}
@@ -256,26 +255,48 @@ def check_loop_through_the_bridge(ros, tmp_path, ns, bridge, port):
         measured = [0, 1]
         for episode in measured:
             reset.publish(UInt64MultiArray(data=[key, episode]))
-            assert probe.wait(lambda: ended(probe.payloads[episode_topic], key, episode), 30.0), episode
+            assert probe.wait(lambda: ended(probe.payloads[episode_topic], key, episode), 60.0), episode
         ends = [e for e in episode_events(probe.decoded(episode_topic, String), key, set(measured))
                 if e["event"] == "end"]
         steps = sum(e["steps"] for e in ends)
         assert len(ends) == len(measured) and steps == 1500 * len(measured), ends
-        # Nothing follows the measured episodes, so the tail of each topic is exactly theirs: two events per
-        # episode, the initial state of each and one state per step, one command, force and reward per step.
+        # The tail of each topic is the measured episodes' (nothing follows them): two events per episode, its
+        # initial state and one state per step, one command, force and reward per step.
         counts = {topic: steps for topic in step_topics}
         counts[state] = steps + len(measured)
         counts[episode_topic] = 2 * len(measured)
-        probe_states = probe.decoded(state, JointState)[-counts[state]:]
-        assert [topics.parse_state_tag(m.header.frame_id)[:3] for m in probe_states] == \
-            [(key, e["episode"], t) for e in ends for t in range(e["steps"] + 1)]
+        state_tags = [(key, e["episode"], t) for e in ends for t in range(e["steps"] + 1)]
+        command_tags = [(key, e["episode"], t) for e in ends for t in range(e["steps"])]  # no answer to a final
+
+        def tags(payloads, n):
+            return [topics.parse_state_tag(m.header.frame_id)[:3]
+                    for m in (deserialize_message(bytes(p), JointState) for p in payloads[-n:])]
+
+        def complete(payloads):
+            # Topics travel independently: the end event can overtake the last states and commands. The whole
+            # sequence is decoded only once the last one is there.
+            return (tags(payloads[state], 1) == state_tags[-1:] and tags(payloads[command], 1) == command_tags[-1:]
+                    and tags(payloads[state], len(state_tags)) == state_tags
+                    and tags(payloads[command], len(command_tags)) == command_tags)
+
+        def suffix(a, b):
+            """One list of payloads ends with the whole other one (the later subscriber's)."""
+            n = min(len(a), len(b))
+            return n > 0 and a[len(a) - n:] == b[len(b) - n:]
 
         def bytes_through_the_bridge():
-            return (all(client.payloads[topic][-n:] == probe.payloads[topic][-n:] for topic, n in counts.items())
+            # Every payload since the later of the two matched is the same bytes, in the same order, and both
+            # hold the measured episodes; for the untagged topics (force, reward) the tails are compared.
+            return (complete(probe.payloads) and complete(client.payloads)
+                    and all(suffix(client.payloads[topic], probe.payloads[topic])
+                            and min(len(client.payloads[topic]), len(probe.payloads[topic])) >= n
+                            for topic, n in counts.items())
+                    # /clock keeps only the latest value (depth 1): each side may skip others; the last agrees.
                     and client.payloads[clock][-1:] == probe.payloads[clock][-1:])
 
-        assert probe.wait(bytes_through_the_bridge, 30.0), {
+        assert probe.wait(bytes_through_the_bridge, 60.0, every=0.2), {
             topic: (len(client.payloads[topic]), len(probe.payloads[topic])) for topic in counts}
+        probe_states = probe.decoded(state, JointState)[-counts[state]:]
         # What a Foxglove client decodes from the frames is what the nodes published, in the same order.
         for topic, n in counts.items():
             msg_class = step_topics[topic][0]
@@ -283,8 +304,6 @@ def check_loop_through_the_bridge(ros, tmp_path, ns, bridge, port):
         assert client.decoded(state, JointState)[-counts[state]:] == probe_states
         assert (episode_events(client.decoded(episode_topic, String), key, set(measured))
                 == episode_events(probe.decoded(episode_topic, String), key, set(measured)))
-        assert [topics.parse_state_tag(m.header.frame_id)[:3] for m in client.decoded(command, JointState)[-steps:]] \
-            == [(key, e["episode"], t) for e in ends for t in range(e["steps"])]  # every non-final state answered
         # /clock keeps only the latest value (depth 1): what passes is increasing simulated time.
         times = [c.clock.sec * 10 ** 9 + c.clock.nanosec for c in client.decoded(clock, Clock)]
         assert times == sorted(times) and len(set(times)) == len(times)
@@ -314,14 +333,17 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
     try:
         assert probe.wait(lambda: len(client.channels) == len(FORWARDED), 30.0), client.channels
         client.subscribe(training)
-        # The ros evaluator drives the pair, so the run lasts seconds past discovery (a batch run of this
-        # size can end before the bridge has matched the optimizer, and latched data goes with the process).
+        # Latched data goes with its publisher's process, and a batch run of this size can end before the
+        # bridge has matched the optimizer. Through the ros evaluator the run waits for the pair (discovery),
+        # and M = 5 episodes per estimate keep it going for seconds after that.
         opt = start_node("optimizer", ns, "-p", "evaluator:=ros", "-p", "iterations:=3", "-p", "swarm.size:=4",
-                         "-p", "retest_trajectories:=5", "-p", "bag_path:=none", log_dir=str(tmp_path))
+                         "-p", "trajectories:=5", "-p", "retest_trajectories:=5", "-p", "bag_path:=none",
+                         log_dir=str(tmp_path))
         assert probe.wait(lambda: opt.poll() is not None, 120.0), "the optimizer did not finish"
         assert opt.returncode == 0, output(opt)
         progress = probe.messages[topics.PROGRESS]
-        assert progress and progress[-1].data[0] == 3, progress  # the last iteration's is latched: it arrives
+        # The last iteration's progress may still be queued in the probe's subscription when the process ends.
+        assert probe.wait(lambda: progress and progress[-1].data[0] == 3, 10.0), progress
 
         def bridged(name):
             return client.decoded(f"{ns}/{name}", Float64MultiArray)
@@ -336,10 +358,15 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
         assert probe.wait(lambda: bridged(topics.BEST_POLICY)[-1:] == probe.messages[topics.BEST_POLICY][-1:]
                           and probe.messages[topics.BEST_POLICY], 30.0)
         fitness = fitness_probe.messages[topics.SWARM_FITNESS]
-        through = bridged(topics.SWARM_FITNESS)
-        common = min(len(fitness), len(through))
-        assert common >= 1 and through[-common:] == fitness[-common:]
-        assert all(len(m.data) == 4 for m in through)
+
+        def fitness_agrees():
+            # Volatile: whichever subscriber matched the optimizer first saw more; the ends agree.
+            through = bridged(topics.SWARM_FITNESS)
+            common = min(len(fitness), len(through))
+            return common >= 1 and through[-common:] == fitness[-common:]
+
+        assert fitness_probe.wait(fitness_agrees, 30.0), (bridged(topics.SWARM_FITNESS), fitness)
+        assert all(len(m.data) == 4 for m in bridged(topics.SWARM_FITNESS))
 
         # A client that connects after the run still gets the last progress and best policy: the optimizer
         # has gone, the bridge replays what it kept.

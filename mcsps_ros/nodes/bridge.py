@@ -55,11 +55,14 @@ LATCHED = (topics.PROGRESS, topics.BEST_POLICY)
 
 
 class LatchedReplay:
-    """Keeps the last message of each latched channel and sends it to a client when it subscribes.
+    """Keeps the last message of each latched channel and logs it again when a client subscribes to it.
 
-    A ``foxglove.websocket.ServerListener``: the server calls ``on_subscribe``
-    from its own thread, so storing and replaying share a lock (a client
-    then gets the latest message at least once, never an older one after a newer).
+    A ``foxglove.websocket.ServerListener``. The replay goes to every
+    subscriber of the channel: the SDK's Python ``Client`` gives no sink id to
+    address one client (its ``id`` is a different counter), so a client already
+    subscribed sees the latest message once more, which changes nothing it
+    shows. The server calls ``on_subscribe`` from its own thread; storing and
+    replaying share a lock, so an older message never follows a newer one.
     """
 
     def __init__(self):
@@ -80,7 +83,7 @@ class LatchedReplay:
         with self._lock:
             data = self._last.get(channel_view.id)
             if data is not None:
-                self._channels[channel_view.id].log(data, sink_id=client.id)
+                self._channels[channel_view.id].log(data)
 
     def on_unsubscribe(self, client, channel_view):
         pass
