@@ -16,9 +16,9 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/foxglove", glob("share/foxglove/*.json")),   # the Foxglove layout
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/msg_docs", glob("msg_docs/*.md")),
-        (f"share/{PACKAGE}/foxglove", glob("share/foxglove/*.json")),
     ],
     # ROS itself (rclpy, messages) comes from the ROS install on the colcon route and
     # from the `ros` extra (PyPI wheels) on the pip route.
