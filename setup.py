@@ -16,6 +16,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/foxglove", glob("share/foxglove/*.json")),   # the Foxglove layout
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/msg_docs", glob("msg_docs/*.md")),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
@@ -28,8 +29,9 @@ setup(
         "ros": ["ros-jazzy-rclpy", "ros-jazzy-common-interfaces", "ros-jazzy-rmw-fastrtps-cpp",
                 "mcap>=1.1", "mcap-ros2-support>=0.5"],
         "plots": ["matplotlib>=3.7"],
+        "foxglove": ["foxglove-sdk>=0.30"],   # the bridge executable (live view in Foxglove)
         "test": ["pytest>=7", "psutil>=5", "hypothesis>=6", "rosbags>=0.9", "matplotlib>=3.7", "mcap>=1.1",
-                 "mcap-ros2-support>=0.5"],
+                 "mcap-ros2-support>=0.5", "foxglove-sdk>=0.30", "websockets>=12"],
     },
     zip_safe=True,
     entry_points={
@@ -40,6 +42,7 @@ setup(
             f"controller = {PACKAGE}.nodes.controller:main",
             f"monitor = {PACKAGE}.nodes.monitor:main",
             f"fleet = {PACKAGE}.nodes.fleet:main",
+            f"bridge = {PACKAGE}.nodes.bridge:main",
             f"replay = {PACKAGE}.replay:main",
             f"experiment = {PACKAGE}.experiment:main",
             f"report = {PACKAGE}.report:main",
