@@ -20,11 +20,15 @@ the global ``/clock``. The ``mcsps`` metadata record holds the benchmark,
 namespace, time step, package version and the caller's metadata (seed, key,
 configuration); JSON-encoded values are listed under ``json_keys``.
 
-Stopping: record in a ``with McapRecorder(...)`` block and call
-:func:`install_signal_close` on the recorder, so SIGINT/SIGTERM close the file
-between two writes and then stop the process as before (a bare
-``KeyboardInterrupt`` could land inside a write). The file only appears under
-its name once closed (``<name>.part`` while writing).
+Stopping: a file is written as ``<name>.part`` and only appears under its
+name once closed, so a file under its final name is always whole. A recorder
+given ``stop`` (a callable) raises :class:`RecordingInterrupted` at the first
+write after ``stop()`` turns true; :func:`record_best_policy` then removes its
+``.part`` (nothing is left under the final name). The nodes stop on signals
+that way (:mod:`mcsps_ros.nodes.signals`: a handler that only records).
+Programs without rclpy can call :func:`install_signal_close` on a recorder,
+so SIGINT/SIGTERM close the file between two writes and then stop the process
+as before (a bare ``KeyboardInterrupt`` could land inside a write).
 """
 
 import json
@@ -102,6 +106,21 @@ CHANNELS = {
 }
 
 
+class RecordingInterrupted(Exception):
+    """A recorder's ``stop()`` turned true: the write stopped before it was finished.
+
+    :func:`record_best_policy` fills in ``episodes`` (whole episodes written
+    before the stop) and ``left`` (the ``.part`` file left behind, or ``None``:
+    removed or never created).
+    """
+
+    def __init__(self, path):
+        super().__init__(f"{path}: write interrupted")
+        self.path = Path(path)
+        self.episodes = 0
+        self.left = None
+
+
 class RecordingError(ValueError):
     """A file that is missing, incomplete, corrupt or not an mcsps_ros recording (the message names it)."""
 
@@ -140,11 +159,13 @@ class McapRecorder:
     one of :data:`mcsps_ros.topics.JOINTS` (sets the JointState layout);
     ``metadata``: extra entries for the ``mcsps`` record (strings as they are,
     anything else JSON-encoded). ``compression``: ``"zstd"``, ``"lz4"`` or
-    ``"none"`` for the chunks.
+    ``"none"`` for the chunks. ``stop``: a callable asked before every
+    write; once it returns true, writes raise :class:`RecordingInterrupted`
+    (the file stays ``<name>.part``: :meth:`close` or :meth:`abort` it).
     """
 
     def __init__(self, path, benchmark, namespace=DEFAULT_NAMESPACE, metadata=None, dt=None,
-                 compression="zstd", chunk_size=1 << 20):
+                 compression="zstd", chunk_size=1 << 20, stop=None):
         from mcap.writer import CompressionType, Writer
         from mcap_ros2._dynamic import serialize_dynamic
 
@@ -163,6 +184,8 @@ class McapRecorder:
         self.joint_names = list(JOINTS[benchmark])
         self.closed = False
         self.stopped_by_signal = False
+        self.counts = {name: 0 for name in CHANNELS}  # messages written per relative topic
+        self._stop = stop
         self._lock = threading.Lock()
         self._local = threading.local()   # per thread: writes in progress, signal action deferred
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -208,7 +231,9 @@ class McapRecorder:
 
     def _write(self, items):
         """Write ``(relative topic, t_ns, message dict)`` items as one step no signal handler can split."""
-        encoded = [(self._channels[name][0], int(t_ns), self._channels[name][1](message))
+        if self._stop is not None and self._stop():
+            raise RecordingInterrupted(self.path)
+        encoded = [(name, self._channels[name][0], int(t_ns), self._channels[name][1](message))
                    for name, t_ns, message in items]
         self._acquire()
         try:
@@ -216,8 +241,9 @@ class McapRecorder:
                 if self.stopped_by_signal:
                     return  # stopping: the file is already whole, later writes are dropped
                 raise ValueError(f"{self.path}: recorder is closed")
-            for channel_id, t_ns, data in encoded:
+            for name, channel_id, t_ns, data in encoded:
                 self._writer.add_message(channel_id=channel_id, log_time=t_ns, publish_time=t_ns, data=data)
+                self.counts[name] += 1
         finally:
             self._release()
 
@@ -274,6 +300,28 @@ class McapRecorder:
         finally:
             self._release()
 
+    def abort(self):
+        """Stop without finishing: close and remove ``<name>.part`` (nothing appears under the name).
+
+        Returns the ``.part`` path if it could not be removed, else ``None``;
+        does nothing once closed.
+        """
+        self._acquire()
+        try:
+            if self.closed:
+                return None
+            self.closed = True
+            self._file.close()
+            try:
+                os.unlink(self._part)
+            except FileNotFoundError:
+                pass
+            except OSError:
+                return self._part
+            return None
+        finally:
+            self._release()
+
     def __enter__(self):
         return self
 
@@ -297,10 +345,11 @@ def install_signal_close(recorder, signals=(signal.SIGINT, signal.SIGTERM)):
     closes the file, then runs the previous Python handler (SIGINT:
     ``KeyboardInterrupt``) or, where there was none, raises
     ``SystemExit(128 + signum)`` so ``finally`` blocks and rclpy shutdown still
-    run. Ignored signals stay ignored. Call from the main thread, after
-    ``rclpy.init`` in a node (the handler then replaces rclpy's: the node
-    unwinds through its ``KeyboardInterrupt``/``SystemExit`` path). Returns a
-    function that restores the previous handlers.
+    run. Ignored signals stay ignored. Call from the main thread of a program
+    without rclpy: in a node it would replace the node's handlers
+    (:mod:`mcsps_ros.nodes.signals`) and raise inside rclpy's callbacks; a
+    node closes its recorder after its spin loop instead. Returns a function
+    that restores the previous handlers.
     """
     previous = {}
 
@@ -328,21 +377,32 @@ def install_signal_close(recorder, signals=(signal.SIGINT, signal.SIGTERM)):
     return restore
 
 
-def record_best_policy(problem, params, path, key, episodes=3, metadata=None, namespace=DEFAULT_NAMESPACE):
+def record_best_policy(problem, params, path, key, episodes=3, metadata=None, namespace=DEFAULT_NAMESPACE,
+                       stop=None):
     """Record ``episodes`` fresh rollouts (indices 0..n-1 under rollout ``key``) of policy ``params``.
 
     The file holds the policy, then the episodes one after another (a
     deterministic problem such as the acrobot records its single trajectory
     once). ``metadata`` is added to the ``mcsps`` record with ``key`` and
     ``episodes``. Returns ``path``.
+
+    The file appears under ``path`` only when every episode is written: if
+    ``stop()`` (asked before every write) turns true, this raises
+    :class:`RecordingInterrupted`, and on that or any other exception the
+    ``.part`` file is removed (``left`` on the exception says if it could not
+    be).
     """
     params = problem.check_parameters(params)[0]
     if int(episodes) < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes!r}")
     result = problem.rollout(params[None, :], np.arange(int(episodes))[None, :], key, record=True)
+    if stop is not None and stop():
+        raise RecordingInterrupted(path)  # before the .part file exists
     recorded = result.states.shape[1]
     info = {"key": int(key), "episodes": recorded, **(metadata or {})}
-    with McapRecorder(path, problem.name, namespace=namespace, metadata=info, dt=problem.plant.dt) as rec:
+    rec = McapRecorder(path, problem.name, namespace=namespace, metadata=info, dt=problem.plant.dt, stop=stop)
+    m = 0
+    try:
         rec.write_policy(0, params)
         t_ns = 0
         for m in range(recorded):
@@ -350,6 +410,14 @@ def record_best_policy(problem, params, path, key, episodes=3, metadata=None, na
             t_ns = rec.write_episode(t_ns, problem.plant.dt, m, key, result.states[0, m, :n + 1],
                                      result.commands[0, m, :n], result.applied[0, m, :n],
                                      result.rewards[0, m, :n], total=result.totals[0, m])
+        m = recorded
+    except RecordingInterrupted as exc:
+        exc.episodes, exc.left = m, rec.abort()
+        raise
+    except BaseException:
+        rec.abort()  # a partial file must never appear under the final name
+        raise
+    rec.close()
     return path
 
 

@@ -7,19 +7,20 @@ the ``MultiThreadedExecutor`` are not used anywhere.
 """
 
 import os
-import signal
 import sys
 import time
 
 import rclpy
+import rclpy.logging
+import yaml
 from rcl_interfaces.msg import ParameterDescriptor
 from rcl_interfaces.srv import SetParameters
-from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from .. import config, topics
+from . import signals
 
 # Per-step streams (state, command, reward, applied, episode, reset): reliable, and
 # deep enough for a whole episode (3000 steps at most): the lockstep pair does not
@@ -45,7 +46,9 @@ def declare_parameters(node, kind):
     ``benchmark`` comes first because the protocol defaults depend on it.
     Values from params files were checked before rclpy read them; this
     checks the final values (``-p`` overrides included) the same way, and
-    applies ``cpu`` (:func:`pin_to_cpu`).
+    applies ``cpu`` (:func:`pin_to_cpu`) again: :func:`run_node` pinned the
+    process before ``rclpy.init`` with the value read from the command line,
+    and rclpy's own matching of params-file blocks has the last word.
     """
     source = f"node {node.get_fully_qualified_name()}"
     values = {}
@@ -100,7 +103,11 @@ def resolve(node, name):
 
 
 def spin_until(executor, done, timeout, step=0.05):
-    """Spin ``executor`` until ``done()`` or ``timeout`` seconds pass; return ``done()``."""
+    """Spin ``executor`` until ``done()`` or ``timeout`` seconds pass; return ``done()``.
+
+    With a :class:`~.signals.StoppingExecutor`, a SIGINT / SIGTERM ends it by
+    raising :class:`~.signals.Interrupted`.
+    """
     deadline = time.monotonic() + timeout
     while not done():
         left = deadline - time.monotonic()
@@ -111,39 +118,76 @@ def spin_until(executor, done, timeout, step=0.05):
 
 
 def spin_forever(executor):
-    """Serve callbacks until the context shuts down (SIGINT / SIGTERM)."""
+    """Serve callbacks until a SIGINT / SIGTERM (:class:`~.signals.Interrupted`) or the context's shutdown."""
     while rclpy.ok():
         executor.spin_once(timeout_sec=0.1)
+
+
+def command_line_cpu(kind, argv):
+    """``(cpu, source)``: the ``cpu`` parameter a ``kind`` node gets from ``argv`` (params files in order,
+    then ``-p`` overrides; -1 if neither sets it), checked; :class:`~mcsps_ros.config.ConfigError` if bad."""
+    value, source = config.SHARED["cpu"].default, "default"
+    for path in config.params_files(argv):
+        found = config.check_params_file(path)[kind]
+        if "cpu" in found:
+            value, source = found["cpu"], f"{path}"
+    for override in config._ros_arg_values(argv, ("-p", "--param")):  # the parser config uses for names
+        name, _, text = override.partition(":=")
+        if name == "cpu":
+            try:
+                value = yaml.safe_load(text)  # rcl reads -p values as YAML
+            except yaml.YAMLError:
+                value = text
+            source = "command line"
+    config.check_value(kind, "cpu", value, source)
+    return value, source
+
+
+def _log(node, prog, text, warn=False):
+    logger = node.get_logger() if node is not None else rclpy.logging.get_logger(prog)
+    (logger.warning if warn else logger.info)(text)
 
 
 def run_node(prog, make_node, argv=None, body=None):
     """``main`` of a node executable: validate params files, init, build the node, spin, clean up.
 
     ``body(node, executor) -> exit status`` replaces the plain spin loop
-    (the optimizer runs its search there). Returns the exit status: 0, 2 for
-    a configuration error (message on stderr), 130 when interrupted.
+    (the optimizer runs its search there; it may stop on
+    :class:`~.signals.Interrupted` itself and return 130). Returns the exit
+    status: 0, 2 for a configuration error (message on stderr), and on
+    SIGINT / SIGTERM at any moment after this starts (a line logged saying
+    when): 130 with a ``body``, 0 without (a node that only serves stops so).
+    ``node.close()``, if the node has one, runs before the node is destroyed.
     """
     argv = sys.argv if argv is None else argv
+    signals.install()  # first: from here on a signal is only recorded (see .signals)
+    interrupted = 130 if body is not None else 0
     try:
         # Before rclpy.init: rclpy's own YAML errors name neither file nor key, and it
         # ignores unknown -p overrides.
         config.check_params_files(argv)
         if prog in config.SCHEMA:
             config.check_overrides(prog, argv)
+            # Pinned before rclpy.init, so every thread rclpy and the middleware start inherits the mask.
+            pin_to_cpu(*command_line_cpu(prog, argv))
     except config.ConfigError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     try:
-        rclpy.init(args=argv)
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # rcl argument/params-file errors
         print(f"{prog}: cannot start: {exc}", file=sys.stderr)
         return 2
     node = None
     status = 0
+    stage = "starting"
     try:
+        signals.check()
         node = make_node()
-        executor = EventsExecutor()
+        executor = signals.StoppingExecutor()
         executor.add_node(node)
+        signals.check()
+        stage = "running"
         if body is None:
             spin_forever(executor)
         else:
@@ -151,27 +195,20 @@ def run_node(prog, make_node, argv=None, body=None):
     except config.ConfigError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        status = 130 if body is not None else 0
-    except SystemExit as exc:
-        if exc.code != 128 + signal.SIGTERM:
-            raise
-        # A recorder's signal handler closed its file, then stopped us: the same clean stop.
-        status = 130 if body is not None else 0
-    except Exception:
-        if rclpy.ok():
-            raise
-        # A signal shut the context down between two calls (a publish then fails): interrupted.
-        status = 130 if body is not None else 0
+    except signals.Interrupted as exc:
+        _log(node, prog, f"{exc.signal_name} while {stage}: stopping")
+        status = interrupted
     finally:
-        if node is not None:
-            close = getattr(node, "close", None)
-            if close is not None:
-                close()
-            node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            if node is not None:
+                close = getattr(node, "close", None)
+                if close is not None:
+                    close()
+                node.destroy_node()
+        finally:
+            rclpy.try_shutdown()
     return status
 
 
 __all__ = ["STREAM_QOS", "LATCHED_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "pin_to_cpu", "policy_request",
-           "resolve", "spin_until", "spin_forever", "run_node"]
+           "resolve", "spin_until", "spin_forever", "command_line_cpu", "run_node"]

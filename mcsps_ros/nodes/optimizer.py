@@ -14,7 +14,9 @@ pushed into ``display_controller`` when one is running, without waiting for
 it, so a realtime simulator shows the current best.
 
 Exit status: 0 done, 1 the ros evaluator failed or the MCAP could not be
-written (message logged), 2 bad configuration, 130 interrupted.
+written (message logged), 2 bad configuration, 130 interrupted by SIGINT or
+SIGTERM at any moment (a line logged saying what was interrupted: start-up,
+the iteration, or the MCAP write, whose unfinished file is removed).
 """
 
 import json
@@ -22,13 +24,13 @@ import os
 
 import numpy as np
 from rcl_interfaces.srv import SetParameters
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .. import config, topics
 from ..problems import make_problem
 from ..search import MonteCarloSwarmPolicySearch
+from . import signals
 from .common import LATCHED_QOS, UPDATE_QOS, declare_parameters, policy_request, resolve, run_node
 from .ros_evaluator import RosEvaluationError, RosRollouts, make_ros_evaluator
 
@@ -108,7 +110,7 @@ class OptimizerNode(Node):
 
     # -- the run ----------------------------------------------------------------------------------
     def run(self, executor):
-        """Run the search to the end; returns the exit status."""
+        """Run the search to the end and write the MCAP; returns the exit status (130: interrupted)."""
         p = self.p
         if p["evaluator"] == "ros":
             rollouts = RosRollouts(self.problem, self, executor, EVALUATION_CONTROLLER, p["episode_timeout"])
@@ -119,6 +121,10 @@ class OptimizerNode(Node):
                                        "controller and this optimizer on one CPU: start all three with -p cpu:=0")
             try:
                 rollouts.wait_ready(p["startup_timeout"])
+            except signals.Interrupted as exc:
+                self.get_logger().warning(f"{exc.signal_name} while waiting for the simulator and "
+                                          f"{rollouts.controller}: stopping")
+                return 130
             except RosEvaluationError as exc:
                 self.get_logger().error(f"ros evaluator: {exc}; stopping")
                 return 1
@@ -129,14 +135,18 @@ class OptimizerNode(Node):
             f"{p['evaluator']} evaluator")
 
         def after_iteration(record):
-            if not self.context.ok():
-                raise ExternalShutdownException()  # SIGINT/SIGTERM during the iteration
+            signals.check()  # a signal during the iteration: stop before reporting it
             self.report(record)
-            executor.spin_once(timeout_sec=0)  # serve replies; raises once the node is shut down
+            executor.spin_once(timeout_sec=0)  # serve replies; raises Interrupted after a signal
             return True
 
         try:
             history = self.search.run(p["iterations"], after_iteration)
+        except signals.Interrupted as exc:
+            # history holds iterations 0 (the initial swarm) .. len - 1: the next one was running.
+            self.get_logger().warning(f"{exc.signal_name}: interrupted at iteration {len(self.search.history)} "
+                                      f"of {p['iterations']}; stopping without writing the MCAP")
+            return 130
         except RosEvaluationError as exc:
             self.get_logger().error(f"ros evaluator failed at iteration {self.search.swarm.iteration}: {exc}; "
                                     f"stopping")
@@ -145,7 +155,7 @@ class OptimizerNode(Node):
         self.get_logger().info(
             f"final best: {self.problem.metric_name} {last.best_metric:.1f} (mean over {p['retest_trajectories']} "
             f"fresh trajectories), {last.trajectories_used} trajectories, {sum(r.seconds for r in history):.1f} s")
-        return 0 if self.write_bag() else 1
+        return self.write_bag()
 
     def bag_path(self):
         """Where the final best policy's MCAP goes (``None``: not recorded)."""
@@ -155,29 +165,42 @@ class OptimizerNode(Node):
         return path or os.path.join("bags", f"{self.p['benchmark']}_best_{self.p['seed']}.mcap")
 
     def write_bag(self):
-        """Record ``bag_episodes`` re-test episodes of the final best policy to MCAP; ``False`` on failure."""
+        """Record ``bag_episodes`` re-test episodes of the final best policy to MCAP; returns the exit status.
+
+        0 written (or not asked for), 1 failed, 130 interrupted by a signal:
+        then no file is left under the name, and the log says so.
+        """
         path = self.bag_path()
         if path is None:
-            return True
+            return 0
         try:
-            from ..recording import record_best_policy
+            from ..recording import RecordingInterrupted, record_best_policy
         except ImportError as exc:
             self.get_logger().error(f"cannot write {path}: recording is not available ({exc})")
-            return False
+            return 1
         position, estimate = self.search.best()
         last = self.search.history[-1]
         metadata = {"seed": self.p["seed"], "best_estimate": estimate, "best_metric": last.best_metric,
                     "iterations": last.iteration, "trajectories_used": last.trajectories_used,
                     "configuration": json.dumps(self.p, sort_keys=True), "recorded_by": "optimizer"}
+        episodes = self.p["bag_episodes"]
+        self.get_logger().info(f"writing {path} ({episodes} episodes of the final best policy)")
         # Re-test stream: episodes the swarm never trained on.
         try:
-            record_best_policy(self.problem, position, path, self.search.retester.key, self.p["bag_episodes"],
-                               metadata, namespace=self.get_namespace())
+            record_best_policy(self.problem, position, path, self.search.retester.key, episodes,
+                               metadata, namespace=self.get_namespace(), stop=signals.received)
+        except RecordingInterrupted as exc:
+            left = (f"the unfinished {exc.left} is left" if exc.left is not None
+                    else f"no file left under {path}")
+            self.get_logger().warning(
+                f"{signals.signal_name(signals.received())}: interrupted while writing {path} after "
+                f"{exc.episodes} of {episodes} episodes; {left}")
+            return 130
         except (OSError, ValueError) as exc:
             self.get_logger().error(f"cannot write {path}: {exc}")
-            return False
-        self.get_logger().info(f"wrote {path} ({self.p['bag_episodes']} episodes of the final best policy)")
-        return True
+            return 1
+        self.get_logger().info(f"wrote {path} ({episodes} episodes of the final best policy)")
+        return 0
 
 
 def main(argv=None):

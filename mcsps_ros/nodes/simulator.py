@@ -145,21 +145,26 @@ class SimulatorNode(Node):
         if not path:
             return None
         try:
-            from ..recording import McapRecorder, install_signal_close
+            from ..recording import McapRecorder
         except ImportError as exc:
             self.get_logger().error(f"cannot record to {path}: {exc}")
             return None
         self.get_logger().info(f"recording every step to {path}")
-        recorder = McapRecorder(path, self.benchmark, namespace=self.get_namespace(),
-                                metadata={"recorded_by": self.get_fully_qualified_name()}, dt=self.plant.dt)
-        # SIGINT can land inside a write; close the file between two writes instead.
-        install_signal_close(recorder)
-        return recorder
+        # Writes run in callbacks, which a signal never cuts (.signals): close() after the spin loop is enough.
+        return McapRecorder(path, self.benchmark, namespace=self.get_namespace(),
+                            metadata={"recorded_by": self.get_fully_qualified_name()}, dt=self.plant.dt)
 
     def close(self):
-        """Close the live recording, if any (called on shutdown, SIGINT and SIGTERM included)."""
+        """Close the live recording, if any (called on shutdown, SIGINT and SIGTERM included); one that
+        holds no state yet is removed instead (readers refuse a recording without states)."""
         if self.recorder is not None:
-            self.recorder.close()
+            if self.recorder.counts[topics.STATE]:
+                self.recorder.close()
+                self.get_logger().info(f"closed the recording {self.recorder.path}")
+            else:
+                left = self.recorder.abort()
+                self.get_logger().info(f"no step recorded: {self.recorder.path} not written"
+                                       + (f" ({left} is left)" if left else ""))
             self.recorder = None
 
 

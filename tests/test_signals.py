@@ -1,0 +1,217 @@
+"""SIGINT / SIGTERM at random moments, several times in a row, to every node and to a whole process group.
+
+Each stop must be clean: the documented exit status (simulator and
+controller 0, optimizer 130), a log line saying what was interrupted, no
+traceback, no abort, and every file under its final name whole (read back by
+our reader and by rosbags), never a ``.part`` left behind. Random delays only
+choose *when* the signal goes; every wait is for an event (signal handlers in
+place, a log line, a process exit), with a generous deadline.
+"""
+
+import os
+import random
+import re
+import signal
+import subprocess
+import time
+
+import pytest
+
+from mcsps_ros.recording import read_recording
+from ros_helpers import node_command, unique_namespace
+
+DEADLINE = 60.0  # for any single event; only reached if something hangs
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+BROKEN = ("Traceback", "terminate called", "FATAL", "Fatal Python error")
+
+
+def start(name, log_dir, *ros_args, namespace=None, group=None):
+    """Start node ``name`` in a session of its own, or in process group ``group`` (0: a new one to put others
+    in, as ``ros2 launch`` does; a group in another session cannot be joined)."""
+    tag = f"{name}_{time.monotonic_ns()}"
+    out = open(os.path.join(log_dir, f"{tag}.out"), "w")
+    err = open(os.path.join(log_dir, f"{tag}.err"), "w")
+    kwargs = {"start_new_session": True} if group is None else {"process_group": group}
+    proc = subprocess.Popen(node_command(name, namespace, *ros_args), env=os.environ.copy(), stdout=out,
+                            stderr=err, **kwargs)
+    proc.files = (out.name, err.name)
+    return proc
+
+
+def text(proc):
+    """stdout and stderr of ``proc`` so far, as one string."""
+    parts = []
+    for path in proc.files:
+        with open(path) as f:
+            parts.append(f.read())
+    return "\n".join(parts)
+
+
+def wait_for(condition, what, procs=()):
+    """Wait until ``condition()``; fail naming ``what`` at the deadline or if one of ``procs`` exits first."""
+    deadline = time.monotonic() + DEADLINE
+    while not condition():
+        for p in procs:
+            assert p.poll() is None, f"{what}: the process exited with {p.returncode}:\n{text(p)}"
+        assert time.monotonic() < deadline, f"no {what} within {DEADLINE} s"
+        time.sleep(0.01)
+
+
+def handlers_installed(proc):
+    """True once ``proc`` catches SIGTERM: its ``main`` has put in the nodes' signal handlers."""
+    try:
+        with open(f"/proc/{proc.pid}/status") as f:
+            caught = int(next(line.split()[1] for line in f if line.startswith("SigCgt:")), 16)
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return bool(caught & (1 << (signal.SIGTERM - 1)))
+
+
+def wait_exit(proc):
+    try:
+        return proc.wait(timeout=DEADLINE)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        pytest.fail(f"still running {DEADLINE} s after the signal:\n{text(proc)}")
+
+
+def assert_clean(proc, code, line):
+    """Exit status ``code``, the interruption line (regex ``line``) logged, nothing broken in the output."""
+    got = wait_exit(proc)
+    output = text(proc)
+    assert got == code, output
+    for bad in BROKEN:
+        assert bad not in output, output
+    assert re.search(line, output), (line, output)
+    return output
+
+
+def assert_whole_or_absent(path):
+    """A file under ``path`` reads back in full with both readers; no ``.part`` is ever left behind.
+
+    Returns the number of episodes (``None``: no file, stopped before anything was recorded).
+    """
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    assert not os.path.exists(f"{path}.part")
+    if not os.path.exists(path):
+        return None
+    recording = read_recording(path)
+    jazzy = get_typestore(Stores.ROS2_JAZZY)
+    count = 0
+    with Reader(path) as reader:
+        for connection, _, raw in reader.messages():
+            jazzy.deserialize_cdr(raw, connection.msgtype)
+            count += 1
+    assert count == len(recording.messages)
+    assert all(e.complete for e in recording.episodes[:-1])
+    return len(recording.episodes)
+
+
+def sig_line(sig, what):
+    return rf"{signal.Signals(sig).name}{what}"
+
+
+NODE_CASES = {
+    # name, extra ros args, (seconds after the handlers are in: a random point in start-up or in service)
+    "simulator_realtime_recording": ("simulator", ["-p", "mode:=realtime", "-p", "speed:=20.0"], 2.0),
+    "simulator_lockstep": ("simulator", ["-p", "mode:=lockstep"], 1.5),
+    "controller": ("controller", [], 1.5),
+}
+
+
+@pytest.mark.parametrize("case", list(NODE_CASES))
+def test_a_node_stops_cleanly_at_any_moment(tmp_path, case):
+    name, args, window = NODE_CASES[case]
+    rng = random.Random()
+    for round_ in range(4):
+        sig = rng.choice(SIGNALS)
+        path = tmp_path / f"live_{round_}.mcap"
+        extra = ["-p", f"record_path:={path}"] if name == "simulator" else []
+        proc = start(name, str(tmp_path), *args, *extra, namespace=unique_namespace())
+        try:
+            wait_for(lambda: handlers_installed(proc), "signal handlers", [proc])
+            time.sleep(rng.uniform(0.0, window))  # when to signal: anywhere from start-up to serving
+            proc.send_signal(sig)
+            assert_clean(proc, 0, sig_line(sig, " while (starting|running): stopping"))
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        if name == "simulator":
+            assert_whole_or_absent(path)
+
+
+def test_optimizer_stops_cleanly_during_the_iterations(tmp_path):
+    rng = random.Random()
+    for _ in range(3):
+        sig = rng.choice(SIGNALS)
+        proc = start("optimizer", str(tmp_path), "-p", "iterations:=100000", "-p", "bag_path:=none",
+                     namespace=unique_namespace())
+        try:
+            wait_for(lambda: "MCSPS on" in text(proc), "start line", [proc])
+            time.sleep(rng.uniform(0.0, 1.0))
+            proc.send_signal(sig)
+            out = assert_clean(proc, 130, sig_line(sig, r": interrupted at iteration \d+ of 100000; stopping "
+                                                        "without writing the MCAP"))
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert "wrote" not in out
+
+
+def test_optimizer_interrupted_in_its_final_mcap_write_leaves_no_file(tmp_path):
+    # Mountain-car episodes of a barely trained policy last 1500 steps: the write takes seconds.
+    rng = random.Random()
+    for round_ in range(3):
+        sig = rng.choice(SIGNALS)
+        path = tmp_path / f"best_{round_}.mcap"
+        proc = start("optimizer", str(tmp_path), "-p", "benchmark:=mountain_car", "-p", "iterations:=1",
+                     "-p", "swarm.size:=4", "-p", "retest_trajectories:=5", "-p", "bag_episodes:=50",
+                     "-p", f"bag_path:={path}", namespace=unique_namespace())
+        try:
+            wait_for(lambda: f"writing {path}" in text(proc), "writing line", [proc])
+            time.sleep(rng.uniform(0.0, 1.5))
+            proc.send_signal(sig)
+            assert_clean(proc, 130, sig_line(sig, rf": interrupted while writing {re.escape(str(path))} after "
+                                                  rf"\d+ of 50 episodes; no file left under"))
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert not path.exists() and not os.path.exists(f"{path}.part")
+
+
+def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(tmp_path):
+    """As ``ros2 launch`` on Ctrl-C: one SIGINT to every process of the group at once, mid-training."""
+    rng = random.Random()
+    for round_ in range(3):
+        ns = unique_namespace()
+        live = tmp_path / f"live_{round_}.mcap"
+        best = tmp_path / f"best_{round_}.mcap"
+        logs = str(tmp_path)
+        sim = start("simulator", logs, "-p", "mode:=lockstep", "-p", f"record_path:={live}", namespace=ns, group=0)
+        ctl = start("controller", logs, namespace=ns, group=sim.pid)
+        opt = start("optimizer", logs, "-p", "evaluator:=ros", "-p", "iterations:=100000", "-p", "swarm.size:=4",
+                    "-p", f"bag_path:={best}", namespace=ns, group=sim.pid)
+        procs = [sim, ctl, opt]
+        try:
+            for p in procs:
+                wait_for(lambda: handlers_installed(p), "signal handlers", procs)
+            # Anywhere from start-up and discovery to training; the later rounds well inside training.
+            if round_ > 0:
+                wait_for(lambda: re.search(r"iteration +\d", text(opt)), "training", procs)
+            time.sleep(rng.uniform(0.0, 1.0))
+            os.killpg(sim.pid, signal.SIGINT)
+            sim_out = assert_clean(sim, 0, sig_line(signal.SIGINT, " while (starting|running): stopping"))
+            assert_clean(ctl, 0, sig_line(signal.SIGINT, " while (starting|running): stopping"))
+            assert_clean(opt, 130, sig_line(signal.SIGINT, r"( while starting: stopping|: interrupted at iteration "
+                                                           r"\d+ of 100000| while waiting for the simulator)"))
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+        episodes = assert_whole_or_absent(live)
+        if round_ > 0:
+            assert episodes, sim_out  # training had run: the simulator recorded its episodes
+        assert not best.exists()
