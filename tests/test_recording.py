@@ -267,6 +267,40 @@ def test_recorder_stopped_by_a_signal_leaves_a_whole_file(tmp_path, signum, mode
     assert len(last.commands) == len(last.applied) == len(last.rewards) == last.steps
 
 
+def test_an_interrupted_best_policy_write_leaves_no_file(tmp_path):
+    """``stop`` turning true mid-write, or an exception (Ctrl-C in a script), never leaves a file behind."""
+    from mcsps_ros.recording import RecordingInterrupted
+
+    problem = make_problem("mountain_car")
+    params = params_for(problem)
+    steps = problem.rollout(params[None, :], np.arange(4)[None, :], KEY).steps[0]
+    # stop() is asked once after the rollout, then before every write: the policy, then per episode its
+    # start event, one write per step, the last state and the end event.
+    third_episode = 2 + sum(int(n) + 3 for n in steps[:2])
+    assert steps[2] > 5  # the stop below falls inside the third episode
+    for turns_true_at, episodes in ((third_episode + 5, 2), (1, 0), (2, 0)):
+        calls = []
+        path = tmp_path / f"best_{turns_true_at}.mcap"
+        with pytest.raises(RecordingInterrupted) as info:
+            record_best_policy(problem, params, path, KEY, episodes=4,
+                               stop=lambda: calls.append(1) or len(calls) >= turns_true_at)
+        assert info.value.episodes == episodes and info.value.left is None
+        assert len(calls) == turns_true_at  # it stopped at once
+        assert list(tmp_path.iterdir()) == []
+
+    asked = iter(range(1 << 30))
+
+    def ctrl_c_mid_write():  # as Python's default SIGINT handler would, somewhere inside the write
+        if next(asked) == 40:
+            raise KeyboardInterrupt
+        return False
+    with pytest.raises(KeyboardInterrupt):
+        record_best_policy(problem, params, tmp_path / "script.mcap", KEY, episodes=4, stop=ctrl_c_mid_write)
+    assert list(tmp_path.iterdir()) == []
+    record_best_policy(problem, params, tmp_path / "whole.mcap", KEY, episodes=4, stop=lambda: False)
+    assert [e.steps for e in read_recording(tmp_path / "whole.mcap").episodes] == list(steps)
+
+
 def test_numpy_metadata_and_lz4_chunks_round_trip(tmp_path):
     path = tmp_path / "lz4.mcap"
     with McapRecorder(path, "mountain_car", metadata={"n": np.int64(4), "ids": np.arange(3), "x": np.float64(0.5)},
