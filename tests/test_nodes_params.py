@@ -148,6 +148,7 @@ def test_cpu_pins_every_thread_of_the_node_and_a_missing_cpu_is_refused(ros, tmp
     probe = Probe(ros, ns, {})
     try:
         client = probe.node.create_client(GetParameters, f"{ns}/controller/get_parameters")
+        # The service exists only after rclpy.init, and run_node pins the process before that.
         assert spin_until(ros.executor, client.service_is_ready, TIMEOUT), output(proc)
         cpus = thread_cpus(proc.pid)
         assert len(cpus) > 3  # rclpy's and the DDS middleware's threads, not just the main one
@@ -159,3 +160,19 @@ def test_cpu_pins_every_thread_of_the_node_and_a_missing_cpu_is_refused(ros, tmp
     assert res.returncode == 2 and "parameter 'cpu' = 4095: this process may only run on CPUs" in res.stderr, res.stderr
     res = run_node_cmd("optimizer", "-p", "cpu:=-2", timeout=60)
     assert res.returncode == 2 and "'cpu' = -2 must be >= -1" in res.stderr, res.stderr
+
+
+def test_cpu_is_read_from_the_command_line_before_the_node_starts(tmp_path):
+    # run_node pins with this value before rclpy.init, so the middleware's threads inherit the mask.
+    from mcsps_ros import config
+    from mcsps_ros.nodes.common import command_line_cpu
+
+    params = tmp_path / "cpu.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    cpu: 1\n/**/optimizer:\n  ros__parameters:\n    cpu: 0\n")
+    args = ["prog", "--ros-args", "--params-file", str(params)]
+    assert command_line_cpu("controller", ["prog"]) == (-1, "default")
+    assert command_line_cpu("controller", args) == (1, str(params))
+    assert command_line_cpu("optimizer", args) == (0, str(params))
+    assert command_line_cpu("controller", args + ["-p", "cpu:=0"]) == (0, "command line")
+    with pytest.raises(config.ConfigError, match="'cpu' = -2 must be >= -1"):
+        command_line_cpu("simulator", ["prog", "--ros-args", "-p", "cpu:=-2"])
