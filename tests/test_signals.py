@@ -183,9 +183,9 @@ def test_optimizer_interrupted_in_its_final_mcap_write_leaves_no_file(tmp_path):
 
 
 def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(tmp_path):
-    """As ``ros2 launch`` on Ctrl-C: one SIGINT to every process of the group at once, mid-training."""
+    """As ``ros2 launch`` on Ctrl-C: one SIGINT to every process of the group at once (last round: SIGTERM)."""
     rng = random.Random()
-    for round_ in range(3):
+    for round_, sig in enumerate((signal.SIGINT, signal.SIGINT, signal.SIGTERM)):
         ns = unique_namespace()
         live = tmp_path / f"live_{round_}.mcap"
         best = tmp_path / f"best_{round_}.mcap"
@@ -202,11 +202,11 @@ def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(tmp_pat
             if round_ > 0:
                 wait_for(lambda: re.search(r"iteration +\d", text(opt)), "training", procs)
             time.sleep(rng.uniform(0.0, 1.0))
-            os.killpg(sim.pid, signal.SIGINT)
-            sim_out = assert_clean(sim, 0, sig_line(signal.SIGINT, " while (starting|running): stopping"))
-            assert_clean(ctl, 0, sig_line(signal.SIGINT, " while (starting|running): stopping"))
-            assert_clean(opt, 130, sig_line(signal.SIGINT, r"( while starting: stopping|: interrupted at iteration "
-                                                           r"\d+ of 100000| while waiting for the simulator)"))
+            os.killpg(sim.pid, sig)
+            sim_out = assert_clean(sim, 0, sig_line(sig, " while (starting|running): stopping"))
+            assert_clean(ctl, 0, sig_line(sig, " while (starting|running): stopping"))
+            assert_clean(opt, 130, sig_line(sig, r"( while starting: stopping|: interrupted at iteration \d+ of 100000"
+                                                 r"| while waiting for the simulator)"))
         finally:
             for p in procs:
                 if p.poll() is None:
