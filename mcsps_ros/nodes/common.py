@@ -143,9 +143,8 @@ def command_line_cpu(kind, argv):
     return value, source
 
 
-def _log(node, prog, text, warn=False):
-    logger = node.get_logger() if node is not None else rclpy.logging.get_logger(prog)
-    (logger.warning if warn else logger.info)(text)
+def _log(node, prog, text):
+    (node.get_logger() if node is not None else rclpy.logging.get_logger(prog)).info(text)
 
 
 def run_node(prog, make_node, argv=None, body=None):

@@ -135,7 +135,6 @@ class OptimizerNode(Node):
             f"{p['evaluator']} evaluator")
 
         def after_iteration(record):
-            signals.check()  # a signal during the iteration: stop before reporting it
             self.report(record)
             executor.spin_once(timeout_sec=0)  # serve replies; raises Interrupted after a signal
             return True
@@ -143,7 +142,7 @@ class OptimizerNode(Node):
         try:
             history = self.search.run(p["iterations"], after_iteration)
         except signals.Interrupted as exc:
-            # history holds iterations 0 (the initial swarm) .. len - 1: the next one was running.
+            # Iterations 0 (the initial swarm) .. len - 1 are done and reported: the next one was stopped.
             self.get_logger().warning(f"{exc.signal_name}: interrupted at iteration {len(self.search.history)} "
                                       f"of {p['iterations']}; stopping without writing the MCAP")
             return 130
