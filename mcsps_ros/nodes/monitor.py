@@ -5,7 +5,7 @@ best re-test metric, trajectories used, seconds per iteration), plus the
 spread of the swarm's fitnesses and the size of the best policy when they
 arrive. Usage::
 
-    monitor                                  # /mcsps, until Ctrl-C
+    monitor                                  # /mcsps, until Ctrl-C or SIGTERM (exit 0)
     monitor --count 5 --timeout 60           # stop after 5 progress lines (exit 1 on timeout)
     monitor --ros-args -r __ns:=/other       # another optimizer's namespace
 """

@@ -18,6 +18,9 @@ callback, write or C++ call is ever cut. :class:`StoppingExecutor` raises
 plain Python between two callbacks, so every spin loop ends there; the node
 then closes what it writes and the context is shut down after that.
 Long computations outside the executor poll :func:`received`.
+
+Not covered: the half second between the interpreter's start and ``main``
+(imports), where Python's defaults still apply.
 """
 
 import signal
@@ -45,8 +48,10 @@ def _record(signum, frame):
 def install():
     """Record SIGINT and SIGTERM from now on instead of acting on them (ignored signals stay ignored).
 
-    Call before ``rclpy.init(signal_handler_options=SignalHandlerOptions.NO)``.
+    Call before ``rclpy.init(signal_handler_options=SignalHandlerOptions.NO)``, from the main thread of a
+    program (the handlers stay for the rest of the process); forgets signals recorded before.
     """
+    _received.clear()
     for sig in SIGNALS:
         if signal.getsignal(sig) is not signal.SIG_IGN:  # a background job of a shell ignores SIGINT
             signal.signal(sig, _record)
