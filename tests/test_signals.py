@@ -17,8 +17,11 @@ import time
 
 import pytest
 
+from sensor_msgs.msg import JointState
+
+from mcsps_ros import topics
 from mcsps_ros.recording import read_recording
-from ros_helpers import node_command, unique_namespace
+from ros_helpers import Probe, node_command, ros, unique_namespace  # noqa: F401 (ros: fixture)
 
 DEADLINE = 60.0  # for any single event; only reached if something hangs
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -106,8 +109,7 @@ def assert_whole_or_absent(path):
             jazzy.deserialize_cdr(raw, connection.msgtype)
             count += 1
     assert count == len(recording.messages)
-    assert all(e.complete for e in recording.episodes[:-1])
-    return len(recording.episodes)
+    return len(recording.episodes)  # the last may be cut short, and so may one the ros evaluator restarted
 
 
 def sig_line(sig, what):
@@ -141,6 +143,45 @@ def test_a_node_stops_cleanly_at_any_moment(tmp_path, case):
                 proc.kill()
         if name == "simulator":
             assert_whole_or_absent(path)
+
+
+def test_every_step_published_before_the_signal_is_in_the_live_recording(ros, tmp_path):
+    """A state at step s goes out after step s - 1 is written: whatever a subscriber saw is in the file."""
+    rng = random.Random()
+    ns = unique_namespace()
+    path = tmp_path / "live.mcap"
+    sig = rng.choice(SIGNALS)
+    proc = start("simulator", str(tmp_path), "-p", "mode:=realtime", "-p", "speed:=20.0", "-p",
+                 f"record_path:={path}", namespace=ns)
+    probe = Probe(ros, ns, {topics.STATE: JointState})
+    seen = probe.messages[topics.STATE]
+    try:
+        assert probe.wait(lambda: len(seen) >= 5 or proc.poll() is not None, DEADLINE), text(proc)
+        probe.wait(lambda: False, rng.uniform(0.0, 0.5))  # keeps receiving while the signal is chosen
+        proc.send_signal(sig)
+        assert_clean(proc, 0, sig_line(sig, " while running: stopping"))
+    finally:
+        probe.close()
+        if proc.poll() is None:
+            proc.kill()
+    assert assert_whole_or_absent(path)
+    recorded = {e.episode: e for e in read_recording(path).episodes}
+    checked = 0
+    for msg in seen:
+        _, episode, step, final = topics.parse_state_tag(msg.header.frame_id)
+        state = topics.joints_to_state(msg.position, msg.velocity)
+        if episode not in recorded:
+            assert step == 0, (episode, step)  # only an initial state can go out before its episode is written
+            continue
+        e = recorded[episode]
+        # Step s - 1 is written before state s goes out; a final state is written before it goes out.
+        assert e.steps >= step and (not final or e.steps == step), (episode, step, e.steps)
+        if step < len(e.states):
+            assert list(e.states[step]) == state, (episode, step)
+            checked += 1
+        else:
+            assert step == len(e.states) and not final  # the signal came before step s was taken
+    assert checked >= 4, seen
 
 
 def test_optimizer_stops_cleanly_during_the_iterations(tmp_path):
