@@ -151,10 +151,10 @@ def test_every_step_published_before_the_signal_is_in_the_live_recording(ros, tm
     ns = unique_namespace()
     path = tmp_path / "live.mcap"
     sig = rng.choice(SIGNALS)
-    proc = start("simulator", str(tmp_path), "-p", "mode:=realtime", "-p", "speed:=20.0", "-p",
-                 f"record_path:={path}", namespace=ns)
     probe = Probe(ros, ns, {topics.STATE: JointState})
     seen = probe.messages[topics.STATE]
+    proc = start("simulator", str(tmp_path), "-p", "mode:=realtime", "-p", "speed:=20.0", "-p",
+                 f"record_path:={path}", namespace=ns)
     try:
         assert probe.wait(lambda: len(seen) >= 5 or proc.poll() is not None, DEADLINE), text(proc)
         probe.wait(lambda: False, rng.uniform(0.0, 0.5))  # keeps receiving while the signal is chosen
@@ -231,12 +231,16 @@ def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(tmp_pat
         live = tmp_path / f"live_{round_}.mcap"
         best = tmp_path / f"best_{round_}.mcap"
         logs = str(tmp_path)
-        sim = start("simulator", logs, "-p", "mode:=lockstep", "-p", f"record_path:={live}", namespace=ns, group=0)
-        ctl = start("controller", logs, namespace=ns, group=sim.pid)
-        opt = start("optimizer", logs, "-p", "evaluator:=ros", "-p", "iterations:=100000", "-p", "swarm.size:=4",
-                    "-p", f"bag_path:={best}", namespace=ns, group=sim.pid)
-        procs = [sim, ctl, opt]
+        procs = []
         try:
+            sim = start("simulator", logs, "-p", "mode:=lockstep", "-p", f"record_path:={live}", namespace=ns,
+                        group=0)
+            procs.append(sim)
+            ctl = start("controller", logs, namespace=ns, group=sim.pid)
+            procs.append(ctl)
+            opt = start("optimizer", logs, "-p", "evaluator:=ros", "-p", "iterations:=100000", "-p",
+                        "swarm.size:=4", "-p", f"bag_path:={best}", namespace=ns, group=sim.pid)
+            procs.append(opt)
             for p in procs:
                 wait_for(lambda: handlers_installed(p), "signal handlers", procs)
             # Anywhere from start-up and discovery to training; the later rounds well inside training.
