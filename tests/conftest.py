@@ -1,7 +1,9 @@
 """Test-run isolation: a ROS domain of its own, localhost-only discovery, logs in a temp dir.
 
 Set before any test imports rclpy or starts a node process, so every
-process a test starts inherits them (tests may run side by side).
+process a test starts inherits them (tests may run side by side). The domain
+id is locked for the whole pytest process (``domain_lock``): no concurrent run
+can get the same one. ``MCSPS_TEST_DOMAIN_ID`` asks for a given id (locked too).
 """
 
 import os
@@ -10,7 +12,15 @@ import tempfile
 
 import pytest
 
-os.environ["ROS_DOMAIN_ID"] = os.environ.get("MCSPS_TEST_DOMAIN_ID", str(1 + os.getpid() % 100))
+import domain_lock
+
+try:
+    _wanted = os.environ.get("MCSPS_TEST_DOMAIN_ID")
+    # The descriptor stays open (the lock held) until this process exits.
+    DOMAIN_ID, _DOMAIN_LOCK_FD = domain_lock.acquire(wanted=None if _wanted is None else int(_wanted))
+except (domain_lock.NoFreeDomain, ValueError) as exc:
+    raise pytest.UsageError(f"tests/conftest.py: {exc}") from None
+os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="mcsps_ros_log_"))
 
