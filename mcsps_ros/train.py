@@ -12,20 +12,35 @@ from .search import MonteCarloSwarmPolicySearch
 from .swarm import PERSONAL_BEST_MODES, UPDATES
 
 
+def at_least(low):
+    """An argparse type: an integer >= ``low`` (argparse then prints the usage line and exits 2)."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
+        return value
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
 
 def build_parser():
     p = argparse.ArgumentParser(prog="train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--benchmark", default="pendulum", choices=sorted(PROBLEMS))
-    p.add_argument("--iterations", type=int, help="swarm sweeps (paper: 200 / 50 / 4000)")
-    p.add_argument("--trajectories", type=int, help="M, trajectories per fitness estimate (paper: 1 / 30 / 1)")
-    p.add_argument("--retest", type=int, help="fresh trajectories for re-testing the best (paper: 500 / 1000 / 1)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--swarm-size", type=int, default=25)
+    p.add_argument("--iterations", type=at_least(0), help="swarm sweeps (paper: 200 / 50 / 4000)")
+    p.add_argument("--trajectories", type=at_least(1),
+                   help="M, trajectories per fitness estimate (paper: 1 / 30 / 1)")
+    p.add_argument("--retest", type=at_least(1),
+                   help="fresh trajectories for re-testing the best (paper: 500 / 1000 / 1)")
+    p.add_argument("--seed", type=at_least(0), default=0)
+    p.add_argument("--swarm-size", type=at_least(1), default=25)
     p.add_argument("--topology", default="von_neumann", choices=("von_neumann", "ring", "global"))
     p.add_argument("--update", default="asynchronous", choices=UPDATES)
     p.add_argument("--personal-best", default="reestimate", choices=PERSONAL_BEST_MODES)
-    p.add_argument("--every", type=int, default=10, help="print every N iterations")
+    p.add_argument("--every", type=at_least(1), default=10, help="print every N iterations")
     return p
 
 

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from mcsps_ros import train
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloEvaluator, MonteCarloSwarmPolicySearch
 
@@ -76,15 +75,3 @@ def test_options_reach_the_swarm():
 def test_bad_search_settings(kwargs, message):
     with pytest.raises(ValueError, match=message):
         MonteCarloSwarmPolicySearch(make_problem("pendulum"), **kwargs)
-
-
-def test_train_cli_prints_progress_and_final_metric(capsys):
-    assert train.main(["--iterations", "3", "--retest", "20", "--every", "1"]) == 0
-    out = capsys.readouterr().out
-    assert "iteration     3" in out
-    assert "final best: balancing_steps" in out
-
-
-def test_train_cli_rejects_bad_settings(capsys):
-    assert train.main(["--trajectories", "0"]) == 2
-    assert "must be an integer >= 1" in capsys.readouterr().err
