@@ -1,4 +1,4 @@
-"""The search loop: the issue's acceptance run, reproducibility, re-test bookkeeping, bad input, the CLI."""
+"""The search loop: the issue's acceptance run, reproducibility, re-test bookkeeping, bad input (the CLI: test_train.py)."""
 
 import numpy as np
 import pytest
