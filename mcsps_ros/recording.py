@@ -423,16 +423,47 @@ def _records(path):
             raise RecordingError(f"{path}: truncated or corrupt MCAP file ({detail})") from None
 
 
-def _decode_metadata(record):
-    json_keys = set(json.loads(record.get("json_keys", "[]")))
-    return {k: json.loads(v) if k in json_keys else v for k, v in record.items() if k != "json_keys"}
+def _decode_metadata(path, record):
+    """The ``mcsps`` metadata record with its JSON values decoded and its reserved entries checked."""
+    try:
+        json_keys = json.loads(record.get("json_keys", "[]"))
+    except json.JSONDecodeError as exc:
+        raise RecordingError(f"{path}: metadata 'json_keys' is not JSON ({exc})") from None
+    if not isinstance(json_keys, list) or not all(isinstance(k, str) for k in json_keys):
+        raise RecordingError(f"{path}: metadata 'json_keys' must be a list of names, got {json_keys!r}")
+    metadata = {}
+    for k, v in record.items():
+        if k == "json_keys":
+            continue
+        if k in json_keys:
+            try:
+                v = json.loads(v)
+            except json.JSONDecodeError as exc:
+                raise RecordingError(f"{path}: metadata {k!r} is not JSON ({exc})") from None
+        metadata[k] = v
+    benchmark = metadata.get("benchmark")
+    if benchmark not in JOINTS:
+        raise RecordingError(f"{path}: metadata 'benchmark' must be one of {', '.join(sorted(JOINTS))}, got "
+                             f"{benchmark!r}")
+    if not isinstance(metadata.get("namespace"), str):
+        raise RecordingError(f"{path}: metadata 'namespace' must be a string, got {metadata.get('namespace')!r}")
+    dt = metadata.get("dt")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < float("inf"):
+        raise RecordingError(f"{path}: metadata 'dt' must be a positive number of seconds, got {dt!r}")
+    for k in ("state_names", "state_units"):
+        v = metadata.get(k, [])
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise RecordingError(f"{path}: metadata {k!r} must be a list of strings, got {v!r}")
+    return metadata
 
 
 def read_messages(path):
     """``(metadata, [RawMessage])`` of an mcsps_ros recording, messages in file order.
 
     Raises :class:`RecordingError` naming the file if it is missing, not a
-    whole MCAP file, or a foreign one (no ``mcsps`` metadata or no state topic).
+    whole MCAP file, or a foreign one (no ``mcsps`` metadata or no state topic),
+    or if its metadata is malformed. The messages themselves are not decoded
+    (:func:`read_recording` decodes and checks them).
     """
     from mcap.records import Channel, Message, Metadata, Schema, Statistics
 
@@ -459,16 +490,49 @@ def read_messages(path):
                              f"{statistics.message_count})")
     if metadata is None or metadata.get("format") != FORMAT:
         raise RecordingError(f"{path}: not an mcsps_ros recording (no '{METADATA_NAME}' metadata of format {FORMAT})")
-    metadata = _decode_metadata(metadata)
+    metadata = _decode_metadata(path, metadata)
     state_topic = topic_name(metadata["namespace"], STATE)
-    if not any(m.topic == state_topic for m in messages):
+    if not any(m.topic == state_topic and m.type_name == CHANNELS[STATE][0] for m in messages):
         raise RecordingError(f"{path}: no messages on {state_topic}")
     return metadata, messages
 
 
+def _at(m):
+    """Where message ``m`` is, for error messages."""
+    return f"{m.topic} at {m.log_time} ns"
+
+
+def _event(path, m, text):
+    """A recorded episode event: a JSON object with the fields the reader uses, of the right types."""
+    try:
+        event = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RecordingError(f"{path}: episode event on {_at(m)} is not JSON ({exc})") from None
+    if not isinstance(event, dict):
+        raise RecordingError(f"{path}: episode event on {_at(m)} must be a JSON object, got {event!r}")
+    if not isinstance(event.get("event"), str):
+        raise RecordingError(f"{path}: episode event on {_at(m)} has no 'event' name: {event!r}")
+    if event["event"] in ("start", "end"):
+        fields = {"episode": int, "key": int} if event["event"] == "start" else {
+            "episode": int, "key": int, "steps": int, "return": float}
+        for name, kind in fields.items():
+            value = event.get(name)
+            if event["event"] == "end" and name in ("steps", "return") and name not in event:
+                continue   # optional: the reader counts the steps and sums the rewards itself
+            ok = (isinstance(value, int) and value >= 0) if kind is int else isinstance(value, (int, float))
+            if isinstance(value, bool) or not ok:
+                want = "a non-negative integer" if kind is int else "a number"
+                raise RecordingError(f"{path}: {event['event']} event on {_at(m)}: {name!r} must be {want}, got "
+                                     f"{value!r}")
+    return event
+
+
 def read_recording(path):
     """Read an mcsps_ros recording back into arrays (:class:`Recording`); :class:`RecordingError` if it
-    is missing, truncated, corrupt, foreign or inconsistent (the message names the file)."""
+    is missing, truncated, corrupt, foreign, malformed or inconsistent (the message names the file and
+    the fault): every message of a type the package records is decoded with the package's own
+    definition, every episode event must be a JSON object with integer ``episode``/``key`` (and
+    ``steps``, numeric ``return`` on an end). Messages of other types are kept undecoded."""
     from mcap_ros2.decoder import DecoderFactory
     from mcap.records import Schema
 
@@ -476,30 +540,48 @@ def read_recording(path):
     metadata, messages = read_messages(path)
     factory = DecoderFactory()
     decoders = {}
+    # Decoded with the package's own definitions of these standard types, never the file's text.
     for type_name in {m.type_name for m in messages}:
         if type_name not in DEFINITIONS:
             continue
         schema = Schema(id=len(decoders) + 1, name=type_name, encoding="ros2msg", data=DEFINITIONS[type_name].encode())
         decoders[type_name] = factory.decoder_for("cdr", schema)
     relative = {topic_name(metadata["namespace"], name): name for name in CHANNELS}
+    n_joints = len(JOINTS[metadata["benchmark"]])
 
     episodes, policies, current, params = [], [], None, None
     for m in messages:
+        if m.type_name not in decoders:
+            continue  # a type the package never records: not decoded (replay will not publish it)
+        try:
+            # Every message of a known type, ours or not: replay publishes them all.
+            msg = decoders[m.type_name](m.data)
+        except Exception as exc:  # any failure of the cdr decoder means bytes that are not this type
+            raise RecordingError(f"{path}: message on {_at(m)} is not a valid {m.type_name} "
+                                 f"({type(exc).__name__}: {exc})") from None
         name = relative.get(m.topic)
         if name is None or m.type_name != CHANNELS[name][0]:
             continue  # someone else's topic: not part of the recording
-        msg = decoders[m.type_name](m.data)
+        if name == STATE and (len(msg.position) != n_joints or len(msg.velocity) != n_joints):
+            raise RecordingError(f"{path}: state on {_at(m)} has {len(msg.position)} positions and "
+                                 f"{len(msg.velocity)} velocities; a {metadata['benchmark']} state has "
+                                 f"{n_joints} of each")
         if name == BEST_POLICY:
             params = np.array(msg.data, dtype=np.float64)
             policies.append(params)
         elif name == EPISODE:
-            event = json.loads(msg.data)
+            event = _event(path, m, msg.data)
             if event.get("event") == "start":
                 if current is not None:
                     episodes.append(_finish(path, current, None))
                 current = {"event": event, "params": params, "states": [], "times": [], COMMAND: [],
-                           APPLIED: [], REWARD: []}
+                           APPLIED: [], REWARD: [], "dim": 2 * n_joints}
             elif event.get("event") == "end" and current is not None:
+                begun = current["event"]
+                if (event["episode"], event["key"]) != (begun["episode"], begun["key"]):
+                    raise RecordingError(f"{path}: end event on {_at(m)} is for episode {event['episode']} "
+                                         f"(key {event['key']}) but episode {begun['episode']} (key "
+                                         f"{begun['key']}) is running")
                 episodes.append(_finish(path, current, event))
                 current = None
         elif current is None or name == CLOCK:
@@ -518,7 +600,7 @@ def _finish(path, raw, end):
     """An :class:`Episode` from the collected lists; checks the step counts agree."""
     start = raw["event"]
     n = len(raw[REWARD])
-    states = np.array(raw["states"], dtype=np.float64)
+    states = np.array(raw["states"], dtype=np.float64).reshape(-1, raw["dim"])  # (0, dim) if none
     counts = {len(raw[COMMAND]), len(raw[APPLIED]), n}
     complete = end is not None
     if len(counts) != 1 or len(states) not in ((n + 1,) if complete else (n, n + 1)) or (
@@ -528,6 +610,6 @@ def _finish(path, raw, end):
                              f"{end})")
     rewards = np.array(raw[REWARD], dtype=np.float64)
     total = float(end["return"]) if complete and "return" in end else float(rewards.sum())
-    return Episode(int(start.get("episode", -1)), int(start.get("key", -1)), raw["params"], states,
+    return Episode(int(start["episode"]), int(start["key"]), raw["params"], states,
                    np.array(raw[COMMAND], dtype=np.float64), np.array(raw[APPLIED], dtype=np.float64), rewards,
                    np.array(raw["times"], dtype=np.int64), n, total, complete, dict(end or {}))

@@ -9,8 +9,13 @@ recorded topics (or under ``--namespace``), with the recorded QoS (so
 ``best_policy`` stays latched while replay runs), then exits 0. ``--png``
 draws one panel per quantity (state components, command, applied
 force/torque, reward) against simulated time, without ROS. A missing,
-truncated or foreign file prints one error line and exits 2; SIGINT or
-SIGTERM stops publishing and exits 130.
+truncated, foreign or malformed file prints one error line and exits 2;
+SIGINT or SIGTERM stops publishing and exits 130.
+
+The file never chooses what code runs: replay publishes only the standard
+types the package records (:data:`PUBLISHABLE`, each imported from a module
+named here), checks every message decodes as its type first, and refuses a
+file with any other type.
 """
 
 import argparse
@@ -20,8 +25,18 @@ import time
 
 import numpy as np
 
-from .recording import RecordingError, normalise_namespace, read_messages, read_recording, topic_name
+from .recording import RecordingError, normalise_namespace, read_recording, topic_name
 from .topics import CLOCK, STATE
+
+# Schema name -> (module, class) of the rclpy message replay publishes it as: the types of
+# recording.CHANNELS, written out so that no module name ever comes from a file.
+PUBLISHABLE = {
+    "sensor_msgs/msg/JointState": ("sensor_msgs.msg", "JointState"),
+    "std_msgs/msg/Float64": ("std_msgs.msg", "Float64"),
+    "std_msgs/msg/String": ("std_msgs.msg", "String"),
+    "std_msgs/msg/Float64MultiArray": ("std_msgs.msg", "Float64MultiArray"),
+    "rosgraph_msgs/msg/Clock": ("rosgraph_msgs.msg", "Clock"),
+}
 
 EXIT_BAD_FILE = 2
 EXIT_INTERRUPTED = 130
@@ -73,10 +88,18 @@ def render_png(recording, out):
     return len(panels)
 
 
+def check_publishable(recording):
+    """Raise :class:`RecordingError` unless every message of ``recording`` has a :data:`PUBLISHABLE` type."""
+    for m in recording.messages:
+        if m.type_name not in PUBLISHABLE:
+            raise RecordingError(f"{recording.path}: {m.topic} has type {m.type_name!r}, which replay does not "
+                                 f"publish (known: {', '.join(sorted(PUBLISHABLE))})")
+
+
 def _message_class(type_name):
-    """The rclpy class of ``pkg/msg/Type``."""
-    pkg, _, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    """The rclpy class of a :data:`PUBLISHABLE` type (``KeyError`` for any other)."""
+    module, name = PUBLISHABLE[type_name]
+    return getattr(importlib.import_module(module), name)
 
 
 def _qos(profile_yaml):
@@ -88,9 +111,13 @@ def _qos(profile_yaml):
         offered = (yaml.safe_load(profile_yaml) or [{}])[0]
     except (yaml.YAMLError, IndexError, KeyError, TypeError):
         offered = {}
+    if not isinstance(offered, dict):
+        offered = {}  # not a QoS mapping: the defaults
     latched = offered.get("durability") in (1, "transient_local")
     best_effort = offered.get("reliability") in (2, "best_effort")
-    return QoSProfile(depth=max(int(offered.get("depth") or 10), 10),
+    depth = offered.get("depth")
+    depth = depth if isinstance(depth, int) and not isinstance(depth, bool) and depth < 2 ** 31 else 10
+    return QoSProfile(depth=max(depth, 10),
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
                       reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE)
 
@@ -122,13 +149,15 @@ def _wait_for_listeners(publishers, state, timeout, settle=0.3):
         time.sleep(0.05)
 
 
-def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=2.0, args=None):
-    """Publish ``messages`` (:class:`~mcsps_ros.recording.RawMessage`, file order) at ``speed`` x the
-    recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to the state topic (and for
-    the listeners' other subscriptions to settle) first.
-    Returns ``False`` if interrupted (SIGINT / SIGTERM), ``True`` once everything was sent."""
+def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=2.0, args=None, source="replay"):
+    """Publish ``messages`` (:class:`~mcsps_ros.recording.RawMessage`, file order, :data:`PUBLISHABLE`
+    types) at ``speed`` x the recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to
+    the state topic (and for the listeners' other subscriptions to settle) first.
+    Returns ``False`` if interrupted (SIGINT / SIGTERM), ``True`` once everything was sent;
+    :class:`RecordingError` (naming ``source``) for a topic ROS refuses."""
     import rclpy
     from rclpy.duration import Duration
+    from rclpy.exceptions import NameValidationException
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=args)
@@ -137,8 +166,12 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
         publishers = {}
         for m in messages:
             if m.topic not in publishers:
-                publishers[m.topic] = node.create_publisher(
-                    _message_class(m.type_name), remap(m.topic, metadata["namespace"], namespace), _qos(m.qos))
+                topic = remap(m.topic, metadata["namespace"], namespace)
+                try:
+                    publishers[m.topic] = node.create_publisher(_message_class(m.type_name), topic, _qos(m.qos))
+                except (NameValidationException, ValueError) as exc:
+                    raise RecordingError(f"{source}: cannot publish on topic {topic!r}: "
+                                         f"{' '.join(str(exc).split())}") from None
         _wait_for_listeners(publishers, publishers[topic_name(metadata["namespace"], STATE)], wait_for_subscribers)
         # Stable sort: messages written at the same time keep their recorded order.
         ordered = sorted(messages, key=lambda m: m.log_time)
@@ -193,9 +226,11 @@ def main(argv=None):
                 return 1
             print(f"replay: wrote {opts.png} ({n} panels, {len(recording.episodes)} episodes)")
             return 0
-        metadata, messages = read_messages(opts.file)
-        if not publish(metadata, messages, opts.speed, opts.namespace, opts.wait_for_subscribers,
-                       args=["replay"] + ros_args):
+        # Read and check it all (every message decoded, every type known) before anything is published.
+        recording = read_recording(opts.file)
+        check_publishable(recording)
+        if not publish(recording.metadata, recording.messages, opts.speed, opts.namespace,
+                       opts.wait_for_subscribers, args=["replay"] + ros_args, source=opts.file):
             return EXIT_INTERRUPTED
     except RecordingError as exc:
         print(f"replay: error: {exc}", file=sys.stderr)

@@ -1,6 +1,8 @@
 """The ``replay`` executable: republishes a recording over ROS at its recorded rate (with /clock and the
 latched policy), renders it to PNG, and refuses missing, truncated and foreign files cleanly."""
 
+import json
+import os
 import signal
 import struct
 import subprocess
@@ -13,8 +15,8 @@ import numpy as np
 import pytest
 
 from mcsps_ros.problems import make_problem
-from mcsps_ros.recording import read_recording, record_best_policy
-from mcsps_ros.replay import png_size
+from mcsps_ros.recording import CHANNELS, DEFINITIONS, FORMAT, read_recording, record_best_policy
+from mcsps_ros.replay import PUBLISHABLE, png_size
 
 SPEED = 4.0
 
@@ -167,3 +169,168 @@ def test_replay_stops_cleanly_on_a_signal(signum):
         if child.poll() is None:
             child.kill()
     assert child.returncode == 130 and "Traceback" not in stderr, stderr
+
+
+# -- crafted files: every malformed content is one error line and exit 2, publishing or rendering ----------
+JOINT_STATE, FLOAT64, STRING = "sensor_msgs/msg/JointState", "std_msgs/msg/Float64", "std_msgs/msg/String"
+STEP_NS = 100_000_000
+
+
+def good_metadata():
+    """The ``mcsps`` metadata record of a pendulum recording, as the recorder writes it (strings)."""
+    return {"format": FORMAT, "benchmark": "pendulum", "namespace": "/mcsps", "package_version": "test",
+            "dt": "0.1", "state_names": '["theta", "theta_dot"]', "state_units": '["rad", "rad/s"]',
+            "json_keys": '["dt", "state_names", "state_units"]'}
+
+
+def event(body):
+    return ("/mcsps/episode", STRING, {"data": body if isinstance(body, str) else json.dumps(body)})
+
+
+def state(theta, theta_dot, topic="/mcsps/state"):
+    return (topic, JOINT_STATE, {"header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": ""}, "name": ["pole"],
+                                 "position": [theta], "velocity": [theta_dot], "effort": []})
+
+
+def good_messages():
+    """(log_time, (topic, type, message)) of a whole one-step pendulum episode."""
+    return [(0, event({"event": "start", "episode": 0, "key": 1})), (0, state(0.0, 0.0)),
+            (0, ("/mcsps/command", FLOAT64, {"data": 1.0})), (0, ("/mcsps/applied", FLOAT64, {"data": 50.0})),
+            (0, ("/mcsps/reward", FLOAT64, {"data": 0.0})), (STEP_NS, state(0.0, 0.5)),
+            (STEP_NS, event({"event": "end", "episode": 0, "key": 1, "steps": 1, "return": 0.0}))]
+
+
+def craft(path, messages, metadata, definitions=None):
+    """Write an MCAP with mcap's own Writer: ``messages`` as (log_time, (topic, type, dict or raw bytes)).
+
+    ``definitions``: schema texts by type (default: the package's); dict payloads are serialised with them.
+    """
+    from mcap.writer import Writer
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    definitions = {**DEFINITIONS, **(definitions or {})}
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile="ros2", library="test")
+        schemas, channels = {}, {}
+        for t_ns, (topic, type_name, payload) in messages:
+            if type_name not in schemas:
+                schemas[type_name] = writer.register_schema(type_name, "ros2msg", definitions[type_name].encode())
+            if topic not in channels:
+                channels[topic] = writer.register_channel(topic, "cdr", schemas[type_name])
+            if not isinstance(payload, bytes):
+                payload = serialize_dynamic(type_name, definitions[type_name])[type_name](payload)
+            writer.add_message(channels[topic], log_time=t_ns, data=payload, publish_time=t_ns)
+        writer.add_metadata("mcsps", metadata)
+        writer.finish()
+    return path
+
+
+def run_replay(path, tmp_path):
+    """(publishing, rendering) results of ``replay`` on ``path``."""
+    return [subprocess.run(replay_command(str(path), *extra), capture_output=True, text=True, timeout=60)
+            for extra in (["--wait-for-subscribers", "0"], ["--png", str(tmp_path / "out.png")])]
+
+
+def with_event(index, body):
+    messages = good_messages()
+    messages[index] = (messages[index][0], event(body))
+    return messages
+
+
+def with_metadata(**changes):
+    metadata = good_metadata()
+    metadata.update(changes)
+    return {k: v for k, v in metadata.items() if v is not None}
+
+
+MALFORMED = {
+    # name: (messages, metadata, what the error line must say)
+    "event not JSON": (with_event(0, '{"event": "start", "episode": 0'), None, "episode event on /mcsps/episode "
+                       "at 0 ns is not JSON"),
+    "event a list": (with_event(0, "[1, 2]"), None, "must be a JSON object, got [1, 2]"),
+    "event without a name": (with_event(0, {"episode": 0, "key": 1}), None, "has no 'event' name"),
+    "episode a string": (with_event(0, {"event": "start", "episode": "zero", "key": 1}), None,
+                         "start event on /mcsps/episode at 0 ns: 'episode' must be a non-negative integer, got 'zero'"),
+    "key negative": (with_event(0, {"event": "start", "episode": 0, "key": -1}), None, "'key' must be a non-negative"),
+    "steps a string": (with_event(6, {"event": "end", "episode": 0, "key": 1, "steps": "1"}), None,
+                       "end event on /mcsps/episode at 100000000 ns: 'steps' must be a non-negative integer"),
+    "return a list": (with_event(6, {"event": "end", "episode": 0, "key": 1, "return": [0]}), None,
+                      "'return' must be a number, got [0]"),
+    "end of another episode": (with_event(6, {"event": "end", "episode": 4, "key": 1}), None,
+                               "end event on /mcsps/episode at 100000000 ns is for episode 4"),
+    "metadata value not JSON": (good_messages(), with_metadata(dt="0.1.2"), "metadata 'dt' is not JSON"),
+    "json_keys not JSON": (good_messages(), with_metadata(json_keys="[dt"), "metadata 'json_keys' is not JSON"),
+    "json_keys not a list": (good_messages(), with_metadata(json_keys='{"dt": 1}'), "'json_keys' must be a list"),
+    "dt negative": (good_messages(), with_metadata(dt="-0.1"), "metadata 'dt' must be a positive number"),
+    "benchmark unknown": (good_messages(), with_metadata(benchmark="cartpole"), "metadata 'benchmark' must be one of"),
+    "namespace missing": (good_messages(), with_metadata(namespace=None), "metadata 'namespace' must be a string"),
+    "state_names not strings": (good_messages(), with_metadata(state_names="[1, 2]"),
+                                "metadata 'state_names' must be a list of strings"),
+    "reward bytes cut short": (good_messages()[:4] + [(0, ("/mcsps/reward", FLOAT64, b"\x00\x01\x00\x00\x00"))]
+                               + good_messages()[5:], None,
+                               "message on /mcsps/reward at 0 ns is not a valid std_msgs/msg/Float64"),
+    "state of two joints": (good_messages()[:5] + [(STEP_NS, (*state(0.0, 0.5)[:2], {
+        **state(0.0, 0.5)[2], "position": [0.0, 1.0], "velocity": [0.5, 0.5]}))] + good_messages()[6:], None,
+        "state on /mcsps/state at 100000000 ns has 2 positions and 2 velocities; a pendulum state has 1 of each"),
+    "foreign-topic bytes undecodable": (good_messages() + [(0, ("/other/chatter", STRING, b"\x00\x00"))], None,
+                                        "message on /other/chatter at 0 ns is not a valid std_msgs/msg/String"),
+}
+
+
+def test_crafted_well_formed_file_is_accepted(tmp_path):
+    """The control for the malformed cases: the same builder without a defect gives a file replay plays."""
+    path = craft(tmp_path / "good.mcap", good_messages(), good_metadata())
+    published, rendered = run_replay(path, tmp_path)
+    assert published.returncode == 0, published.stderr
+    assert rendered.returncode == 0 and "5 panels, 1 episodes" in rendered.stdout, rendered.stderr
+    [episode] = read_recording(path).episodes
+    assert episode.complete and episode.states.tolist() == [[0.0, 0.0], [0.0, 0.5]]
+
+
+@pytest.mark.parametrize("case", sorted(MALFORMED))
+def test_malformed_content_gives_one_error_line_and_exit_2(tmp_path, case):
+    messages, metadata, expected = MALFORMED[case]
+    path = craft(tmp_path / "bad.mcap", messages, metadata or good_metadata())
+    for result in run_replay(path, tmp_path):
+        assert result.returncode == 2, (result.args, result.stderr)
+        assert result.stderr.startswith(f"replay: error: {path}: "), result.stderr
+        assert expected in result.stderr and "Traceback" not in result.stderr, result.stderr
+        assert result.stderr.count("\n") == 1, result.stderr
+    assert not (tmp_path / "out.png").exists()
+
+
+PROBE_PACKAGE = "mcsps_zen_probe"
+
+
+def test_schema_never_chooses_a_module_to_import(tmp_path):
+    """A channel typed ``<pkg>/msg/Zen``, with ``<pkg>`` importable by replay: importing it would leave a file."""
+    marker = tmp_path / "imported"
+    package = tmp_path / "site" / PROBE_PACKAGE
+    (package / "msg").mkdir(parents=True)
+    (package / "__init__.py").write_text(f"open({str(marker)!r}, 'w').write('package')\n")
+    (package / "msg" / "__init__.py").write_text(f"open({str(marker)!r}, 'w').write('msg')\nclass Zen: pass\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "site"), os.environ.get("PYTHONPATH", "")])}
+    # The probe works: the replay interpreter, with this environment, would run it on import.
+    subprocess.run([sys.executable, "-c", f"import {PROBE_PACKAGE}.msg"], env=env, check=True, timeout=60)
+    assert marker.read_text() == "msg"
+    marker.unlink()
+
+    zen = f"{PROBE_PACKAGE}/msg/Zen"
+    path = craft(tmp_path / "zen.mcap", good_messages() + [(0, ("/mcsps/zen", zen, {"data": "hi"}))],
+                 good_metadata(), definitions={zen: "string data\n"})
+    published = subprocess.run(replay_command(str(path), "--wait-for-subscribers", "0"), capture_output=True,
+                               text=True, timeout=60, env=env)
+    assert not marker.exists()
+    assert published.returncode == 2 and published.stderr.count("\n") == 1, published.stderr
+    assert published.stderr.startswith(f"replay: error: {path}: /mcsps/zen has type '{zen}', which replay does "
+                                       "not publish")
+    # Rendering reads only the package's own types: the Zen channel is left alone, and not imported.
+    rendered = subprocess.run(replay_command(str(path), "--png", str(tmp_path / "zen.png")), capture_output=True,
+                              text=True, timeout=60, env=env)
+    assert rendered.returncode == 0, rendered.stderr
+    assert not marker.exists()
+
+
+def test_publishable_types_are_exactly_the_recorded_ones():
+    assert set(PUBLISHABLE) == set(DEFINITIONS) == {type_name for type_name, _ in CHANNELS.values()}
