@@ -6,7 +6,6 @@ import re
 import pytest
 
 from mcsps_ros import config
-from mcsps_ros.problems import PROTOCOL
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG = os.path.join(ROOT, "config")
@@ -19,14 +18,26 @@ def write(tmp_path, text, name="p.yaml"):
     return str(path)
 
 
-@pytest.mark.parametrize("benchmark", sorted(PROTOCOL))
-def test_shipped_files_are_valid_and_hold_the_protocol(benchmark):
+# The paper's protocol, written out from its text (sections 3.1-3.3): (iterations, M, re-test trajectories).
+# Pendulum: 200 iterations, one trajectory per fitness, the best re-tested on 500; mountain car: 50 epochs,
+# 30 trajectories, 1000; acrobot: 4000 iterations of a deterministic problem (one trajectory each).
+PAPER_PROTOCOL = {"pendulum": (200, 1, 500), "mountain_car": (50, 30, 1000), "acrobot": (4000, 1, 1)}
+# The paper's swarm (section 2): 5 x 5 particles, von Neumann topology.
+PAPER_SWARM = {"swarm.size": 25, "swarm.topology": "von_neumann"}
+# The simulator's real-time step: the plant's dt (benchmarks.md; 0.05 s for the car, a display default).
+REALTIME_DT = {"pendulum": "0.1", "mountain_car": "0.05", "acrobot": "0.01"}
+
+
+@pytest.mark.parametrize("benchmark", sorted(PAPER_PROTOCOL))
+def test_shipped_files_are_valid_and_hold_the_paper_protocol(benchmark):
     path = os.path.join(CONFIG, f"{benchmark}.yaml")
     values = config.check_params_file(path)
-    iterations, m, retest = PROTOCOL[benchmark]
     opt = values["optimizer"]
     assert opt["benchmark"] == values["simulator"]["benchmark"] == values["controller"]["benchmark"] == benchmark
-    assert (opt["iterations"], opt["trajectories"], opt["retest_trajectories"]) == (iterations, m, retest)
+    assert (opt["iterations"], opt["trajectories"], opt["retest_trajectories"]) == PAPER_PROTOCOL[benchmark]
+    assert {k: opt[k] for k in PAPER_SWARM} == PAPER_SWARM
+    assert (opt["swarm.update"], opt["swarm.personal_best"], opt["evaluator"]) == ("asynchronous", "reestimate",
+                                                                                    "batch")
     # Every optimizer and simulator parameter is named in the file, each with a comment.
     for node in ("optimizer", "simulator"):
         assert set(values[node]) == set(config.known(node)), node
@@ -34,12 +45,38 @@ def test_shipped_files_are_valid_and_hold_the_protocol(benchmark):
     for line in text.splitlines():
         if re.match(r"^\s+\w+: \S", line):
             assert "#" in line, f"{path}: value without a comment: {line!r}"
+    # The comments quote the paper's numbers too, and the simulator's comment its real-time step.
+    iterations, m, retest = PAPER_PROTOCOL[benchmark]
+    assert re.search(rf"^\s+iterations: {iterations} .*paper: {iterations}", text, re.M)
+    assert re.search(rf"^\s+trajectories: {m} .*paper: {m}\)", text, re.M)
+    assert re.search(rf"^\s+retest_trajectories: {retest} .*paper: {retest}\)", text, re.M)
+    assert re.search(rf"^\s+mode: realtime .*dt = {REALTIME_DT[benchmark]} s", text, re.M)
 
 
-def test_protocol_defaults_follow_the_benchmark():
-    for benchmark, (iterations, m, retest) in PROTOCOL.items():
-        d = config.defaults("optimizer", benchmark)
-        assert (d["iterations"], d["trajectories"], d["retest_trajectories"]) == (iterations, m, retest)
+@pytest.mark.parametrize("benchmark", [None] + sorted(PAPER_PROTOCOL))
+def test_nodes_declare_the_paper_protocol_by_default(benchmark):
+    """What an optimizer node declares with no params file (through the function its __init__ calls):
+    the paper's protocol for its benchmark, the pendulum's when none is given."""
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from mcsps_ros.nodes.common import declare_parameters
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        overrides = [] if benchmark is None else [Parameter("benchmark", value=benchmark)]
+        node = Node("optimizer", context=context, parameter_overrides=overrides)
+        values = declare_parameters(node, "optimizer")
+        declared = {name: node.get_parameter(name).value for name in ("iterations", "trajectories",
+                                                                       "retest_trajectories", *PAPER_SWARM)}
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    iterations, m, retest = PAPER_PROTOCOL[benchmark or "pendulum"]
+    assert {name: values[name] for name in declared} == declared   # what the node goes on to use
+    assert declared == {"iterations": iterations, "trajectories": m, "retest_trajectories": retest, **PAPER_SWARM}
 
 
 def test_malformed_yaml_names_the_file(tmp_path):
