@@ -5,7 +5,9 @@ import math
 import numpy as np
 import pytest
 
+import plant_equations as eq
 from mcsps_ros import plants
+from mcsps_ros.rng import PURPOSE_INIT, PURPOSE_NOISE, uniform01
 from mcsps_ros.plants import (acrobot_in_goal, acrobot_step, mountain_car_step, pendulum_force, pendulum_step)
 
 # Each compiled step and its plain-Python original must agree: both are "the" definition.
@@ -57,15 +59,30 @@ class TestInvertedPendulum:
         assert both(pendulum_force, -1, 0.0) == pytest.approx(-55.0)
         assert both(pendulum_force, 1, 0.5) == pytest.approx(50.0)
 
-    def test_class_step_matches_function_and_initial_state_in_box(self):
+    def test_class_step_draws_the_noisy_force_and_steps_by_the_equations(self):
+        # Against the equations written out again in plant_equations.py, not the function the class wraps.
         plant = plants.InvertedPendulum()
         for episode in range(50):
-            s = plant.initial_state(7, episode)
-            assert np.all(np.abs(s) <= 0.1)
-        s = plant.initial_state(7, 3)
-        nxt, r, done, force = plant.step(s, 1, 7, 3, 0)
-        assert 45.0 <= force <= 55.0
-        assert tuple(nxt) + (r, done) == pendulum_step(s[0], s[1], force)
+            start = plant.initial_state(7, episode)
+            assert np.all(np.abs(start) <= 0.1)
+            draws = (uniform01(7, episode, 0, PURPOSE_INIT), uniform01(7, episode, 0, PURPOSE_INIT + 1))
+            np.testing.assert_allclose(start, eq.pendulum_start(*draws), rtol=0, atol=1e-15)
+        state = np.array([0.3, -0.4])
+        forces = []
+        for action in (-1, 0, 1):
+            nxt, reward, done, force = plant.step(state, action, 7, 3, 11)
+            # f = 50 (a + 0.1 (2u - 1)), u the noise draw of (key 7, episode 3, step 11).
+            u = uniform01(7, 3, 11, PURPOSE_NOISE)
+            assert force == pytest.approx(50.0 * action + 5.0 * (2.0 * u - 1.0), abs=1e-12)
+            expected, expected_reward, expected_done = eq.pendulum_next(0.3, -0.4, force)
+            np.testing.assert_allclose(nxt, expected, rtol=1e-13, atol=1e-15)
+            assert (reward, done) == (expected_reward, expected_done) == (0.0, False)
+            forces.append(force - 50.0 * action)
+        assert max(forces) - min(forces) < 1e-12   # one noise draw per (key, episode, step), whatever the action
+        assert plant.step(state, 0, 7, 3, 12)[3] != plant.step(state, 0, 7, 3, 11)[3]
+        # A fall: reward -1 and the episode ends.
+        _, reward, done, _ = plant.step(np.array([1.5, 1.0]), 1, 7, 3, 0)
+        assert (reward, done) == (-1.0, True)
 
 
 class TestMountainCar:
@@ -96,6 +113,15 @@ class TestMountainCar:
         s = np.array([plant.initial_state(1, e) for e in range(200)])
         assert np.all((s[:, 0] >= -0.75) & (s[:, 0] <= -0.25))
         assert np.all((s[:, 1] >= -0.02) & (s[:, 1] <= 0.02))
+
+    def test_class_step_applies_the_thrust_by_the_equations(self):
+        plant = plants.MountainCar()
+        for action in (-1, 0, 1):
+            nxt, reward, done, thrust = plant.step(np.array([-0.5, 0.01]), action, 1, 0, 0)
+            assert thrust == pytest.approx(0.001 * action, abs=1e-18)
+            expected, expected_reward, expected_done = eq.car_next(-0.5, 0.01, action)
+            np.testing.assert_allclose(nxt, expected, rtol=1e-13, atol=1e-16)
+            assert (reward, done) == (expected_reward, expected_done)
 
 
 class TestAcrobot:
@@ -153,9 +179,14 @@ class TestAcrobot:
         assert not acrobot_in_goal(th1, 0.0, 1.0, 0.0)
         assert both(acrobot_step, th1, 0.0, 1.0, 0.0, 0.0)[4] == 1.0
 
-    def test_class_clamps_torque(self):
+    def test_class_clamps_torque_and_steps_by_the_equations(self):
         plant = plants.Acrobot()
         s = plant.initial_state()
         assert tuple(s) == (1.5 * math.pi, 0.0, 0.0, 0.0)
-        _, _, _, applied = plant.step(s, 5.0)
-        assert applied == 2.0
+        for asked, applied_torque in ((5.0, 2.0), (-7.0, -2.0), (0.7, 0.7)):
+            state = np.array([1.0, 0.4, -2.0, 3.0])
+            nxt, reward, done, applied = plant.step(state, asked)
+            assert applied == applied_torque
+            expected, expected_reward, _ = eq.acrobot_next(1.0, 0.4, -2.0, 3.0, applied_torque)
+            np.testing.assert_allclose(nxt, expected, rtol=1e-13, atol=1e-15)
+            assert (reward, done) == (expected_reward, False)

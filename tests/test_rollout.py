@@ -1,11 +1,15 @@
-"""Compiled batch rollouts against the plain-Python reference, batch independence, fitness and metrics."""
+"""Batch rollouts against a second formulation of the physics and policies (plant_equations.py, from
+benchmarks.md), batch independence, fitness and metrics."""
+
+import math
 
 import numba
 import numpy as np
 import pytest
 
+import plant_equations as eq
 from mcsps_ros.problems import make_problem
-from mcsps_ros.rng import uniform01
+from mcsps_ros.rng import PURPOSE_ACTION, PURPOSE_INIT, PURPOSE_NOISE, uniform01
 
 KEY = 0x5EED_1234_ABCD
 
@@ -15,34 +19,89 @@ def random_params(problem, n, seed):
     return np.random.default_rng(seed).uniform(lo, hi, (n, problem.n_parameters))
 
 
+def check_episode_physics(name, params, key, episode, states, commands, applied, rewards, gain=None):
+    """Replay one recorded episode step by step with the second formulation (plant_equations.py).
+
+    From each recorded pre-step state: the policy's command, the applied force or torque, the next
+    state, the reward, and that the episode ends exactly at the first termination or at the cap.
+    Returns the number of steps checked.
+    """
+    if name == "acrobot":
+        step, cap = eq.acrobot_next, eq.ACRO_MAX_STEPS
+        assert tuple(states[0]) == eq.ACRO_START
+    else:
+        step, cap = (eq.pendulum_next, eq.PENDULUM_MAX_STEPS) if name == "pendulum" else (eq.car_next,
+                                                                                          eq.CAR_MAX_STEPS)
+        start = eq.pendulum_start if name == "pendulum" else eq.car_start
+        # Start state from the counter draws (component k: purpose PURPOSE_INIT + k).
+        draws = [uniform01(key, episode, 0, PURPOSE_INIT + k) for k in range(2)]
+        np.testing.assert_allclose(states[0], start(*draws), rtol=0, atol=1e-15)
+    n = len(rewards)
+    assert len(states) == n + 1 and len(commands) == len(applied) == n
+    for t in range(n):
+        s = tuple(float(v) for v in states[t])
+        if name == "acrobot":
+            assert commands[t] == pytest.approx(eq.acrobot_torque(params, s, gain), rel=1e-12, abs=1e-12), t
+            assert applied[t] == commands[t]
+            drive = applied[t]
+        else:
+            toss = uniform01(key, episode, t, PURPOSE_ACTION)
+            assert commands[t] == eq.gibbs_action(params, s, name, toss), t
+            if name == "pendulum":
+                drive = eq.pendulum_force(commands[t], uniform01(key, episode, t, PURPOSE_NOISE))
+                assert applied[t] == pytest.approx(drive, rel=0, abs=1e-12), t
+            else:
+                drive = commands[t]
+                assert applied[t] == pytest.approx(0.001 * drive, rel=0, abs=1e-18), t
+        expected, reward, done = step(*s, drive)
+        np.testing.assert_allclose(states[t + 1], expected, rtol=1e-12, atol=1e-12, err_msg=f"step {t}")
+        assert rewards[t] == reward, t
+        assert done == (t == n - 1 and n < cap), (t, n)   # ends at the first termination only
+    assert n == cap or done
+    return n
+
+
 @pytest.mark.parametrize("name", ["pendulum", "mountain_car", "acrobot"])
-def test_batch_agrees_with_reference_on_states(name):
+def test_recorded_batch_follows_the_equations_of_benchmarks_md(name):
     problem = make_problem(name)
     params = random_params(problem, 4, seed=1)
     episodes = np.arange(12).reshape(4, 3)
     result = problem.rollout(params, episodes, KEY, record=True)
+    gain = problem.policy.gain if name == "acrobot" else None
+    if gain is not None:
+        np.testing.assert_allclose(gain, eq.PUBLISHED_LQR_GAIN, rtol=1e-4)   # K as benchmarks.md gives it
     checked = 0
     for p in range(4):
         for m in range(result.states.shape[1]):
-            states, commands, applied, rewards = problem.reference_episode(params[p], KEY, episodes[p, m])
-            t = len(rewards)
-            assert result.steps[p, m] == t
-            np.testing.assert_allclose(result.states[p, m, :t + 1], states, rtol=0, atol=1e-9)
-            np.testing.assert_array_equal(result.commands[p, m, :t], commands)
-            np.testing.assert_allclose(result.applied[p, m, :t], applied, rtol=0, atol=1e-9)
-            np.testing.assert_array_equal(result.rewards[p, m, :t], rewards)
-            assert result.totals[p, m] == pytest.approx(rewards.sum())
-            checked += t
+            t = int(result.steps[p, m])
+            checked += check_episode_physics(name, params[p], KEY, episodes[p, m], result.states[p, m, :t + 1],
+                                             result.commands[p, m, :t], result.applied[p, m, :t],
+                                             result.rewards[p, m, :t], gain)
+            assert result.totals[p, m] == pytest.approx(result.rewards[p, m, :t].sum())
     assert checked > 100
 
 
-def test_long_episodes_agree_with_reference(balancing_policy):
+def test_long_balancing_episode_follows_the_equations(balancing_policy):
     problem = make_problem("pendulum")
-    p = balancing_policy
-    result = problem.rollout(p, [[5]], KEY, record=True)
-    states, *_ = problem.reference_episode(p, KEY, 5)
-    assert result.steps[0, 0] > 500  # long enough that drift would show
-    np.testing.assert_allclose(result.states[0, 0, :len(states)], states, rtol=0, atol=1e-9)
+    result = problem.rollout(balancing_policy, [[5]], KEY, record=True)
+    t = int(result.steps[0, 0])
+    assert t > 500  # long enough to reach states far from the start
+    check_episode_physics("pendulum", balancing_policy, KEY, 5, result.states[0, 0, :t + 1],
+                          result.commands[0, 0, :t], result.applied[0, 0, :t], result.rewards[0, 0, :t])
+
+
+def test_acrobot_lqr_branch_follows_the_equations():
+    """Started in the goal box (given through the controller's per-state command), the LQR acts."""
+    problem = make_problem("acrobot")
+    params = random_params(problem, 1, seed=7)[0]
+    state = (math.pi / 2 + 0.002, -0.001, -0.01, 0.01)   # |K x| < 2: the torque is not clipped
+    tau = problem.command(params, np.array(state))
+    expected = eq.acrobot_torque(params, state, eq.PUBLISHED_LQR_GAIN)
+    assert eq.acrobot_in_goal(*state) and abs(expected) < 2.0
+    assert tau == pytest.approx(expected, rel=2e-4)
+    nxt, reward, _, applied = problem.plant.step(np.array(state), tau)
+    np.testing.assert_allclose(nxt, eq.acrobot_next(*state, tau)[0], rtol=1e-12, atol=1e-12)
+    assert (reward, applied) == (1.0, tau)
 
 
 @pytest.mark.parametrize("name", ["pendulum", "mountain_car"])
