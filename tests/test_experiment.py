@@ -82,11 +82,29 @@ def test_existing_results_are_not_overwritten(tmp_path, capsys):
     assert experiment.main(args + ["--overwrite"]) == 0
 
 
-def test_stop_at_ends_trials_early(tmp_path):
-    config = experiment.make_config(experiment.build_parser().parse_args(
-        ["--trials", "1", "--iterations", "50", "--retest", "5", "--stop-at", "1", "--out", "x"]))
-    trial = experiment.run_trial(config, 0, experiment.trial_seeds(0, 1)[0])
-    assert trial["iteration"] == [0] and trial["stopped_early"]
+def test_stop_at_ends_a_trial_at_the_first_iteration_that_meets_it():
+    def trial(stop_at):
+        argv = ["--trials", "1", "--iterations", "30", "--retest", "5", "--out", "x"]
+        config = experiment.make_config(experiment.build_parser().parse_args(
+            argv + ([] if stop_at is None else ["--stop-at", str(stop_at)])))
+        return experiment.run_trial(config, 0, experiment.trial_seeds(0, 1)[0])
+
+    full = trial(None)
+    assert not full["stopped_early"] and full["iteration"] == list(range(31))
+    metric = full["metric"]
+    # A threshold above the initial best's metric that a later iteration reaches: the first one that does.
+    stop_at = (metric[0] + max(metric)) / 2
+    first = next(k for k, m in enumerate(metric) if m >= stop_at)
+    assert 0 < first < 30, f"seed 0 gives no threshold to test with: {metric}"
+    stopped = trial(stop_at)
+    assert stopped["stopped_early"]
+    assert stopped["iteration"] == list(range(first + 1))
+    assert stopped["metric"] == metric[:first + 1]     # the same trial, cut where it first met the threshold
+    # Reaching the threshold exactly counts as meeting it.
+    assert trial(max(metric))["iteration"] == list(range(metric.index(max(metric)) + 1))
+    # Just above what the run ever reaches: never met, every iteration runs.
+    never = trial(max(metric) + 0.5)
+    assert not never["stopped_early"] and never["metric"] == metric
 
 
 def test_torn_last_line_is_ignored(tmp_path):
