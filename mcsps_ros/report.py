@@ -63,9 +63,13 @@ def _figure(kind, **kwargs):
     return _pyplot().subplots(figsize=SIZES[kind], dpi=DPI, layout="constrained", **kwargs)
 
 
-def _save(fig, path):
+def _save(fig, path, keep=None):
+    """Write ``fig`` to ``path``; then close it, or hand it to ``keep[file name]`` (the tests read its data)."""
     fig.savefig(path, dpi=DPI)
-    _pyplot().close(fig)
+    if keep is None:
+        _pyplot().close(fig)
+    else:
+        keep[os.path.basename(path)] = fig
     return path
 
 
@@ -76,7 +80,7 @@ def _mean_std(ax, x, values, label=None, color=None, bars=20):
     ax.errorbar(x, mean, yerr=std, errorevery=every, capsize=2, lw=1.2, elinewidth=0.7, label=label, color=color)
 
 
-def _curve_figure(results, path, xlabel, title):
+def _curve_figure(results, path, xlabel, title, keep=None):
     fig, ax = _figure("curve")
     _mean_std(ax, results.iterations, results.matrix("metric"), label=f"mean +- std over {len(results.trials)} trials")
     ax.set_xlabel(xlabel)
@@ -84,24 +88,25 @@ def _curve_figure(results, path, xlabel, title):
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return _save(fig, path, keep)
 
 
-def figure1(results, path):
+def figure1(results, path, keep=None):
     """Fig. 1: mean +- std of the best's balancing steps (re-test mean) vs swarm iteration."""
     cfg = results.config
     what = "gradient step" if results.method == "gradient" else "iteration"
     return _curve_figure(results, path, what,
-                         f"Pendulum, {results.label}: best re-tested on {cfg['retest']} trajectories")
+                         f"Pendulum, {results.label}: best re-tested on {cfg['retest']} trajectories", keep)
 
 
-def figure2a(results, path):
+def figure2a(results, path, keep=None):
     """Fig. 2a: mean +- std of the best's steps to goal vs epoch."""
     return _curve_figure(results, path, "epoch",
-                         f"Mountain car, {results.label}: best re-tested on {results.config['retest']} trajectories")
+                         f"Mountain car, {results.label}: best re-tested on {results.config['retest']} trajectories",
+                         keep)
 
 
-def figure3b(results, path):
+def figure3b(results, path, keep=None):
     """Fig. 3b: mean (+- std) steps in the goal box vs iteration, with the best trial."""
     fig, ax = _figure("curve")
     metric = results.matrix("metric")
@@ -112,7 +117,7 @@ def figure3b(results, path):
     ax.set_title(f"Acrobot, {results.label}", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return _save(fig, path, keep)
 
 
 def typical_trial(results):
@@ -135,7 +140,7 @@ def steps_to_goal_grid(problem, params, trajectories=10, key=0):
     return steps.reshape(GRID, GRID, trajectories).mean(axis=2)
 
 
-def heatmap(grid, path, title):
+def heatmap(grid, path, title, keep=None):
     """One heat map of Fig. 2b/2c: position on x, velocity on y, colour clipped at 200 steps."""
     fig, ax = _figure("heatmap")
     image = ax.imshow(np.minimum(grid, HEATMAP_CLIP).T, origin="lower", aspect="auto", cmap="viridis",
@@ -144,15 +149,20 @@ def heatmap(grid, path, title):
     ax.set_xlabel("position x")
     ax.set_ylabel("velocity dx/dt")
     ax.set_title(title, fontsize=9)
-    return _save(fig, path)
+    return _save(fig, path, keep)
 
 
-def figures2bc(results, out_dir, trajectories=10, trial=None):
+def heatmap_key(trial):
+    """The rollout key of a trial's Fig. 2b/2c episodes (from its seed, apart from its training streams)."""
+    return rollout_key(np.random.SeedSequence([*trial["seed"], 2026]))
+
+
+def figures2bc(results, out_dir, trajectories=10, trial=None, keep=None):
     """Fig. 2b and 2c for ``trial`` (default: the typical one); returns the two paths and the grids."""
     k = typical_trial(results) if trial is None else trial
     t = results.trials[k]
     problem = make_problem("mountain_car", **results.config["problem"])
-    key = rollout_key(np.random.SeedSequence([*t["seed"], 2026]))
+    key = heatmap_key(t)
     paths, grids = [], []
     for name, params, when in (("fig2b.png", t["initial_best"], "initial best (epoch 0)"),
                                ("fig2c.png", t["final_best"], f"best after {t['iteration'][-1]} epochs")):
@@ -160,7 +170,7 @@ def figures2bc(results, out_dir, trajectories=10, trial=None):
         grids.append(grid)
         paths.append(heatmap(grid, os.path.join(out_dir, name),
                              f"Mountain car, trial {t['trial']}: {when}\nmean over start grid "
-                             f"{grid.mean():.0f} steps (max {grid.max():.0f})"))
+                             f"{grid.mean():.0f} steps (max {grid.max():.0f})", keep))
     return paths, grids
 
 
@@ -169,7 +179,7 @@ def tip_height(th1, th2):
     return ACRO_L1 * np.sin(th1) + ACRO_L2 * np.sin(th1 + th2)
 
 
-def figure3c(results, path, trial=None):
+def figure3c(results, path, trial=None, keep=None):
     """Fig. 3c: the best final acrobot policy's episode: angles, torque and tip height over 20 s."""
     final = results.matrix("metric")[:, -1]
     k = int(np.argmax(final)) if trial is None else trial
@@ -194,7 +204,7 @@ def figure3c(results, path, trial=None):
     axes[0].set_title(f"Acrobot, trial {t['trial']}: {final[k]:.0f} of 2000 steps in the goal box", fontsize=10)
     for ax in axes:
         ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return _save(fig, path, keep)
 
 
 def _trajectory_table(runs):
@@ -223,7 +233,7 @@ def _nominal_trajectories(res):
     return t[int(np.argmax(t[:, -1]))]
 
 
-def comparison_figure(runs, path):
+def comparison_figure(runs, path, keep=None):
     """Swarm vs gradient on the pendulum, against training trajectories (log axis).
 
     Left: mean +- std over trials of the balancing steps of the best (swarm)
@@ -246,7 +256,7 @@ def comparison_figure(runs, path):
     right.set_ylim(-0.02, 1.02)
     left.legend(fontsize=7, loc="upper left")
     fig.suptitle("Pendulum: MCSPS vs likelihood-ratio policy gradient (GPOMDP)", fontsize=10)
-    return _save(fig, path)
+    return _save(fig, path, keep)
 
 
 def _ablation_table(runs):
@@ -261,7 +271,7 @@ def _ablation_table(runs):
     return "\n".join(lines)
 
 
-def ablation_figure(runs, path):
+def ablation_figure(runs, path, keep=None):
     """Personal best re-estimated / kept / averaged: mean +- std balancing steps vs iteration."""
     fig, ax = _figure("curve")
     for k, res in enumerate(runs):
@@ -272,11 +282,13 @@ def ablation_figure(runs, path):
     ax.set_title("Pendulum: what the swarm does with a personal best's estimate", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    return _save(fig, path)
+    return _save(fig, path, keep)
 
 
-def draw(paths, out_dir, grid_trajectories=10):
-    """Every figure and table that the results files at ``paths`` support; returns the files written."""
+def draw(paths, out_dir, grid_trajectories=10, keep=None):
+    """Every figure and table that the results files at ``paths`` support; returns the files written.
+
+    ``keep``: a dict that receives each Figure under its file name, left open (for tests)."""
     os.makedirs(out_dir, exist_ok=True)
     runs = [load_results(p) for p in paths]
     empty = [r.path for r in runs if not r.trials]
@@ -291,24 +303,24 @@ def draw(paths, out_dir, grid_trajectories=10):
             else:
                 mode = res.config["swarm"]["personal_best"]
                 name = "fig1.png" if mode == "reestimate" else f"fig1_{mode}.png"
-            written.append(figure1(res, os.path.join(out_dir, name)))
+            written.append(figure1(res, os.path.join(out_dir, name), keep))
         elif res.benchmark == "mountain_car":
-            written.append(figure2a(res, os.path.join(out_dir, "fig2a.png")))
-            written += figures2bc(res, out_dir, grid_trajectories)[0]
+            written.append(figure2a(res, os.path.join(out_dir, "fig2a.png"), keep))
+            written += figures2bc(res, out_dir, grid_trajectories, keep=keep)[0]
         elif res.benchmark == "acrobot":
-            written.append(figure3b(res, os.path.join(out_dir, "fig3b.png")))
-            written.append(figure3c(res, os.path.join(out_dir, "fig3c.png")))
+            written.append(figure3b(res, os.path.join(out_dir, "fig3b.png"), keep))
+            written.append(figure3c(res, os.path.join(out_dir, "fig3c.png"), keep=keep))
     pendulum = [r for r in runs if r.benchmark == "pendulum"]
     swarms = [r for r in pendulum if r.method == "swarm"]
     if swarms and any(r.method == "gradient" for r in pendulum):
         compared = [r for r in swarms if r.config["swarm"]["personal_best"] == "reestimate"][:1] + [
             r for r in pendulum if r.method == "gradient"]
-        written.append(comparison_figure(compared, os.path.join(out_dir, "comparison.png")))
+        written.append(comparison_figure(compared, os.path.join(out_dir, "comparison.png"), keep))
         summary += ["## Trajectories to a 3000-step pendulum policy", "", _trajectory_table(compared), ""]
     if len({r.config["swarm"]["personal_best"] for r in swarms}) > 1:
         order = {"reestimate": 0, "keep": 1, "average": 2}
         ablation = sorted(swarms, key=lambda r: order[r.config["swarm"]["personal_best"]])
-        written.append(ablation_figure(ablation, os.path.join(out_dir, "ablation.png")))
+        written.append(ablation_figure(ablation, os.path.join(out_dir, "ablation.png"), keep))
         summary += ["## Personal best: re-estimated, kept or averaged", "", _ablation_table(ablation), ""]
     summary_path = os.path.join(out_dir, "summary.md")
     with open(summary_path, "w", encoding="utf-8") as f:

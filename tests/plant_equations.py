@@ -10,6 +10,9 @@ textbook route, so an error in either shows as a disagreement.
 import math
 
 import numpy as np
+import pytest
+
+from mcsps_ros.rng import PURPOSE_ACTION, PURPOSE_INIT, PURPOSE_NOISE, uniform01
 
 G = 9.8
 
@@ -129,3 +132,46 @@ def acrobot_torque(params, state, gain):
     # th1 outer ... th2_dot inner: index 64 i + 16 j + 4 k + l.
     exponent = a1[:, None, None, None] + a2[None, :, None, None] + a3[None, None, :, None] + a4[None, None, None, :]
     return 2.0 * math.tanh(params[0] + float(np.dot(params[1:], np.exp(-exponent).ravel())))
+
+
+# -- a recorded episode, step by step --------------------------------------------------------------------
+def check_episode(name, params, key, episode, states, commands, applied, rewards, gain=None):
+    """Replay one recorded episode step by step with the equations above.
+
+    From each recorded pre-step state: the policy's command, the applied force or torque, the next
+    state, the reward, and that the episode ends exactly at the first termination or at the cap.
+    Returns the number of steps checked.
+    """
+    if name == "acrobot":
+        step, cap = acrobot_next, ACRO_MAX_STEPS
+        assert tuple(states[0]) == ACRO_START
+    else:
+        step, cap = (pendulum_next, PENDULUM_MAX_STEPS) if name == "pendulum" else (car_next,
+                                                                                          CAR_MAX_STEPS)
+        start = pendulum_start if name == "pendulum" else car_start
+        # Start state from the counter draws (component k: purpose PURPOSE_INIT + k).
+        draws = [uniform01(key, episode, 0, PURPOSE_INIT + k) for k in range(2)]
+        np.testing.assert_allclose(states[0], start(*draws), rtol=0, atol=1e-15)
+    n = len(rewards)
+    assert len(states) == n + 1 and len(commands) == len(applied) == n
+    for t in range(n):
+        s = tuple(float(v) for v in states[t])
+        if name == "acrobot":
+            assert commands[t] == pytest.approx(acrobot_torque(params, s, gain), rel=1e-12, abs=1e-12), t
+            assert applied[t] == commands[t]
+            drive = applied[t]
+        else:
+            toss = uniform01(key, episode, t, PURPOSE_ACTION)
+            assert commands[t] == gibbs_action(params, s, name, toss), t
+            if name == "pendulum":
+                drive = pendulum_force(commands[t], uniform01(key, episode, t, PURPOSE_NOISE))
+                assert applied[t] == pytest.approx(drive, rel=0, abs=1e-12), t
+            else:
+                drive = commands[t]
+                assert applied[t] == pytest.approx(0.001 * drive, rel=0, abs=1e-18), t
+        expected, reward, done = step(*s, drive)
+        np.testing.assert_allclose(states[t + 1], expected, rtol=1e-12, atol=1e-12, err_msg=f"step {t}")
+        assert rewards[t] == reward, t
+        assert done == (t == n - 1 and n < cap), (t, n)   # ends at the first termination only
+    assert n == cap or done
+    return n

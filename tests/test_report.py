@@ -1,9 +1,12 @@
 """Figures and tables from results files (mcsps_ros.report)."""
 
+import json
+
 import matplotlib.image
 import numpy as np
 import pytest
 
+import plant_equations as eq
 from mcsps_ros import experiment, report
 from mcsps_ros.problems import make_problem
 
@@ -20,14 +23,14 @@ def _run(tmp_path, name, argv):
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("runs")
     return {
-        "pendulum": _run(tmp, "pendulum", ["--trials", "2", "--iterations", "3", "--retest", "20"]),
+        "pendulum": _run(tmp, "pendulum", ["--trials", "2", "--iterations", "10", "--retest", "20"]),
         "keep": _run(tmp, "keep", ["--trials", "2", "--iterations", "3", "--retest", "20", "--personal-best",
                                    "keep"]),
         "gradient": _run(tmp, "gradient", ["--method", "gradient", "--trials", "2", "--iterations", "6",
                                            "--retest", "20", "--retest-every", "3"]),
         "mountain_car": _run(tmp, "car", ["--benchmark", "mountain_car", "--trials", "2", "--iterations", "2",
                                           "--trajectories", "3", "--retest", "20"]),
-        "acrobot": _run(tmp, "acrobot", ["--benchmark", "acrobot", "--trials", "2", "--iterations", "3"]),
+        "acrobot": _run(tmp, "acrobot", ["--benchmark", "acrobot", "--trials", "2", "--iterations", "10"]),
     }
 
 
@@ -36,7 +39,33 @@ EXPECTED = {"fig1.png": "curve", "fig1_keep.png": "curve", "fig1_gradient.png": 
             "comparison.png": "wide", "ablation.png": "curve"}
 
 
-def test_report_draws_every_figure(runs, tmp_path, capsys):
+def trials(run):
+    """The trials of a run's results file, read here as plain JSON (not through mcsps_ros.results)."""
+    with open(run / "results.jsonl") as f:
+        rows = [json.loads(line) for line in f]
+    return [r for r in rows if r["kind"] == "trial"]
+
+
+def metric_matrix(run):
+    return np.array([t["metric"] for t in trials(run)], dtype=float)
+
+
+def check_mean_std_curve(ax, index, x, metric):
+    """Curve ``index`` of ``ax`` plots the mean over trials against ``x``, with bars of +- one std."""
+    container = ax.containers[index]
+    line, _, (bars,) = container.lines
+    mean, std = metric.mean(axis=0), metric.std(axis=0)
+    np.testing.assert_allclose(line.get_xdata(), x)
+    np.testing.assert_allclose(line.get_ydata(), mean)
+    segments = bars.get_segments()
+    assert segments, "no error bars"
+    for segment in segments:
+        (x0, low), (x1, high) = segment
+        k = int(np.flatnonzero(np.isclose(x, x0))[0])
+        assert x0 == x1 and low == pytest.approx(mean[k] - std[k]) and high == pytest.approx(mean[k] + std[k])
+
+
+def test_report_draws_every_figure_at_its_size(runs, tmp_path, capsys):
     out = tmp_path / "figures"
     assert report.main([str(p) for p in runs.values()] + ["--out", str(out), "--grid-trajectories", "1"]) == 0
     for name, kind in EXPECTED.items():
@@ -51,18 +80,118 @@ def test_report_draws_every_figure(runs, tmp_path, capsys):
     assert "fig3c.png" in capsys.readouterr().out
 
 
+@pytest.fixture(scope="module")
+def figures(runs, tmp_path_factory):
+    """Every Figure report draws from the runs, left open so the tests read back what is plotted."""
+    import matplotlib.pyplot as plt
+
+    keep = {}
+    report.draw(list(runs.values()), tmp_path_factory.mktemp("figures"), grid_trajectories=1, keep=keep)
+    yield keep
+    for fig in keep.values():
+        plt.close(fig)
+
+
+@pytest.mark.parametrize("name, run", [("fig1.png", "pendulum"), ("fig1_keep.png", "keep"),
+                                       ("fig1_gradient.png", "gradient"), ("fig2a.png", "mountain_car")])
+def test_curves_plot_mean_and_std_of_the_results_file(figures, runs, name, run):
+    [ax] = figures[name].axes
+    rows = trials(runs[run])
+    check_mean_std_curve(ax, 0, np.array(rows[0]["iteration"], dtype=float), metric_matrix(runs[run]))
+
+
+def test_fig3b_plots_mean_and_the_best_trial(figures, runs):
+    [ax] = figures["fig3b.png"].axes
+    metric = metric_matrix(runs["acrobot"])
+    x = np.array(trials(runs["acrobot"])[0]["iteration"], dtype=float)
+    check_mean_std_curve(ax, 0, x, metric)
+    [best] = [line for line in ax.lines if line.get_label() == "best trial"]
+    np.testing.assert_allclose(best.get_ydata(), metric[np.argmax(metric[:, -1])])
+
+
+def test_fig3c_plays_the_best_final_policy(figures, runs):
+    rows = trials(runs["acrobot"])
+    best = max(rows, key=lambda t: t["metric"][-1])
+    assert best["final_best"] != best["initial_best"]   # else the wrong vector would go unnoticed
+    angles, torque, height = figures["fig3c.png"].axes
+    th1, th2 = (line.get_ydata() for line in angles.lines[:2])
+    tau = torque.lines[0].get_ydata()
+    np.testing.assert_allclose(angles.lines[0].get_xdata(), 0.01 * np.arange(2001))   # 20 s at dt = 0.01 s
+    np.testing.assert_allclose(torque.lines[0].get_xdata(), 0.01 * np.arange(2000))
+    # The episode of the best trial's final parameters (rollouts follow benchmarks.md: test_rollout.py).
+    r = make_problem("acrobot").rollout(np.array(best["final_best"]), [[0]], 0, record=True)
+    np.testing.assert_array_equal(np.column_stack([th1, th2]), r.states[0, 0, :, :2])
+    np.testing.assert_array_equal(tau, r.commands[0, 0])
+    assert r.rewards[0, 0].sum() == best["metric"][-1]   # deterministic: the re-test is this episode
+    # Tip height l1 sin th1 + l2 sin(th1 + th2) with l1 = l2 = 1 m (th1 = pi/2 upright).
+    np.testing.assert_allclose(height.lines[0].get_ydata(), np.sin(th1) + np.sin(th1 + th2), atol=1e-12)
+    assert f"trial {best['trial']}: {best['metric'][-1]:.0f} of 2000 steps" in angles.get_title()
+
+
+@pytest.mark.parametrize("name, which", [("fig2b.png", "initial_best"), ("fig2c.png", "final_best")])
+def test_heat_maps_show_the_typical_trials_policies(figures, runs, name, which):
+    rows = trials(runs["mountain_car"])
+    final = [t["metric"][-1] for t in rows]
+    typical = rows[int(np.argsort(final)[(len(final) - 1) // 2])]   # the median final metric
+    image_ax = figures[name].axes[0]
+    [image] = image_ax.images
+    grid = report.steps_to_goal_grid(make_problem("mountain_car"), np.array(typical[which]), 1,
+                                     report.heatmap_key(typical))
+    np.testing.assert_array_equal(image.get_array(), np.minimum(grid, 200).T)   # position on x, velocity on y
+    assert image.get_extent() == [-1.2, 0.5, -0.07, 0.07]
+    assert f"trial {typical['trial']}" in image_ax.get_title()
+
+
+def test_comparison_plots_trajectories_and_share_at_3000(figures, runs):
+    left, right = figures["comparison.png"].axes
+    for k, run in enumerate(("pendulum", "gradient")):
+        rows = trials(runs[run])
+        longest = max(rows, key=lambda t: t["trajectories"][-1])
+        x = np.maximum(np.array(longest["trajectories"], dtype=float), 1)
+        check_mean_std_curve(left, k, x, metric_matrix(runs[run]))
+        # Share of trials whose metric has reached 3000 by each trajectory count.
+        first = [next((t["trajectories"][i] for i, m in enumerate(t["metric"]) if m >= 3000), np.inf)
+                 for t in rows]
+        share = [np.mean([f <= v for f in first]) for v in x]
+        if run == "pendulum":
+            assert 0 < share[-1], "no swarm trial reached 3000: the share curve would test nothing"
+        np.testing.assert_allclose(right.lines[k].get_xdata(), x)
+        np.testing.assert_allclose(right.lines[k].get_ydata(), share)
+
+
+def test_ablation_plots_one_mean_curve_per_mode(figures, runs):
+    [ax] = figures["ablation.png"].axes
+    for k, run in enumerate(("pendulum", "keep")):   # reestimate first, then keep
+        x = np.array(trials(runs[run])[0]["iteration"], dtype=float)
+        check_mean_std_curve(ax, k, x, metric_matrix(runs[run]))
+    assert [t.get_text().split(" ")[0] for t in ax.get_legend().get_texts()] == ["reestimate", "keep"]
+
+
 def test_single_file_draws_only_its_figures(runs, tmp_path):
     written = report.draw([runs["acrobot"]], tmp_path, grid_trajectories=1)
     assert sorted(p.rsplit("/", 1)[-1] for p in written) == ["fig3b.png", "fig3c.png", "summary.md"]
 
 
-def test_steps_to_goal_grid():
+def test_steps_to_goal_grid_follows_the_equations_from_each_start_state():
     problem = make_problem("mountain_car")
     grid = report.steps_to_goal_grid(problem, np.zeros(30), trajectories=1, key=3)
     assert grid.shape == (50, 50)
     assert np.all((grid >= 1) & (grid <= 1500))
-    # start states next to the goal moving right arrive at once; the grid's last row is x = 0.5 - tiny step
-    assert grid[-1, -1] <= 2
+    # A policy that pushes right with probability 1 - 1e-43: every start state's steps follow from the
+    # car's equations alone (plant_equations.py), on the 50 x 50 grid of benchmarks.md (x outer).
+    right = np.zeros(30)
+    right[20] = 100.0
+    grid = report.steps_to_goal_grid(problem, right, trajectories=2, key=3)
+    expected = np.empty((50, 50))
+    for i in range(50):
+        for j in range(50):
+            state, steps, done = (-1.2 + 1.7 * i / 49, -0.07 + 0.14 * j / 49), 0, False
+            while not done and steps < 1500:
+                state, _, done = eq.car_next(*state, 1.0)
+                steps += 1
+            expected[i, j] = steps
+    np.testing.assert_array_equal(grid, expected)
+    assert 1 < len(np.unique(expected)) and expected.max() == 1500   # both kinds of start states occur
 
 
 def test_tip_height_sign_convention():

@@ -9,7 +9,7 @@ import pytest
 
 import plant_equations as eq
 from mcsps_ros.problems import make_problem
-from mcsps_ros.rng import PURPOSE_ACTION, PURPOSE_INIT, PURPOSE_NOISE, uniform01
+from mcsps_ros.rng import uniform01
 
 KEY = 0x5EED_1234_ABCD
 
@@ -17,48 +17,6 @@ KEY = 0x5EED_1234_ABCD
 def random_params(problem, n, seed):
     lo, hi = problem.bounds
     return np.random.default_rng(seed).uniform(lo, hi, (n, problem.n_parameters))
-
-
-def check_episode_physics(name, params, key, episode, states, commands, applied, rewards, gain=None):
-    """Replay one recorded episode step by step with the second formulation (plant_equations.py).
-
-    From each recorded pre-step state: the policy's command, the applied force or torque, the next
-    state, the reward, and that the episode ends exactly at the first termination or at the cap.
-    Returns the number of steps checked.
-    """
-    if name == "acrobot":
-        step, cap = eq.acrobot_next, eq.ACRO_MAX_STEPS
-        assert tuple(states[0]) == eq.ACRO_START
-    else:
-        step, cap = (eq.pendulum_next, eq.PENDULUM_MAX_STEPS) if name == "pendulum" else (eq.car_next,
-                                                                                          eq.CAR_MAX_STEPS)
-        start = eq.pendulum_start if name == "pendulum" else eq.car_start
-        # Start state from the counter draws (component k: purpose PURPOSE_INIT + k).
-        draws = [uniform01(key, episode, 0, PURPOSE_INIT + k) for k in range(2)]
-        np.testing.assert_allclose(states[0], start(*draws), rtol=0, atol=1e-15)
-    n = len(rewards)
-    assert len(states) == n + 1 and len(commands) == len(applied) == n
-    for t in range(n):
-        s = tuple(float(v) for v in states[t])
-        if name == "acrobot":
-            assert commands[t] == pytest.approx(eq.acrobot_torque(params, s, gain), rel=1e-12, abs=1e-12), t
-            assert applied[t] == commands[t]
-            drive = applied[t]
-        else:
-            toss = uniform01(key, episode, t, PURPOSE_ACTION)
-            assert commands[t] == eq.gibbs_action(params, s, name, toss), t
-            if name == "pendulum":
-                drive = eq.pendulum_force(commands[t], uniform01(key, episode, t, PURPOSE_NOISE))
-                assert applied[t] == pytest.approx(drive, rel=0, abs=1e-12), t
-            else:
-                drive = commands[t]
-                assert applied[t] == pytest.approx(0.001 * drive, rel=0, abs=1e-18), t
-        expected, reward, done = step(*s, drive)
-        np.testing.assert_allclose(states[t + 1], expected, rtol=1e-12, atol=1e-12, err_msg=f"step {t}")
-        assert rewards[t] == reward, t
-        assert done == (t == n - 1 and n < cap), (t, n)   # ends at the first termination only
-    assert n == cap or done
-    return n
 
 
 @pytest.mark.parametrize("name", ["pendulum", "mountain_car", "acrobot"])
@@ -74,7 +32,7 @@ def test_recorded_batch_follows_the_equations_of_benchmarks_md(name):
     for p in range(4):
         for m in range(result.states.shape[1]):
             t = int(result.steps[p, m])
-            checked += check_episode_physics(name, params[p], KEY, episodes[p, m], result.states[p, m, :t + 1],
+            checked += eq.check_episode(name, params[p], KEY, episodes[p, m], result.states[p, m, :t + 1],
                                              result.commands[p, m, :t], result.applied[p, m, :t],
                                              result.rewards[p, m, :t], gain)
             assert result.totals[p, m] == pytest.approx(result.rewards[p, m, :t].sum())
@@ -86,7 +44,7 @@ def test_long_balancing_episode_follows_the_equations(balancing_policy):
     result = problem.rollout(balancing_policy, [[5]], KEY, record=True)
     t = int(result.steps[0, 0])
     assert t > 500  # long enough to reach states far from the start
-    check_episode_physics("pendulum", balancing_policy, KEY, 5, result.states[0, 0, :t + 1],
+    eq.check_episode("pendulum", balancing_policy, KEY, 5, result.states[0, 0, :t + 1],
                           result.commands[0, 0, :t], result.applied[0, 0, :t], result.rewards[0, 0, :t])
 
 
