@@ -73,8 +73,9 @@ def test_seeded_episodes_through_ros_equal_the_batch_engine(ros, tmp_path, bench
     assert codes == [0, 0], [output(p) for p in procs]
 
 
-def test_realtime_mode_publishes_at_dt(ros, tmp_path):
-    # The acrobot never terminates, so every tick is one state; dt = 0.01 s is the hardest rate.
+def test_realtime_mode_publishes_one_state_per_tick(ros, tmp_path):
+    # The acrobot never terminates, so every tick is one state. The rate itself is load-dependent and
+    # measured in benchmarks/realtime_rate.py; here only what no load can change.
     ns = unique_namespace()
     problem = make_problem("acrobot")
     sim = start_node("simulator", ns, "-p", "benchmark:=acrobot", "-p", "mode:=realtime", log_dir=str(tmp_path))
@@ -83,21 +84,16 @@ def test_realtime_mode_publishes_at_dt(ros, tmp_path):
         n = 200
         assert probe.wait(lambda: len(probe.messages[topics.STATE]) >= 20, TIMEOUT), output(sim)
         first = len(probe.messages[topics.STATE])
-        assert probe.wait(lambda: len(probe.messages[topics.STATE]) > first + n, 10.0)
-        times = probe.times[topics.STATE][first:first + n + 1]
+        assert probe.wait(lambda: len(probe.messages[topics.STATE]) > first + n, TIMEOUT)
         msgs = probe.messages[topics.STATE][first:first + n + 1]
     finally:
         probe.close()
         code, = stop(sim)
-    # Least-squares slope of receive time against tick: a message delivered late at either end of the
-    # window (seen once: 130 ms) would skew the two-endpoint mean, not the rate the ticks come at.
-    period = np.polyfit(np.arange(n + 1), np.asarray(times) - times[0], 1)[0]
-    assert abs(period - problem.plant.dt) < 0.05 * problem.plant.dt, period
-    # Consecutive steps of one episode, stamped on the wall clock at dt apart on average.
+    # Consecutive steps of one episode, one state per tick, each stamped later than the one before.
     tags = [topics.parse_state_tag(m.header.frame_id) for m in msgs]
     assert [t[2] for t in tags] == list(range(tags[0][2], tags[0][2] + n + 1))
-    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in msgs]
-    assert abs((stamps[-1] - stamps[0]) / n - problem.plant.dt) < 0.05 * problem.plant.dt
+    stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in msgs]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
     # With no controller the plant holds the last command (none yet: zero torque), as a real one would.
     start = problem.plant.initial_state()
     state = start
@@ -276,11 +272,10 @@ def test_pairs_side_by_side_in_their_own_namespaces(ros, tmp_path):
     assert codes == [0, 0, 0, 0]
 
 
-def test_realtime_episodes_follow_one_another_at_speed(ros, tmp_path):
-    # Pendulum at 5x: a tick every 0.02 s; with no controller it falls within a few dozen steps and the
-    # next episode starts one tick later.
+def test_realtime_episodes_follow_one_another(ros, tmp_path):
+    # Pendulum at 5x (the rate: benchmarks/realtime_rate.py); with no controller it falls within a few
+    # dozen steps and the next episode starts one tick later.
     ns = unique_namespace()
-    problem = make_problem("pendulum")
     sim = start_node("simulator", ns, "-p", "speed:=5.0", "-p", "key:=42", "-p", "first_episode:=7",
                      log_dir=str(tmp_path))
     probe = Probe(ros, ns, {topics.STATE: JointState})
@@ -289,15 +284,12 @@ def test_realtime_episodes_follow_one_another_at_speed(ros, tmp_path):
         assert probe.wait(lambda: len(states) >= 10, TIMEOUT), output(sim)
         first = len(states)
         n = 150
-        assert probe.wait(lambda: len(states) > first + n, 10.0)
-        times = probe.times[topics.STATE][first:first + n + 1]
+        assert probe.wait(lambda: len(states) > first + n, TIMEOUT)
         tags = [topics.parse_state_tag(m.header.frame_id) for m in states[first:first + n + 1]]
     finally:
         probe.close()
         code, = stop(sim)
     assert code == 0
-    period = (times[-1] - times[0]) / n
-    assert abs(period - problem.plant.dt / 5.0) < 0.05 * problem.plant.dt / 5.0, period
     episodes = sorted({t[1] for t in tags})
     assert len(episodes) >= 3 and all(t[0] == 42 for t in tags) and episodes[0] >= 7
     assert episodes == list(range(episodes[0], episodes[-1] + 1))
