@@ -126,7 +126,7 @@ def test_ctrl_c_keeps_finished_trials(tmp_path):
            "--iterations", "40", "--retest", "50", "--workers", "2", "--out", str(tmp_path)]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     path = tmp_path / FILENAME
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 300   # a hang guard: waits for two finished trials, however loaded the machine
     try:
         while time.monotonic() < deadline:
             if path.exists() and sum('"kind":"trial"' in line for line in path.read_text().splitlines()) >= 2:
@@ -134,7 +134,7 @@ def test_ctrl_c_keeps_finished_trials(tmp_path):
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.1)
         else:
-            pytest.fail("no trial finished within 60 s")
+            pytest.fail("no trial finished within 300 s")
         os.killpg(proc.pid, signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     finally:
