@@ -203,10 +203,17 @@ def state(theta, theta_dot, topic="/mcsps/state"):
                                  "position": [theta], "velocity": [theta_dot], "effort": []})
 
 
+def command(value, efforts=1):
+    """A format-2 command: a JointState whose effort carries the value, tagged as the state it answers."""
+    return ("/mcsps/command", JOINT_STATE, {"header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "mcsps:1:0:0"},
+                                            "name": ["pole"], "position": [], "velocity": [],
+                                            "effort": [value] * efforts})
+
+
 def good_messages():
     """(log_time, (topic, type, message)) of a whole one-step pendulum episode."""
     return [(0, event({"event": "start", "episode": 0, "key": 1})), (0, state(0.0, 0.0)),
-            (0, ("/mcsps/command", FLOAT64, {"data": 1.0})), (0, ("/mcsps/applied", FLOAT64, {"data": 50.0})),
+            (0, command(1.0)), (0, ("/mcsps/applied", FLOAT64, {"data": 50.0})),
             (0, ("/mcsps/reward", FLOAT64, {"data": 0.0})), (STEP_NS, state(0.0, 0.5)),
             (STEP_NS, event({"event": "end", "episode": 0, "key": 1, "steps": 1, "return": 0.0}))]
 
@@ -284,6 +291,8 @@ MALFORMED = {
     "state of two joints": (good_messages()[:5] + [(STEP_NS, (*state(0.0, 0.5)[:2], {
         **state(0.0, 0.5)[2], "position": [0.0, 1.0], "velocity": [0.5, 0.5]}))] + good_messages()[6:], None,
         "state on /mcsps/state at 100000000 ns has 2 positions and 2 velocities; a pendulum state has 1 of each"),
+    "command of two efforts": (good_messages()[:2] + [(0, command(1.0, efforts=2))] + good_messages()[3:], None,
+                               "has 2 efforts, not 1"),
     "foreign-topic bytes undecodable": (good_messages() + [(0, ("/other/chatter", STRING, b"\x00\x00"))], None,
                                         "message on /other/chatter at 0 ns is not a valid std_msgs/msg/String"),
 }
@@ -297,6 +306,7 @@ def test_crafted_well_formed_file_is_accepted(tmp_path):
     assert rendered.returncode == 0 and "5 panels, 1 episodes" in rendered.stdout, rendered.stderr
     [episode] = read_recording(path).episodes
     assert episode.complete and episode.states.tolist() == [[0.0, 0.0], [0.0, 0.5]]
+    assert (episode.commands.tolist(), episode.applied.tolist()) == ([1.0], [50.0])
 
 
 @pytest.mark.parametrize("case", sorted(MALFORMED))
