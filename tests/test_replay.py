@@ -67,7 +67,7 @@ def test_replay_republishes_states_clock_and_policy_at_the_recorded_rate(short_r
                                             "--wait-for-subscribers", "20"),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        deadline = time.monotonic() + 40
+        deadline = time.monotonic() + 120   # a hang guard
         while child.poll() is None and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.02)
         ran = time.monotonic() - started
