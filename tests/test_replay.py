@@ -355,3 +355,13 @@ def test_schema_never_chooses_a_module_to_import(tmp_path):
 
 def test_publishable_types_are_exactly_the_recorded_ones():
     assert set(PUBLISHABLE) == set(DEFINITIONS) == {type_name for type_name, _ in CHANNELS.values()}
+
+
+def test_a_topic_ros_refuses_is_one_error_line_when_publishing(tmp_path):
+    path = craft(tmp_path / "name.mcap", good_messages() + [(0, ("/mcsps/not a name!", STRING, {"data": "x"}))],
+                 good_metadata())
+    published, rendered = run_replay(path, tmp_path)
+    assert published.returncode == 2 and "Traceback" not in published.stderr, published.stderr
+    assert published.stderr.startswith(f"replay: error: {path}: cannot publish on topic '/mcsps/not a name!'")
+    assert published.stderr.count("\n") == 1, published.stderr
+    assert rendered.returncode == 0, rendered.stderr   # rendering reads only the recording's own topics
