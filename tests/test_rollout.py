@@ -1,9 +1,13 @@
-"""Compiled batch rollouts against the plain-Python reference, batch independence, fitness and metrics."""
+"""Batch rollouts against a second formulation of the physics and policies (plant_equations.py, from
+benchmarks.md), batch independence, fitness and metrics."""
+
+import math
 
 import numba
 import numpy as np
 import pytest
 
+import plant_equations as eq
 from mcsps_ros.problems import make_problem
 from mcsps_ros.rng import uniform01
 
@@ -16,33 +20,46 @@ def random_params(problem, n, seed):
 
 
 @pytest.mark.parametrize("name", ["pendulum", "mountain_car", "acrobot"])
-def test_batch_agrees_with_reference_on_states(name):
+def test_recorded_batch_follows_the_equations_of_benchmarks_md(name):
     problem = make_problem(name)
     params = random_params(problem, 4, seed=1)
     episodes = np.arange(12).reshape(4, 3)
     result = problem.rollout(params, episodes, KEY, record=True)
+    gain = problem.policy.gain if name == "acrobot" else None
+    if gain is not None:
+        np.testing.assert_allclose(gain, eq.PUBLISHED_LQR_GAIN, rtol=1e-4)   # K as benchmarks.md gives it
     checked = 0
     for p in range(4):
         for m in range(result.states.shape[1]):
-            states, commands, applied, rewards = problem.reference_episode(params[p], KEY, episodes[p, m])
-            t = len(rewards)
-            assert result.steps[p, m] == t
-            np.testing.assert_allclose(result.states[p, m, :t + 1], states, rtol=0, atol=1e-9)
-            np.testing.assert_array_equal(result.commands[p, m, :t], commands)
-            np.testing.assert_allclose(result.applied[p, m, :t], applied, rtol=0, atol=1e-9)
-            np.testing.assert_array_equal(result.rewards[p, m, :t], rewards)
-            assert result.totals[p, m] == pytest.approx(rewards.sum())
-            checked += t
+            t = int(result.steps[p, m])
+            checked += eq.check_episode(name, params[p], KEY, episodes[p, m], result.states[p, m, :t + 1],
+                                             result.commands[p, m, :t], result.applied[p, m, :t],
+                                             result.rewards[p, m, :t], gain)
+            assert result.totals[p, m] == pytest.approx(result.rewards[p, m, :t].sum())
     assert checked > 100
 
 
-def test_long_episodes_agree_with_reference(balancing_policy):
+def test_long_balancing_episode_follows_the_equations(balancing_policy):
     problem = make_problem("pendulum")
-    p = balancing_policy
-    result = problem.rollout(p, [[5]], KEY, record=True)
-    states, *_ = problem.reference_episode(p, KEY, 5)
-    assert result.steps[0, 0] > 500  # long enough that drift would show
-    np.testing.assert_allclose(result.states[0, 0, :len(states)], states, rtol=0, atol=1e-9)
+    result = problem.rollout(balancing_policy, [[5]], KEY, record=True)
+    t = int(result.steps[0, 0])
+    assert t > 500  # long enough to reach states far from the start
+    eq.check_episode("pendulum", balancing_policy, KEY, 5, result.states[0, 0, :t + 1],
+                          result.commands[0, 0, :t], result.applied[0, 0, :t], result.rewards[0, 0, :t])
+
+
+def test_acrobot_lqr_branch_follows_the_equations():
+    """Started in the goal box (given through the controller's per-state command), the LQR acts."""
+    problem = make_problem("acrobot")
+    params = random_params(problem, 1, seed=7)[0]
+    state = (math.pi / 2 + 0.002, -0.001, -0.01, 0.01)   # |K x| < 2: the torque is not clipped
+    tau = problem.command(params, np.array(state))
+    expected = eq.acrobot_torque(params, state, eq.PUBLISHED_LQR_GAIN)
+    assert eq.acrobot_in_goal(*state) and abs(expected) < 2.0
+    assert tau == pytest.approx(expected, rel=2e-4)
+    nxt, reward, _, applied = problem.plant.step(np.array(state), tau)
+    np.testing.assert_allclose(nxt, eq.acrobot_next(*state, tau)[0], rtol=1e-12, atol=1e-12)
+    assert (reward, applied) == (1.0, tau)
 
 
 @pytest.mark.parametrize("name", ["pendulum", "mountain_car"])
