@@ -21,6 +21,7 @@
       personal_best: reestimate    # re-estimate a personal best each time it is challenged (paper)
     evaluator: batch               # batch: compiled rollouts in-process; ros: through simulator + controller
     episode_timeout: 5.0           # ros evaluator: s without a step before an episode fails
+    # pairs: [/mcsps/p0, /mcsps/p1]   # ros evaluator: the fleet's pair namespaces (`fleet --pairs N`); unset: this namespace's pair
     startup_timeout: 30.0          # ros evaluator: s to wait for the simulator and controller
     bag_path: ""                   # MCAP of the final best; "" = bags/pendulum_best_<seed>.mcap, "none" = no file
     bag_episodes: 3                # episodes of the final best policy in the MCAP

@@ -38,10 +38,14 @@ def test_shipped_files_are_valid_and_hold_the_paper_protocol(benchmark):
     assert {k: opt[k] for k in PAPER_SWARM} == PAPER_SWARM
     assert (opt["swarm.update"], opt["swarm.personal_best"], opt["evaluator"]) == ("asynchronous", "reestimate",
                                                                                     "batch")
-    # Every optimizer and simulator parameter is named in the file, each with a comment.
-    for node in ("optimizer", "simulator"):
-        assert set(values[node]) == set(config.known(node)), node
+    # Every optimizer and simulator parameter is named in the file, each with a comment; one without a default
+    # (the node declares it unset) is shown commented out.
     text = open(path).read()
+    for node in ("optimizer", "simulator"):
+        unset = {name for name, spec in config.known(node).items() if spec.default is None}
+        assert set(values[node]) == set(config.known(node)) - unset, node
+        for name in unset:
+            assert re.search(rf"^\s+# {name}: \S.*#", text, re.M), f"{path}: {name} is not shown"
     for line in text.splitlines():
         if re.match(r"^\s+\w+: \S", line):
             assert "#" in line, f"{path}: value without a comment: {line!r}"

@@ -124,7 +124,7 @@ def test_random_well_formed_messages_never_stop_training_nor_change_its_history(
     # Each node read and refused what was not for it, and said so.
     assert "dropped" in texts["simulator"] and "on command" in texts["simulator"] and "on reset" in texts["simulator"]
     assert "dropped" in texts["controller"] and "on state" in texts["controller"]
-    assert "dropped" in texts["optimizer"] and "on episode" in texts["optimizer"]
+    assert "dropped" in texts["optimizer"] and f"on {ns}/episode" in texts["optimizer"]
     # The same run with the batch evaluator: every progress message equals its history.
     search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=RUN["seed"], trajectories=1,
                                          retest_trajectories=RUN["retest_trajectories"], size=RUN["swarm.size"])
