@@ -34,8 +34,16 @@ from .swarm import PERSONAL_BEST_MODES, UPDATES
 TOPOLOGIES = ("von_neumann", "ring", "global")
 EVALUATORS = ("batch", "ros")
 SIMULATOR_MODES = ("realtime", "lockstep")
-# ROS parameters every rclpy node understands; allowed in any block.
-ROS_BUILTIN = ("use_sim_time",)
+# Parameters rclpy itself declares on every node (``ros2 param dump`` writes them), allowed in any block and
+# on any command line: their values are rclpy's business. ``qos_overrides.<topic>.<entity>.<policy>`` names
+# too (rclpy reads them when a publisher or subscription allows overrides).
+ROS_BUILTIN = ("use_sim_time", "start_type_description_service")
+ROS_BUILTIN_PREFIXES = ("qos_overrides.",)
+
+
+def is_ros_builtin(name):
+    """True for a parameter rclpy handles itself (:data:`ROS_BUILTIN`, ``qos_overrides.*``)."""
+    return name in ROS_BUILTIN or name.startswith(ROS_BUILTIN_PREFIXES)
 INT64_MAX = 2 ** 63 - 1
 
 
@@ -173,7 +181,7 @@ def known(node):
 
 def check_value(node, name, value, source):
     """Raise :class:`ConfigError` unless ``value`` is acceptable for ``node``'s parameter ``name``."""
-    if name in ROS_BUILTIN:
+    if is_ros_builtin(name):
         return
     spec = known(node).get(name)
     if spec is None:
@@ -234,7 +242,7 @@ def check_params_file(path):
             source = f"{path} [{pattern}]"
             if len(nodes) > 1:
                 # A '/**' block reaches every node: each key must belong to one of them.
-                owners = [n for n in nodes if name in known(n) or name in ROS_BUILTIN]
+                owners = [n for n in nodes if name in known(n) or is_ros_builtin(name)]
                 if not owners:
                     raise ConfigError(f"{source}: unknown parameter '{name}' = {value!r}; known: "
                                       f"{', '.join(sorted(set().union(*(known(n) for n in NODES))))}")
@@ -263,6 +271,20 @@ def _ros_arg_values(argv, flags):
     return values
 
 
+def non_ros_args(argv):
+    """The arguments of ``argv[1:]`` outside its ``--ros-args`` sections (each ends at ``--`` or the end), as
+    rclpy's ``remove_ros_args`` returns them, without running rcl's parser (which fails on a bad params file)."""
+    out, in_ros = [], False
+    for arg in argv[1:]:
+        if arg == "--ros-args":
+            in_ros = True
+        elif arg == "--" and in_ros:
+            in_ros = False
+        elif not in_ros:
+            out.append(arg)
+    return out
+
+
 def params_files(argv):
     """The ``--params-file`` arguments inside the ``--ros-args`` sections of ``argv``."""
     return _ros_arg_values(argv, ("--params-file",))
@@ -274,17 +296,43 @@ def override_names(argv):
 
 
 def check_overrides(node, argv):
-    """Raise :class:`ConfigError` for a ``-p`` override that ``node`` does not know (rclpy ignores them)."""
+    """Raise :class:`ConfigError` for a ``-p`` override that ``node`` does not know (rclpy ignores them).
+
+    ``node`` may be a kind without parameters of its own (the monitor, the bridge): then only rclpy's are
+    accepted.
+    """
+    names = known(node) if node in SCHEMA else {}
     for name in override_names(argv):
-        if name not in known(node) and name not in ROS_BUILTIN:
-            raise ConfigError(f"command line: unknown parameter '{name}' for the {node} node; known: "
-                              f"{', '.join(sorted(known(node)))}")
+        if name not in names and not is_ros_builtin(name):
+            listed = f"known: {', '.join(sorted(names))}" if names else "it has no parameters of its own"
+            raise ConfigError(f"command line: unknown parameter '{name}' for the {node} node; {listed}")
 
 
 def check_params_files(argv):
     """Validate every params file named on ``argv``; raise :class:`ConfigError` on the first fault."""
     for path in params_files(argv):
         check_params_file(path)
+
+
+ROS_TYPES = {"int": "integer", "float": "double", "str": "string", "bool": "bool", "float_list": "double array",
+             "str_list": "string array"}
+
+
+def describe(node):
+    """The ``--help`` text of ``node``'s parameters, from the schema the nodes declare and check."""
+    lines = []
+    for name, spec in known(node).items():
+        if callable(spec.default):
+            default = ", ".join(f"{b} {spec.default(b)}" for b in sorted(PROBLEMS))
+        elif spec.default is None:
+            default = "set by the node (see its msg_docs page)"
+        else:
+            default = repr(spec.default) if isinstance(spec.default, str) else str(spec.default).lower() \
+                if isinstance(spec.default, bool) else str(spec.default)
+        limits = "" if spec.low is None and spec.high is None else f", {spec.low} .. {spec.high}"
+        lines.append(f"  {name} ({ROS_TYPES[spec.kind]}{limits}; default {default}"
+                     f"{'; may change while running' if spec.dynamic else ''})\n      {spec.doc}")
+    return "\n".join(lines)
 
 
 def defaults(node, benchmark):

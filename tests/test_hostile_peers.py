@@ -18,7 +18,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String, UInt64MultiArray
 
 from mcsps_ros import topics
-from mcsps_ros.nodes.common import LATCHED_QOS, STREAM_QOS
+from mcsps_ros.nodes.common import PROGRESS_QOS, STREAM_QOS
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
 from ros_helpers import Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
@@ -74,7 +74,7 @@ def test_random_well_formed_messages_never_stop_training_nor_change_its_history(
     procs = [start_node("simulator", ns, "-p", "mode:=lockstep", log_dir=logs),
              start_node("controller", ns, log_dir=logs),
              start_node("optimizer", ns, *[a for k, v in RUN.items() for a in ("-p", f"{k}:={v}")], log_dir=logs)]
-    probe = Probe(ros, ns, {topics.PROGRESS: Float64MultiArray}, qos=LATCHED_QOS)
+    probe = Probe(ros, ns, {topics.PROGRESS: Float64MultiArray}, qos=PROGRESS_QOS)
     progress = probe.messages[topics.PROGRESS]
     types = {topics.STATE: JointState, topics.COMMAND: JointState, topics.RESET: UInt64MultiArray,
              topics.EPISODE: String}
@@ -129,6 +129,7 @@ def test_random_well_formed_messages_never_stop_training_nor_change_its_history(
     search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=RUN["seed"], trajectories=1,
                                          retest_trajectories=RUN["retest_trajectories"], size=RUN["swarm.size"])
     history = search.run(int(progress[-1].data[0]))
+    assert [int(m.data[0]) for m in progress] == list(range(len(history)))  # every iteration, in order
     for msg in progress:
         iteration, estimate, metric, used, _ = msg.data
         record = history[int(iteration)]

@@ -151,12 +151,16 @@ def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path
         codes = stop(*procs, sig=signal.SIGTERM)
     assert codes[0] == 0, output(procs[0])
     recording = read_recording(path)
-    assert [(e.key, e.episode) for e in recording.episodes] == [(KEY, 4), (KEY, 9)]
+    # A start the evaluator had to repeat (a reset lost on a loaded machine) is recorded as begun, not ended.
+    complete = [e for e in recording.episodes if e.complete]
+    assert [(e.key, e.episode) for e in complete] == [(KEY, 4), (KEY, 9)]
+    assert all((e.key, e.episode) in ((KEY, 4), (KEY, 9)) for e in recording.episodes)
+    assert len(recording.episodes) - len(complete) <= rollouts.restarts  # a lost reset starts nothing
     assert len(recording.policies) == 1 and np.array_equal(recording.policies[0], params)
     # The same fields, stamps and tags as live.
     live_states = probe.messages[topics.STATE]
     recorded = [m for m in recording.messages if m.topic == f"{ns}/state"]
-    assert len(recorded) == len(live_states) == sum(e.steps + 1 for e in recording.episodes)
+    assert len(recorded) == len(live_states) == sum(len(e.states) for e in recording.episodes)
     from rclpy.serialization import deserialize_message
     for live, raw in zip(live_states, recorded):
         rec = deserialize_message(raw.data, JointState)
@@ -165,8 +169,9 @@ def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path
     live_events = [json.loads(m.data) for m in probe.messages[topics.EPISODE]]
     assert [e.end_event for e in recording.episodes] == [e for e in live_events if e["event"] == "end"]
     step_ns = round(problem.plant.dt * 1e9)
-    assert recording.episodes[1].times_ns[0] == recording.episodes[0].times_ns[-1] + step_ns
-    for m, e in enumerate(recording.episodes):
+    for before, after in zip(recording.episodes, recording.episodes[1:]):
+        assert after.times_ns[0] == before.times_ns[-1] + step_ns
+    for m, e in enumerate(complete):
         t = int(published.steps[0, m])
         assert e.complete and e.steps == t and e.total == published.totals[0, m]
         np.testing.assert_array_equal(e.states, published.states[0, m, :t + 1])

@@ -155,7 +155,7 @@ def main(argv=None):
     except ImportError:
         print(f"bridge: foxglove-sdk is not installed: {INSTALL_HINT}", file=sys.stderr)
         return 1
-    return run_node("bridge", lambda: BridgeNode(args.host, args.port), argv)
+    return run_node("bridge", lambda: BridgeNode(args.host, args.port), argv, own_arguments=True)
 
 
 if __name__ == "__main__":

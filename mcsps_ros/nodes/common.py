@@ -32,6 +32,11 @@ STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=STREAM_DEPTH, rel
 # Latest value for late joiners (best policy, progress): "latched".
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Progress: one message per iteration, every one kept for the run (up to the paper's 4000 acrobot iterations and
+# more), so a watcher started late gets the history so far and a slow one loses nothing.
+PROGRESS_DEPTH = 10000
+PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=PROGRESS_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Swarm fitnesses: one message per iteration, no history kept.
 UPDATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
@@ -147,8 +152,37 @@ def _log(node, prog, text):
     (node.get_logger() if node is not None else rclpy.logging.get_logger(prog)).info(text)
 
 
-def run_node(prog, make_node, argv=None, body=None):
+def usage(prog, summary):
+    """``prog --help``: what the node is, how to pass parameters, and every parameter from the schema."""
+    params = (config.describe(prog) if prog in config.SCHEMA else "  (none of its own)")
+    return (f"usage: {prog} [--help] [--ros-args [-r __ns:=NAMESPACE] [--params-file FILE] [-p NAME:=VALUE] ...]\n\n"
+            f"{summary}\n\nROS parameters (set them after --ros-args with -p NAME:=VALUE or in a params file "
+            f"under ros__parameters):\n{params}\n  and rclpy's own: {', '.join(config.ROS_BUILTIN)}, qos_overrides.*\n\n"
+            f"Topics, services and parameters in detail: share/mcsps_ros/msg_docs/{prog}.md")
+
+
+def check_arguments(prog, argv, summary):
+    """``None`` to go on, or the exit status: 0 after ``--help``, 2 (message on stderr) for any argument
+    outside ``--ros-args`` sections, which rclpy would silently ignore."""
+    extra = config.non_ros_args(argv)
+    if any(a in ("-h", "--help") for a in extra):
+        print(usage(prog, summary))
+        return 0
+    if extra:
+        hint = ""
+        if extra[0] in ("-p", "--param", "-r", "--remap", "--params-file"):
+            hint = f"; ROS arguments go after --ros-args: {prog} --ros-args {' '.join(extra)}"
+        print(f"{prog}: unexpected argument(s) {' '.join(extra)}{hint} (see {prog} --help)", file=sys.stderr)
+        return 2
+    return None
+
+
+def run_node(prog, make_node, argv=None, body=None, own_arguments=False):
     """``main`` of a node executable: validate params files, init, build the node, spin, clean up.
+
+    Arguments outside ``--ros-args`` are refused and ``--help`` prints the
+    node's parameters (:func:`check_arguments`), unless ``own_arguments``
+    says the executable parsed its own already (the monitor).
 
     ``body(node, executor) -> exit status`` replaces the plain spin loop
     (the optimizer runs its search there; it may stop on
@@ -160,13 +194,19 @@ def run_node(prog, make_node, argv=None, body=None):
     """
     argv = sys.argv if argv is None else argv
     signals.install()  # first: from here on a signal is only recorded (see .signals)
+    if not own_arguments:
+        doc = sys.modules[make_node.__module__].__doc__ or prog  # the node module's docstring, first paragraph
+        summary = " ".join(doc.strip().split("\n\n")[0].replace("``", "").split())
+        status = check_arguments(prog, argv, summary)
+        if status is not None:
+            return status
     interrupted = 130 if body is not None else 0
     try:
         # Before rclpy.init: rclpy's own YAML errors name neither file nor key, and it
         # ignores unknown -p overrides.
         config.check_params_files(argv)
+        config.check_overrides(prog, argv)
         if prog in config.SCHEMA:
-            config.check_overrides(prog, argv)
             # Pinned before rclpy.init, so every thread rclpy and the middleware start inherits the mask.
             pin_to_cpu(*command_line_cpu(prog, argv))
     except config.ConfigError as exc:
@@ -209,5 +249,5 @@ def run_node(prog, make_node, argv=None, body=None):
     return status
 
 
-__all__ = ["STREAM_QOS", "LATCHED_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "pin_to_cpu", "policy_request",
+__all__ = ["STREAM_QOS", "LATCHED_QOS", "PROGRESS_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "pin_to_cpu", "policy_request",
            "resolve", "spin_until", "spin_forever", "command_line_cpu", "run_node"]

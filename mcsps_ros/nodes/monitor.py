@@ -11,6 +11,7 @@ arrive. Usage::
 """
 
 import argparse
+import math
 import sys
 import time
 
@@ -20,7 +21,8 @@ from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float64MultiArray
 
 from .. import topics
-from .common import LATCHED_QOS, UPDATE_QOS, run_node
+from . import inbound
+from .common import LATCHED_QOS, PROGRESS_QOS, UPDATE_QOS, run_node
 
 HEADER = f"{'iteration':>9}  {'best estimate':>13}  {'re-test metric':>14}  {'trajectories':>12}  {'s/iteration':>11}"
 
@@ -40,17 +42,21 @@ class MonitorNode(Node):
         self.out = out
         self.lines = 0
         self.fitness = None
-        self.create_subscription(Float64MultiArray, topics.PROGRESS, self._on_progress, LATCHED_QOS)
-        self.create_subscription(Float64MultiArray, topics.SWARM_FITNESS, self._on_fitness, UPDATE_QOS)
-        self.create_subscription(Float64MultiArray, topics.BEST_POLICY, self._on_best, LATCHED_QOS)
+        self.drops = inbound.DropLog(self.get_logger())
+        for name, callback, qos in ((topics.PROGRESS, self._on_progress, PROGRESS_QOS),
+                                    (topics.SWARM_FITNESS, self._on_fitness, UPDATE_QOS),
+                                    (topics.BEST_POLICY, self._on_best, LATCHED_QOS)):
+            self.create_subscription(Float64MultiArray, name, inbound.guarded(self.drops, name, callback), qos)
 
     def _print(self, text):
         print(text, file=self.out, flush=True)
 
     def _on_progress(self, msg):
-        if len(msg.data) < len(topics.PROGRESS_FIELDS):
-            self._print(f"(progress message with {len(msg.data)} fields ignored)")
-            return
+        n = len(topics.PROGRESS_FIELDS)
+        if len(msg.data) < n or not all(math.isfinite(v) for v in msg.data[:n]) or not (
+                0 <= msg.data[0] < 2 ** 53 and 0 <= msg.data[3] < 2 ** 53):
+            raise inbound.Rejected(f"a progress message has {n} finite fields ({', '.join(topics.PROGRESS_FIELDS)}), "
+                                   f"iteration and trajectories non-negative; got {list(msg.data[:n + 1])}")
         if self.lines == 0:
             self._print(HEADER)
         line = format_progress(msg.data)
@@ -83,7 +89,7 @@ def main(argv=None):
             executor.spin_once(timeout_sec=0.1)
         return 0
 
-    status = run_node("monitor", MonitorNode, argv, body=watch)
+    status = run_node("monitor", MonitorNode, argv, body=watch, own_arguments=True)
     return 0 if status == 130 else status
 
 

@@ -33,7 +33,7 @@ from .. import config, topics
 from ..problems import make_problem
 from ..search import MonteCarloSwarmPolicySearch
 from . import signals
-from .common import LATCHED_QOS, UPDATE_QOS, declare_parameters, policy_request, resolve, run_node
+from .common import LATCHED_QOS, PROGRESS_QOS, UPDATE_QOS, declare_parameters, policy_request, resolve, run_node
 from .ros_evaluator import RosEvaluationError, RosRollouts, make_ros_evaluator
 
 EVALUATION_CONTROLLER = "controller"  # the ros evaluator's controller, in the optimizer's namespace
@@ -63,7 +63,7 @@ class OptimizerNode(Node):
                 update=p["swarm.update"], personal_best=p["swarm.personal_best"])
         except ValueError as exc:
             raise config.ConfigError(f"node {self.get_fully_qualified_name()}: {exc}") from None
-        self.progress_pub = self.create_publisher(Float64MultiArray, topics.PROGRESS, LATCHED_QOS)
+        self.progress_pub = self.create_publisher(Float64MultiArray, topics.PROGRESS, PROGRESS_QOS)
         self.fitness_pub = self.create_publisher(Float64MultiArray, topics.SWARM_FITNESS, UPDATE_QOS)
         self.best_pub = self.create_publisher(Float64MultiArray, topics.BEST_POLICY, LATCHED_QOS)
         self.display = self._display_client(p["display_controller"])

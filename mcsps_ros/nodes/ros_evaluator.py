@@ -174,8 +174,7 @@ class Pair:
                 self.mismatch = (f"the simulator of {self.name} runs in {event['mode']!r} mode; the ros evaluator "
                                  f"needs `simulator --ros-args -p mode:=lockstep`")
                 return
-        if run.on_event(event, time.monotonic()) and self.record:
-            self.collected = {"states": {}, "commands": {}, "applied": [], "rewards": []}
+        run.on_event(event, time.monotonic())
 
     def _on_state(self, serialized):
         if self.run is None:
@@ -183,7 +182,7 @@ class Pair:
         if self.record:
             state = inbound.state(serialized, self.problem.name)
             tag = state.tag
-            if self.collected is not None and tag is not None and tag[:2] == (self.run.key, self.run.episode):
+            if tag is not None and tag[:2] == (self.run.key, self.run.episode):
                 self.collected["states"][tag[2]] = state.values
         else:
             try:
@@ -194,16 +193,17 @@ class Pair:
 
     def _on_command(self, serialized):
         command = inbound.command(serialized, self.problem.plant)
-        if self.collected is not None and command.tag is not None and command.tag[:2] == (self.run.key,
-                                                                                             self.run.episode):
+        if self.run is not None and command.tag is not None and command.tag[:2] == (self.run.key, self.run.episode):
             self.collected["commands"][command.tag[2]] = command.value
 
+    # Topics are not ordered with one another (under load hundreds of rewards were seen before the start event),
+    # so every per-step value is kept from the moment the reset goes out; see _complete for the untagged ones.
     def _on_applied(self, serialized):
-        if self.collected is not None and self.run.phase == EpisodeRun.RUNNING:
+        if self.run is not None:
             self.collected["applied"].append(inbound.float64(serialized, "applied force/torque"))
 
     def _on_reward(self, serialized):
-        if self.collected is not None and self.run.phase == EpisodeRun.RUNNING:
+        if self.run is not None:
             self.collected["rewards"].append(inbound.float64(serialized, "reward"))
 
     # -- readiness --------------------------------------------------------------------------------------
@@ -248,21 +248,39 @@ class Pair:
 
     def _begin(self, now):
         _, key, episode, _ = self.job
-        self.collected = None
+        self.collected = {"states": {}, "commands": {}, "applied": [], "rewards": []} if self.record else None
         self.run = EpisodeRun(int(key), int(episode), self.next_request, self._send_reset, self.episode_timeout, now)
 
     def _send_reset(self, key, episode, request):
         self.reset_pub.publish(UInt64MultiArray(data=[key, episode, request]))
 
     def _complete(self):
-        """The episode has ended and, when recording, every per-step value of it has arrived."""
-        if self.run.phase != EpisodeRun.DONE:
+        """The episode has ended and, when recording, every per-step value of it has arrived.
+
+        States and commands are tagged, kept by step. Applied forces and rewards are not: after a restart
+        their lists begin with what an abandoned start of the episode sent (one writer's messages keep their
+        order), so this run's are the last ``steps`` once all have arrived, which the plant's own step
+        (the one definition the simulator ran) confirms value for value.
+        """
+        run = self.run
+        if run.phase != EpisodeRun.DONE:
             return False
         if not self.record:
             return True
-        steps, c = self.run.end["steps"], self.collected
-        return (len(c["states"]) >= steps + 1 and len(c["commands"]) >= steps and len(c["applied"]) >= steps
-                and len(c["rewards"]) >= steps)
+        steps, c = run.end["steps"], self.collected
+        if not (len(c["states"]) >= steps + 1 and len(c["commands"]) >= steps and len(c["applied"]) >= steps
+                and len(c["rewards"]) >= steps):
+            return False
+        if not all(t in c["states"] for t in range(steps + 1)) or not all(t in c["commands"] for t in range(steps)):
+            return False
+        applied, rewards = c["applied"][-steps:], c["rewards"][-steps:]
+        plant = self.problem.plant
+        for t in range(steps):
+            _, reward, _, force = plant.step(np.asarray(c["states"][t]), c["commands"][t], run.key, run.episode, t)
+            if reward != rewards[t] or force != applied[t]:
+                return False  # not all of this run's have arrived yet
+        c["applied"], c["rewards"] = applied, rewards
+        return True
 
     def poll(self, now):
         """``(index, total, steps, collected)`` once the job is done, else ``None``."""
@@ -284,6 +302,12 @@ class Pair:
         run = self.run
         if self.mismatch is not None:
             raise RosEvaluationError(self.mismatch)
+        if run.phase == EpisodeRun.DONE and not self._complete() and now - run.progress_at > self.episode_timeout:
+            c = self.collected
+            raise RosEvaluationError(f"episode {run.episode} (key {run.key}) on {self.name} ended after "
+                                     f"{run.end['steps']} steps, but only {len(c['states'])} states, "
+                                     f"{len(c['commands'])} commands, {len(c['applied'])} applied and "
+                                     f"{len(c['rewards'])} rewards arrived within {self.episode_timeout:.1f} s")
         if not self._complete():
             if run.tick(now):
                 self.restarts += run.restarts
