@@ -26,6 +26,7 @@
     bag_episodes: 3                # episodes of the final best policy in the MCAP
     display_controller: controller # controller node that gets each new best ("" = none)
     log_every: 10                  # log a progress line every N iterations
+    final_selection: true          # after the run, pick the best of the personal bests tied with the best
 
     # ---- simulator ---------------------------------------------------------------------------------
     mode: realtime                 # realtime: timer at dt = 0.05 s (a display default: the paper gives none); lockstep: one step per command

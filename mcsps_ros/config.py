@@ -138,6 +138,9 @@ SCHEMA = {
                                     "evaluator's own controller"),
         "log_every": Param("int", 10, "log progress every N iterations (every progress message is published)",
                            low=1, high=10 ** 7),
+        "final_selection": Param("bool", True, "after the run, re-test the personal bests tied with (or close to) "
+                                 "the best on fresh re-test trajectories; the final log line and the MCAP use the "
+                                 "one that does best (false: the swarm's best, the paper's pick)"),
     },
     "simulator": {
         "mode": Param("str", "realtime", "realtime: wall-clock timer at the plant's dt, holds the last command; "

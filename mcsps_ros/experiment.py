@@ -64,6 +64,10 @@ def build_parser():
                    help="end a trial once its re-test metric reaches this value (e.g. 3000 for the pendulum)")
     p.add_argument("--fitness", choices=PENDULUM_FITNESS_MODES,
                    help="pendulum fitness: per_step (authors' code, default) or sum (paper's eq. 4)")
+    p.add_argument("--final-selection", action="store_true",
+                   help="swarm: after each trial, re-test the personal bests tied with (or close to) the best on "
+                        "fresh re-test trajectories and record the one that does best (the paper's pick stays "
+                        "in the history; default off)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     s = p.add_argument_group("swarm")
     s.add_argument("--swarm-size", type=int, default=25)
@@ -93,12 +97,15 @@ def make_config(args):
         "trajectories": m if args.trajectories is None else args.trajectories,
         "retest": retest if args.retest is None else args.retest,
         "stop_at": args.stop_at,
+        "final_selection": bool(args.final_selection),
         "problem": {} if args.fitness is None else {"fitness": args.fitness},
         "swarm": {"size": args.swarm_size, "topology": args.topology, "update": args.update,
                   "personal_best": args.personal_best},
         "gradient": {"learning_rate": args.learning_rate, "discount": args.discount,
                      "retest_every": args.retest_every},
     }
+    if args.final_selection and args.method != "swarm":
+        raise ValueError("--final-selection applies to the swarm method only")
     if args.fitness is not None and args.benchmark != "pendulum":
         raise ValueError("--fitness applies to the pendulum only")
     for name in ("trials", "trajectories", "retest"):
@@ -147,12 +154,16 @@ def run_trial(config, index, seed):
         return not (stop_at is not None and record.best_metric >= stop_at)
 
     history = method.run(config["iterations"], callback)
+    extra = {}
+    if config.get("final_selection"):
+        # After the search and its re-tests: the history is the paper's pick, unchanged.
+        extra["final_selection"] = method.final_selection().as_dict()
     return {"trial": index, "seed": seed,
             "iteration": [r.iteration for r in history], "estimate": [r.best_estimate for r in history],
             "metric": [r.best_metric for r in history], "trajectories": [r.trajectories_used for r in history],
             "seconds": [r.seconds for r in history], "stopped_early": history[-1].iteration < config["iterations"],
             "initial_best": initial[0].tolist(), "final_best": method.best()[0].tolist(),
-            "wall_seconds": time.perf_counter() - start}
+            **extra, "wall_seconds": time.perf_counter() - start}
 
 
 def _one_thread():

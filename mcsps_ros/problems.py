@@ -44,6 +44,9 @@ class Problem:
 
     name = ""
     metric_name = ""
+    # Final selection (:meth:`MonteCarloSwarmPolicySearch.final_selection`): personal bests whose stored
+    # estimate is within this many fitness units of the best's are "close to" it. Subclasses set it.
+    selection_tolerance = 0.0
 
     def __init__(self, plant, policy):
         self.plant = plant
@@ -182,6 +185,9 @@ class PendulumProblem(_GibbsProblem):
     name = "pendulum"
     metric_name = "balancing_steps"
     plant_id = PENDULUM_ID
+    # per_step: a single trajectory that falls at step T >= 1000 scores -1/T >= -1e-3, "close to" the
+    # perfect 0; sum: -1 or 0, so only ties (set in __init__).
+    selection_tolerance = 1e-3
 
     def __init__(self, fitness="per_step", centres=None, sigma=1.0, bounds=(-100.0, 100.0)):
         if fitness not in PENDULUM_FITNESS_MODES:
@@ -190,6 +196,8 @@ class PendulumProblem(_GibbsProblem):
         super().__init__(plants.InvertedPendulum(),
                          policies.GibbsRBFPolicy.for_pendulum(sigma=sigma, bounds=bounds, **kwargs))
         self.fitness_mode = fitness
+        if fitness == "sum":
+            self.selection_tolerance = 0.0
 
     def trajectory_fitness(self, rollouts):
         if self.fitness_mode == "per_step":
@@ -206,6 +214,9 @@ class MountainCarProblem(_GibbsProblem):
     name = "mountain_car"
     metric_name = "steps_to_goal"
     plant_id = MOUNTAIN_CAR_ID
+    # Fitness in steps (minus steps to goal, averaged over M): within 2 steps of the best's estimate,
+    # well inside the noise of a 30-trajectory mean (its standard error is several steps).
+    selection_tolerance = 2.0
 
     def __init__(self, centres=None, sigma=0.3, bounds=(-100.0, 100.0)):
         kwargs = {} if centres is None else {"centres": centres}
@@ -222,6 +233,7 @@ class AcrobotProblem(Problem):
 
     name = "acrobot"
     metric_name = "steps_in_goal"
+    selection_tolerance = 0.0  # deterministic: a stored estimate is exact, only ties are close
 
     def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0)):
         super().__init__(plants.Acrobot(), policies.AcrobotRBFLQRPolicy(centres=centres, widths=widths,

@@ -13,7 +13,10 @@ A results file is a text file of JSON objects, one per line:
    that policy: balancing steps, steps to goal or steps in the goal box),
    ``trajectories`` (cumulative training trajectories, re-tests excluded) and
    ``seconds``; plus the initial and final best parameter vectors (for the
-   heat maps of Fig. 2b/2c and the trajectory of Fig. 3c).
+   heat maps of Fig. 2b/2c and the trajectory of Fig. 3c). Runs with
+   ``--final-selection`` add ``final_selection`` per trial (the chosen
+   personal best, its re-test metrics and the trajectories it used; see
+   :class:`mcsps_ros.search.FinalSelection`); older files simply lack it.
 3. ``{"kind": "footer", ...}`` when the run ends: completed or interrupted,
    trials finished, wall time.
 
@@ -42,6 +45,10 @@ FIELDS = {
     "seconds": "wall time of the history row in s",
     "initial_best": "parameter vector of the best after initialisation",
     "final_best": "parameter vector of the best at the end",
+    "final_selection": "only with --final-selection: the personal best chosen after the run among those close "
+                       "to the best (index, position, estimate, fitness and selection_metric on the selection "
+                       "trajectories, metric on further fresh confirmation trajectories, candidates, "
+                       "trajectories_used); the history above stays the paper's pick",
 }
 
 # Headline threshold: a pendulum policy "at 3000 steps" balances for the whole
@@ -51,6 +58,8 @@ PENDULUM_TARGET = 3000.0
 LOWER_IS_BETTER = ("mountain_car",)
 # A softer line, 99 % of the cap, for policies that drop one re-test trajectory in a hundred.
 PENDULUM_NEAR = 2970.0
+# Issue 10's line for the final selection: >= 2990 balancing steps (99.7 % of the cap).
+PENDULUM_SELECTION_LINE = 2990.0
 
 
 def _clean(value):
@@ -222,10 +231,22 @@ def headline(results):
                final_metric_median=float(np.median(final)), final_metric_best=float(best(final)),
                final_metric_worst=float(worst(final)), trajectories_final_mean=float(np.mean(trajectories[:, -1])),
                iterations=int(results.iterations[-1]))
+    selected = [t.get("final_selection") for t in results.trials]
+    if selected and all(selected):
+        chosen = np.array([s["metric"] for s in selected], dtype=np.float64)
+        out.update(selected_metric_mean=float(np.mean(chosen)), selected_metric_std=float(np.std(chosen)),
+                   selected_metric_worst=float(worst(chosen)),
+                   selected_same_as_best=float(np.mean([np.array_equal(s["position"], t["final_best"])
+                                                        for s, t in zip(selected, results.trials)])),
+                   selection_trajectories_mean=float(np.mean([s["trajectories_used"] for s in selected])))
+        if results.benchmark == "pendulum":
+            out.update(share_selected_at_3000=float(np.mean(chosen >= PENDULUM_TARGET)),
+                       share_selected_at_2990=float(np.mean(chosen >= PENDULUM_SELECTION_LINE)))
     if results.benchmark == "pendulum":
         it, traj = results.first_reaching(PENDULUM_TARGET)
         reached = np.isfinite(it)
         out.update(share_final_at_3000=float(np.mean(final >= PENDULUM_TARGET)),
+                   share_final_at_2990=float(np.mean(final >= PENDULUM_SELECTION_LINE)),
                    share_final_near_3000=float(np.mean(final >= PENDULUM_NEAR)),
                    share_reached_3000=float(np.mean(reached)),
                    mean_iteration_to_3000=float(np.mean(it[reached])) if reached.any() else float("nan"),
@@ -252,4 +273,13 @@ def format_headline(h):
                  f"{100 * h['share_reached_3000']:.0f} % at some point, first at iteration "
                  f"{h['mean_iteration_to_3000']:.1f} on average (median {h['median_iteration_to_3000']:.0f}) = "
                  f"{h['mean_trajectories_to_3000']:.0f} trajectories (median {h['median_trajectories_to_3000']:.0f})")
+    if "selected_metric_mean" in h:
+        body += (f"\n  final selection: mean {h['selected_metric_mean']:.1f} +- {h['selected_metric_std']:.1f}, "
+                 f"worst {h['selected_metric_worst']:.1f} (confirmation re-test of the chosen personal best; "
+                 f"{100 * h['selected_same_as_best']:.0f} % chose the paper's pick), "
+                 f"{h['selection_trajectories_mean']:.0f} selection trajectories per trial")
+        if h["benchmark"] == "pendulum":
+            body += (f"\n  at the end, paper's pick vs final selection: >= {PENDULUM_SELECTION_LINE:.0f} steps "
+                     f"{100 * h['share_final_at_2990']:.0f} % vs {100 * h['share_selected_at_2990']:.0f} %, "
+                     f"at 3000 {100 * h['share_final_at_3000']:.0f} % vs {100 * h['share_selected_at_3000']:.0f} %")
     return head + "\n" + body

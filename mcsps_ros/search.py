@@ -6,7 +6,9 @@ the trajectories it uses. :class:`MonteCarloSwarmPolicySearch` drives a
 :class:`~mcsps_ros.swarm.ParticleSwarm` with any evaluator of that shape
 (``evaluate(positions) -> fitness`` plus ``trajectories_used``) and, after
 each sweep, re-tests the swarm's best on fresh trajectories of its own
-stream, for reporting only.
+stream, for reporting only. :meth:`MonteCarloSwarmPolicySearch.final_selection`
+optionally picks, after the run, the best of the personal bests that tie with
+(or are close to) the swarm's best, on fresh trajectories of the re-test stream.
 
 Seeds: the run seed feeds a ``numpy.random.SeedSequence`` whose three
 children give the swarm's generator, the training rollout key and the
@@ -89,6 +91,37 @@ class IterationRecord:
         return asdict(self)
 
 
+# Final selection: at most this many personal bests are re-tested (ranked by stored estimate).
+SELECTION_CANDIDATES = 8
+
+
+@dataclass
+class FinalSelection:
+    """The outcome of :meth:`MonteCarloSwarmPolicySearch.final_selection`.
+
+    ``fitness`` and ``selection_metric`` are the chosen candidate's means over
+    the selection trajectories (equation 4 and the reported metric); being the
+    best of several noisy means, they are optimistic. ``metric`` is its mean
+    metric over ``confirm_trajectories`` further fresh trajectories, an
+    unbiased figure comparable with the per-iteration re-test.
+    """
+
+    index: int                # particle whose personal best was chosen
+    position: np.ndarray
+    estimate: float           # its stored estimate (what the swarm believed)
+    fitness: float            # mean fitness over the selection trajectories
+    selection_metric: float   # mean metric over the same trajectories
+    metric: float             # mean metric over the confirmation trajectories
+    candidates: list          # particle indices re-tested, best stored estimate first
+    candidate_fitness: list   # their mean fitness over the selection trajectories
+    trajectories_used: int    # selection + confirmation trajectories (not training, not re-test)
+
+    def as_dict(self):
+        d = asdict(self)
+        d["position"] = self.position.tolist()
+        return d
+
+
 class MonteCarloSwarmPolicySearch:
     """MCSPS on one problem: ``run(iterations)`` returns the history.
 
@@ -108,6 +141,8 @@ class MonteCarloSwarmPolicySearch:
         self.swarm = ParticleSwarm(problem.n_parameters, problem.bounds, seed=np.random.default_rng(swarm_seq),
                                    noisy=problem.noisy, **swarm_options)
         self.history = []
+        self.selection = None  # the FinalSelection, once final_selection() has run
+        self.selection_trajectories_used = 0
         self._retested = None  # (position, metric) of the last re-test, reused while the best is unchanged
 
     def best(self):
@@ -132,6 +167,68 @@ class MonteCarloSwarmPolicySearch:
                                  self.evaluator.trajectories_used, index, time.perf_counter() - start)
         self.history.append(record)
         return record
+
+    def selection_candidates(self, tolerance=None, max_candidates=SELECTION_CANDIDATES):
+        """Particles whose personal best is "close to" the swarm's best, best stored estimate first.
+
+        Close to: stored estimate >= (best stored estimate) - ``tolerance``, in
+        fitness units (default: the problem's ``selection_tolerance``: pendulum
+        per-step fitness 1e-3, i.e. one trajectory falling at step 1000 or later
+        counts as a tie with 0; pendulum sum fitness and acrobot 0, ties only;
+        mountain car 2 steps). At most ``max_candidates``, ranked by stored
+        estimate, ties by particle index, so the swarm's best comes first.
+        """
+        tolerance = self.problem.selection_tolerance if tolerance is None else float(tolerance)
+        if not (np.isfinite(tolerance) and tolerance >= 0):
+            raise ValueError(f"selection tolerance must be a finite number >= 0, got {tolerance!r}")
+        max_candidates = _at_least_one(max_candidates, "selection candidates")
+        f = self.swarm.best_fitness
+        order = np.lexsort((np.arange(f.size), -f))  # descending estimate, then ascending index
+        close = order[f[order] >= f[order[0]] - tolerance]
+        return [int(k) for k in close[:max_candidates]]
+
+    def final_selection(self, tolerance=None, max_candidates=SELECTION_CANDIDATES, trajectories=None,
+                        confirm_trajectories=None):
+        """Re-test the personal bests close to the swarm's best and return the best of them (issue 10, section 3).
+
+        With M = 1 many personal bests store the maximal estimate (a single
+        3000-step pendulum trajectory scores 0), so the swarm's best is one of
+        several ties. Each candidate of :meth:`selection_candidates` gets
+        ``trajectories`` (default: the re-test count) fresh episodes of the
+        re-test stream, the same episode indices for every candidate (common
+        random numbers: the comparison is not decided by luckier start states);
+        the one with the highest mean fitness (equation 4) wins, ties to the
+        earlier candidate. The winner is then re-tested on ``confirm_trajectories``
+        (default: the re-test count) further fresh episodes. Episodes follow
+        those the run's re-tests used, so the same seed and history give the
+        same choice. Uses no training trajectory and does not change the swarm
+        or its history; the trajectories are counted in
+        ``selection_trajectories_used`` only. Returns a :class:`FinalSelection`.
+        """
+        if not self.swarm.initialised:
+            raise RuntimeError("final_selection() needs an initialised swarm: run the search first")
+        per = self.retest_trajectories if trajectories is None else _at_least_one(trajectories,
+                                                                                   "selection trajectories")
+        confirm = (self.retest_trajectories if confirm_trajectories is None
+                   else _at_least_one(confirm_trajectories, "confirmation trajectories"))
+        candidates = self.selection_candidates(tolerance, max_candidates)
+        if not self.problem.noisy:
+            per = confirm = 1  # deterministic: one trajectory is the exact value
+        positions = self.swarm.best_positions[candidates]
+        episodes = self.retester._next_episodes(1, per)
+        rollouts = self.problem.rollout(positions, np.repeat(episodes, len(candidates), axis=0), self.retester.key)
+        fitness = self.problem.fitness(rollouts)
+        metric = self.problem.metric(rollouts)
+        pick = int(np.argmax(fitness))  # first maximum: ties go to the better stored estimate
+        chosen = candidates[pick]
+        position = self.swarm.best_positions[chosen].copy()
+        confirmed = self.problem.rollout(position, self.retester._next_episodes(1, confirm), self.retester.key)
+        self.selection_trajectories_used += len(candidates) * per + confirm
+        self.selection = FinalSelection(
+            chosen, position, float(self.swarm.best_fitness[chosen]), float(fitness[pick]), float(metric[pick]),
+            float(self.problem.metric(confirmed)[0]), candidates, [float(v) for v in fitness],
+            len(candidates) * per + confirm)
+        return self.selection
 
     def run(self, iterations, callback=None):
         """Initialise and run ``iterations`` sweeps; ``callback(record)`` after each (stop by returning False)."""

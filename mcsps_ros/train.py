@@ -26,6 +26,9 @@ def build_parser():
     p.add_argument("--update", default="asynchronous", choices=UPDATES)
     p.add_argument("--personal-best", default="reestimate", choices=PERSONAL_BEST_MODES)
     p.add_argument("--every", type=int, default=10, help="print every N iterations")
+    p.add_argument("--final-selection", action=argparse.BooleanOptionalAction, default=True,
+                   help="after the run, re-test the personal bests tied with (or close to) the best on fresh "
+                        "re-test trajectories and return the one that does best (default: on)")
     return p
 
 
@@ -55,6 +58,11 @@ def main(argv=None):
     total = sum(r.seconds for r in history)
     print(f"final best: {problem.metric_name} {history[-1].best_metric:.1f} (mean over {retest} fresh "
           f"trajectories), {history[-1].trajectories_used} trajectories, {total:.1f} s")
+    if args.final_selection:
+        sel = search.final_selection()
+        print(f"final selection: particle {sel.index} of {len(sel.candidates)} candidates, {problem.metric_name} "
+              f"{sel.metric:.1f} (mean over {retest} further fresh trajectories), {sel.trajectories_used} "
+              f"selection trajectories")
     return 0
 
 

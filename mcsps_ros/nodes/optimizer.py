@@ -142,9 +142,16 @@ class OptimizerNode(Node):
                                     f"stopping")
             return 1
         last = history[-1]
+        metric, chosen = last.best_metric, ""
+        if p["final_selection"]:
+            sel = self.search.final_selection()
+            metric = sel.metric
+            chosen = (f", final selection: particle {sel.index} of {len(sel.candidates)} candidates, "
+                      f"{sel.trajectories_used} selection trajectories")
         self.get_logger().info(
-            f"final best: {self.problem.metric_name} {last.best_metric:.1f} (mean over {p['retest_trajectories']} "
-            f"fresh trajectories), {last.trajectories_used} trajectories, {sum(r.seconds for r in history):.1f} s")
+            f"final best: {self.problem.metric_name} {metric:.1f} (mean over {p['retest_trajectories']} "
+            f"fresh trajectories), {last.trajectories_used} trajectories, {sum(r.seconds for r in history):.1f} s"
+            f"{chosen}")
         return 0 if self.write_bag() else 1
 
     def bag_path(self):
@@ -166,7 +173,10 @@ class OptimizerNode(Node):
             return False
         position, estimate = self.search.best()
         last = self.search.history[-1]
-        metadata = {"seed": self.p["seed"], "best_estimate": estimate, "best_metric": last.best_metric,
+        metric, sel = last.best_metric, self.search.selection
+        if sel is not None:  # final_selection ran: record its choice
+            position, estimate, metric = sel.position, sel.estimate, sel.metric
+        metadata = {"seed": self.p["seed"], "best_estimate": estimate, "best_metric": metric,
                     "iterations": last.iteration, "trajectories_used": last.trajectories_used,
                     "configuration": json.dumps(self.p, sort_keys=True), "recorded_by": "optimizer"}
         # Re-test stream: episodes the swarm never trained on.

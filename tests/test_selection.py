@@ -1,0 +1,196 @@
+"""The final selection (issue 10, section 3): the best of the tied personal bests, on fresh re-test episodes."""
+
+import numpy as np
+import pytest
+
+from mcsps_ros import experiment, train
+from mcsps_ros.problems import make_problem
+from mcsps_ros.results import headline, load_results
+from mcsps_ros.search import SELECTION_CANDIDATES, MonteCarloSwarmPolicySearch
+
+
+def tied_search(balancing_policy, retest=40):
+    """An initialised pendulum search whose personal bests are rigged: several ties, one of them good.
+
+    Particles 0, 2 and 5 store the perfect estimate 0 (a tie), particle 7 is "close" (-4e-4: one fall at
+    step 2500), particle 9 is perfect in truth but stores -0.01 (a fall at step 100, outside the tolerance);
+    all others store -1. Only particle 5 holds a balancing policy among the candidates; the others hold
+    the zero policy (uniformly random actions: a fall within about ten steps).
+    """
+    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=11, retest_trajectories=retest)
+    search.step()
+    swarm = search.swarm
+    swarm.best_positions[:] = 0.0
+    swarm.best_fitness[:] = -1.0
+    swarm.best_fitness[[0, 2, 5]] = 0.0
+    swarm.best_fitness[7] = -4e-4
+    swarm.best_fitness[9] = -0.01
+    swarm.best_positions[5] = balancing_policy
+    swarm.best_positions[9] = balancing_policy
+    return search
+
+
+def test_candidates_are_the_ties_and_the_close_ones_best_estimate_first(balancing_policy):
+    search = tied_search(balancing_policy)
+    assert search.problem.selection_tolerance == 1e-3
+    assert search.selection_candidates() == [0, 2, 5, 7]
+    assert search.selection_candidates(tolerance=0.0) == [0, 2, 5]
+    assert search.selection_candidates(tolerance=0.02) == [0, 2, 5, 7, 9]
+    assert search.selection_candidates(max_candidates=2) == [0, 2]
+    # The paper's pick is the first tie (lowest index), a bad policy here.
+    assert search.swarm.best()[0] == 0
+
+
+def test_selection_picks_the_best_of_the_tied_candidates(balancing_policy):
+    search = tied_search(balancing_policy)
+    sel = search.final_selection()
+    assert sel.candidates == [0, 2, 5, 7]
+    assert sel.index == 5
+    np.testing.assert_array_equal(sel.position, balancing_policy)
+    assert sel.estimate == 0.0
+    assert sel.fitness == max(sel.candidate_fitness)
+    assert sel.selection_metric > 2900 and sel.metric > 2900
+    # The zero policy falls fast: the candidates it holds score far worse on the same episodes.
+    assert max(sel.candidate_fitness[k] for k in (0, 1, 3)) < -0.01
+    assert search.selection is sel
+
+
+def test_selection_uses_the_same_fresh_episodes_for_every_candidate(balancing_policy):
+    search = tied_search(balancing_policy, retest=10)
+    first = search.retester.next_episode
+    sel = search.final_selection()
+    problem = search.problem
+    episodes = np.arange(first, first + 10)[None, :]
+    for k, fit in zip(sel.candidates, sel.candidate_fitness):
+        r = problem.rollout(search.swarm.best_positions[k], episodes, search.retester.key)
+        assert problem.fitness(r)[0] == fit
+    confirm = problem.rollout(sel.position, np.arange(first + 10, first + 20)[None, :], search.retester.key)
+    assert problem.metric(confirm)[0] == sel.metric
+
+
+def test_selection_is_counted_apart_and_leaves_the_search_alone(balancing_policy):
+    search = tied_search(balancing_policy, retest=40)
+    training, retests = search.evaluator.trajectories_used, search.retester.trajectories_used
+    history = [r.as_dict() for r in search.history]
+    fitness, positions = search.swarm.best_fitness.copy(), search.swarm.best_positions.copy()
+    sel = search.final_selection(trajectories=30, confirm_trajectories=20)
+    assert sel.trajectories_used == 4 * 30 + 20 == search.selection_trajectories_used
+    assert (search.evaluator.trajectories_used, search.retester.trajectories_used) == (training, retests)
+    assert [r.as_dict() for r in search.history] == history
+    np.testing.assert_array_equal(search.swarm.best_fitness, fitness)
+    np.testing.assert_array_equal(search.swarm.best_positions, positions)
+    # A second selection draws further fresh episodes and counts them too.
+    search.final_selection(trajectories=30, confirm_trajectories=20)
+    assert search.selection_trajectories_used == 2 * 140
+
+
+def test_same_seed_same_choice():
+    def selected(seed):
+        s = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=seed, retest_trajectories=30)
+        s.run(15)
+        return s.final_selection()
+
+    a, b, c = selected(6), selected(6), selected(7)
+    assert a.as_dict() == b.as_dict()
+    assert a.candidate_fitness != c.candidate_fitness
+
+
+def test_deterministic_problem_needs_one_trajectory_per_candidate():
+    s = MonteCarloSwarmPolicySearch(make_problem("acrobot"), seed=0, retest_trajectories=1)
+    s.run(2)
+    sel = s.final_selection(trajectories=50, confirm_trajectories=50)
+    assert sel.trajectories_used == len(sel.candidates) + 1
+    # Ties only (tolerance 0), and an exact estimate: the re-test equals what is stored.
+    assert all(s.swarm.best_fitness[k] == s.swarm.best_fitness.max() for k in sel.candidates)
+    assert sel.metric == sel.fitness == sel.estimate
+    assert len(sel.candidates) <= SELECTION_CANDIDATES
+
+
+def test_bad_selection_settings():
+    s = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0, retest_trajectories=5)
+    with pytest.raises(RuntimeError, match="run the search first"):
+        s.final_selection()
+    s.step()
+    with pytest.raises(ValueError, match="tolerance must be"):
+        s.final_selection(tolerance=-1.0)
+    with pytest.raises(ValueError, match="selection candidates must be"):
+        s.final_selection(max_candidates=0)
+    with pytest.raises(ValueError, match="selection trajectories must be"):
+        s.final_selection(trajectories=0)
+
+
+def test_train_without_selection_reproduces_the_old_history(capsys):
+    # Seed 0, the paper's protocol: the final re-test of the paper's pick as measured before the
+    # selection existed (2993.478 balancing steps, README quick start).
+    assert train.main(["--no-final-selection", "--every", "50"]) == 0
+    without = capsys.readouterr().out
+    assert "final best: balancing_steps 2993.5" in without and "final selection" not in without
+    assert train.main(["--every", "50"]) == 0
+    with_selection = capsys.readouterr().out
+    # The selection runs after the search: every progress line is the same.
+    lines = [line for line in without.splitlines() if line.startswith("iteration")]
+    assert len(lines) == 5 and lines == [line for line in with_selection.splitlines() if line.startswith("iteration")]
+    assert "final selection: particle" in with_selection and "balancing_steps 3000.0" in with_selection
+
+
+def test_experiment_records_the_selection_without_changing_the_history(tmp_path, capsys):
+    common = ["--benchmark", "pendulum", "--trials", "2", "--iterations", "8", "--retest", "20", "--seed", "3",
+              "--workers", "1", "--quiet"]
+    assert experiment.main(common + ["--out", str(tmp_path / "plain")]) == 0
+    assert experiment.main(common + ["--final-selection", "--out", str(tmp_path / "sel")]) == 0
+    assert "final selection: mean" in capsys.readouterr().out
+    plain, sel = load_results(tmp_path / "plain"), load_results(tmp_path / "sel")
+    assert plain.config["final_selection"] is False and sel.config["final_selection"] is True
+    for a, b in zip(plain.trials, sel.trials):
+        for name in ("metric", "estimate", "trajectories", "final_best"):
+            assert a[name] == b[name]
+        assert "final_selection" not in a
+        chosen = b["final_selection"]
+        assert chosen["trajectories_used"] == 20 * len(chosen["candidates"]) + 20
+        assert len(chosen["position"]) == 30
+    h = headline(sel)
+    assert 0 <= h["share_selected_at_2990"] <= 1 and "selected_metric_mean" not in headline(plain)
+
+
+def test_older_results_files_still_load(tmp_path):
+    # A file written before the option existed: no config key, no per-trial field.
+    assert experiment.main(["--trials", "1", "--iterations", "1", "--retest", "5", "--workers", "1", "--quiet",
+                            "--out", str(tmp_path)]) == 0
+    path = tmp_path / "results.jsonl"
+    import json
+
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    del lines[0]["config"]["final_selection"]
+    path.write_text("\n".join(json.dumps(obj) for obj in lines) + "\n")
+    res = load_results(path)
+    h = headline(res)
+    assert h["trials"] == 1 and "selected_metric_mean" not in h
+
+
+def test_experiment_refuses_selection_for_the_gradient():
+    args = experiment.build_parser().parse_args(["--method", "gradient", "--final-selection", "--out", "x"])
+    with pytest.raises(ValueError, match="--final-selection applies to the swarm"):
+        experiment.make_config(args)
+
+
+def test_optimizer_node_logs_and_records_the_selected_policy(tmp_path):
+    from ros_helpers import run_node_cmd, unique_namespace
+
+    from mcsps_ros.recording import read_recording
+
+    bag = tmp_path / "sel.mcap"
+    tiny = ["-p", "seed:=3", "-p", "iterations:=3", "-p", "swarm.size:=4", "-p", "retest_trajectories:=5",
+            "-p", f"bag_path:={bag}"]
+    res = run_node_cmd("optimizer", "-r", f"__ns:={unique_namespace()}", *tiny, timeout=90)
+    assert res.returncode == 0, res.stderr
+    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=3, retest_trajectories=5, size=4)
+    search.run(3)
+    sel = search.final_selection()
+    assert (f"final best: balancing_steps {sel.metric:.1f} (mean over 5 fresh trajectories)" in res.stderr
+            and f"final selection: particle {sel.index} of {len(sel.candidates)} candidates" in res.stderr), res.stderr
+    rec = read_recording(bag)
+    np.testing.assert_array_equal(rec.policies[0], sel.position)
+    assert rec.metadata["best_metric"] == sel.metric
+    off = run_node_cmd("optimizer", "-r", f"__ns:={unique_namespace()}", *tiny[:-2], "-p", "bag_path:=none",
+                       "-p", "final_selection:=false", timeout=90)
+    assert off.returncode == 0 and "final selection" not in off.stderr, off.stderr
