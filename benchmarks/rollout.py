@@ -3,9 +3,9 @@
 For each plant with its policy, at batch sizes 1, 25 and 10,000 episodes per
 call, on one core and on all cores (numba threads), prints steps/s, the
 ratio to the issue's target (one core: pendulum and mountain car 8 M/s,
-acrobot 2 M/s) and to the authors' C++ code (about 2.4 M/s pendulum,
-2.6 M/s mountain car, 0.22 M/s acrobot on such a machine), and the peak
-resident memory of the process so far.
+acrobot 2 M/s) and the peak resident memory of the process so far. Every
+figure is measured in this run; there is no comparison with the authors'
+C++ code, which is not available here.
 
 Policies: the pendulum uses a policy from a short seeded search, so
 episodes last 3000 steps instead of falling in ~10; the mountain car
@@ -28,7 +28,6 @@ from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
 
 TARGET = {"pendulum": 8e6, "mountain_car": 8e6, "acrobot": 2e6}
-AUTHORS_CPP = {"pendulum": 2.4e6, "mountain_car": 2.6e6, "acrobot": 0.22e6}
 
 
 def benchmark_policy(problem, seed=0):
@@ -73,7 +72,7 @@ def main(argv=None):
     if not args.json:
         print(f"numba {numba.__version__}, {all_cores} threads available, float64")
         print(f"{'plant':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs target':>9s} "
-              f"{'vs C++':>7s} {'peak MB':>8s}")
+              f"{'peak MB':>8s}")
     for name in args.plants:
         problem = make_problem(name)
         params = benchmark_policy(problem)
@@ -87,7 +86,7 @@ def main(argv=None):
                     print(json.dumps(row), flush=True)
                 else:
                     print(f"{name:13s} {batch:6d} {cores:5d} {rate:12,.0f} {rate / TARGET[name]:8.2f}x "
-                          f"{rate / AUTHORS_CPP[name]:6.1f}x {row['peak_rss_mb']:8.1f}", flush=True)
+                          f"{row['peak_rss_mb']:8.1f}", flush=True)
     return 0
 
 
