@@ -91,8 +91,10 @@ class IterationRecord:
         return asdict(self)
 
 
-# Final selection: at most this many personal bests are re-tested (ranked by stored estimate).
+# Final selection: at most this many personal bests are re-tested (ranked by stored estimate), in at
+# most this many rounds of fresh re-test trajectories each.
 SELECTION_CANDIDATES = 8
+SELECTION_ROUNDS = 4
 
 
 @dataclass
@@ -100,8 +102,8 @@ class FinalSelection:
     """The outcome of :meth:`MonteCarloSwarmPolicySearch.final_selection`.
 
     ``fitness`` and ``selection_metric`` are the chosen candidate's means over
-    the selection trajectories (equation 4 and the reported metric); being the
-    best of several noisy means, they are optimistic. ``metric`` is its mean
+    all its selection trajectories (equation 4 and the reported metric); being
+    the best of several noisy means, they are optimistic. ``metric`` is its mean
     metric over ``confirm_trajectories`` further fresh trajectories, an
     unbiased figure comparable with the per-iteration re-test.
     """
@@ -113,7 +115,8 @@ class FinalSelection:
     selection_metric: float   # mean metric over the same trajectories
     metric: float             # mean metric over the confirmation trajectories
     candidates: list          # particle indices re-tested, best stored estimate first
-    candidate_fitness: list   # their mean fitness over the selection trajectories
+    candidate_fitness: list   # their mean fitness over the first round's trajectories
+    rounds: int               # rounds of the race run
     trajectories_used: int    # selection + confirmation trajectories (not training, not re-test)
 
     def as_dict(self):
@@ -188,22 +191,28 @@ class MonteCarloSwarmPolicySearch:
         return [int(k) for k in close[:max_candidates]]
 
     def final_selection(self, tolerance=None, max_candidates=SELECTION_CANDIDATES, trajectories=None,
-                        confirm_trajectories=None):
+                        confirm_trajectories=None, rounds=SELECTION_ROUNDS):
         """Re-test the personal bests close to the swarm's best and return the best of them (issue 10, section 3).
 
         With M = 1 many personal bests store the maximal estimate (a single
         3000-step pendulum trajectory scores 0), so the swarm's best is one of
-        several ties. Each candidate of :meth:`selection_candidates` gets
-        ``trajectories`` (default: the re-test count) fresh episodes of the
-        re-test stream, the same episode indices for every candidate (common
-        random numbers: the comparison is not decided by luckier start states);
-        the one with the highest mean fitness (equation 4) wins, ties to the
-        earlier candidate. The winner is then re-tested on ``confirm_trajectories``
-        (default: the re-test count) further fresh episodes. Episodes follow
+        several ties. The candidates of :meth:`selection_candidates` race: each
+        round gives every remaining candidate the same ``trajectories``
+        (default: the re-test count) fresh episodes of the re-test stream
+        (common random numbers: no candidate wins on luckier start states);
+        after it, only those whose mean fitness (equation 4) over all their
+        rounds equals the best such mean stay. The race ends when one is left
+        or after ``rounds`` rounds (default 4); the first remaining candidate
+        (best stored estimate, then lowest index) wins. So perfect-looking
+        policies are compared on up to ``rounds x trajectories`` episodes,
+        while clearly worse ones drop out after the first round. The winner is
+        then re-tested on ``confirm_trajectories`` (default: the re-test
+        count) further fresh episodes, an unbiased figure. Episodes follow
         those the run's re-tests used, so the same seed and history give the
-        same choice. Uses no training trajectory and does not change the swarm
-        or its history; the trajectories are counted in
-        ``selection_trajectories_used`` only. Returns a :class:`FinalSelection`.
+        same choice. Uses no training trajectory and changes neither the swarm
+        nor its history; the trajectories are counted in
+        ``selection_trajectories_used`` only. Deterministic problems need one
+        trajectory per candidate. Returns a :class:`FinalSelection`.
         """
         if not self.swarm.initialised:
             raise RuntimeError("final_selection() needs an initialised swarm: run the search first")
@@ -211,23 +220,39 @@ class MonteCarloSwarmPolicySearch:
                                                                                    "selection trajectories")
         confirm = (self.retest_trajectories if confirm_trajectories is None
                    else _at_least_one(confirm_trajectories, "confirmation trajectories"))
+        rounds = _at_least_one(rounds, "selection rounds")
         candidates = self.selection_candidates(tolerance, max_candidates)
         if not self.problem.noisy:
-            per = confirm = 1  # deterministic: one trajectory is the exact value
-        positions = self.swarm.best_positions[candidates]
-        episodes = self.retester._next_episodes(1, per)
-        rollouts = self.problem.rollout(positions, np.repeat(episodes, len(candidates), axis=0), self.retester.key)
-        fitness = self.problem.fitness(rollouts)
-        metric = self.problem.metric(rollouts)
-        pick = int(np.argmax(fitness))  # first maximum: ties go to the better stored estimate
+            per, confirm, rounds = 1, 1, 1  # deterministic: one trajectory is the exact value
+        fitness_sum = np.zeros(len(candidates))
+        metric_sum = np.zeros(len(candidates))
+        alive = np.arange(len(candidates))
+        used, first_round, done_rounds = 0, None, 0
+        while True:
+            positions = self.swarm.best_positions[[candidates[k] for k in alive]]
+            episodes = self.retester._next_episodes(1, per)
+            rollouts = self.problem.rollout(positions, np.repeat(episodes, alive.size, axis=0), self.retester.key)
+            fitness_sum[alive] += self.problem.fitness(rollouts) * per
+            metric_sum[alive] += self.problem.metric(rollouts) * per
+            used += alive.size * per
+            done_rounds += 1
+            if first_round is None:
+                first_round = [float(v) for v in fitness_sum / per]
+            mean = fitness_sum[alive] / (done_rounds * per)
+            alive = alive[mean == mean.max()]  # order kept: ties stay in stored-estimate order
+            if alive.size == 1 or done_rounds == rounds:
+                break
+        pick = int(alive[0])
         chosen = candidates[pick]
         position = self.swarm.best_positions[chosen].copy()
         confirmed = self.problem.rollout(position, self.retester._next_episodes(1, confirm), self.retester.key)
-        self.selection_trajectories_used += len(candidates) * per + confirm
+        used += confirm
+        self.selection_trajectories_used += used
+        n = done_rounds * per
         self.selection = FinalSelection(
-            chosen, position, float(self.swarm.best_fitness[chosen]), float(fitness[pick]), float(metric[pick]),
-            float(self.problem.metric(confirmed)[0]), candidates, [float(v) for v in fitness],
-            len(candidates) * per + confirm)
+            chosen, position, float(self.swarm.best_fitness[chosen]), float(fitness_sum[pick] / n),
+            float(metric_sum[pick] / n), float(self.problem.metric(confirmed)[0]), candidates, first_round,
+            done_rounds, used)
         return self.selection
 
     def run(self, iterations, callback=None):

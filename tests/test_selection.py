@@ -55,6 +55,17 @@ def test_selection_picks_the_best_of_the_tied_candidates(balancing_policy):
     assert search.selection is sel
 
 
+def test_tied_candidates_race_for_all_rounds_and_the_first_wins(balancing_policy):
+    search = tied_search(balancing_policy, retest=10)
+    search.swarm.best_positions[[0, 2]] = balancing_policy  # three identical candidates: a tie every round
+    sel = search.final_selection(rounds=3, confirm_trajectories=7)
+    assert sel.rounds == 3 and sel.index == 0
+    # Round 1: 4 candidates; the zero policy (particle 7) drops out; rounds 2 and 3: the 3 tied ones.
+    assert sel.trajectories_used == 4 * 10 + 2 * 3 * 10 + 7
+    one = tied_search(balancing_policy, retest=10).final_selection(rounds=3)
+    assert one.rounds == 1  # a single best after the first round ends the race
+
+
 def test_selection_uses_the_same_fresh_episodes_for_every_candidate(balancing_policy):
     search = tied_search(balancing_policy, retest=10)
     first = search.retester.next_episode
@@ -117,6 +128,8 @@ def test_bad_selection_settings():
         s.final_selection(max_candidates=0)
     with pytest.raises(ValueError, match="selection trajectories must be"):
         s.final_selection(trajectories=0)
+    with pytest.raises(ValueError, match="selection rounds must be"):
+        s.final_selection(rounds=0)
 
 
 def test_train_without_selection_reproduces_the_old_history(capsys):
