@@ -1,11 +1,23 @@
 """Episode-steps per second of the compiled batch rollouts, policy included.
 
-For each plant with its policy, at batch sizes 1, 25 and 10,000 episodes per
-call, on one core and on all cores (numba threads), prints steps/s, the
-ratio to the issue's target (one core: pendulum and mountain car 8 M/s,
-acrobot 2 M/s) and the peak resident memory of the process so far. Every
-figure is measured in this run; there is no comparison with the authors'
-C++ code, which is not available here.
+For each plant with its policy, at batch sizes 1, 25, 256 and 10,000
+episodes per call, on one core and on all cores (numba threads), prints
+steps/s of each kernel measured in this run:
+
+* ``scalar``: one episode at a time per thread (the kernel of every release
+  before the lane kernels; still the path of batches below 32 episodes and
+  of recorded rollouts), libm maths;
+* ``lanes``: episodes side by side in structure-of-arrays lanes
+  (:func:`mcsps_ros.rollout.gibbs_lanes`), with ``libm`` maths (the
+  default: the same bits as ``scalar``) and with ``vector`` maths
+  (:mod:`mcsps_ros.vmath`, SIMD);
+
+with the ratio to ``scalar`` measured in the same run, the ratio to the
+issue's targets (issue 10, one core, batch >= 256: pendulum and mountain car
+30 M/s, acrobot 12 M/s) and the peak resident memory of the process so far.
+The acrobot has only the scalar kernel. Every figure is measured in this
+run; there is no comparison with the authors' C++ code, which is not
+available here.
 
 Policies: the pendulum uses a policy from a short seeded search, so
 episodes last 3000 steps instead of falling in ~10; the mountain car
@@ -25,9 +37,12 @@ import numba
 import numpy as np
 
 from mcsps_ros.problems import make_problem
+from mcsps_ros.rollout import gibbs_batch
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
 
-TARGET = {"pendulum": 8e6, "mountain_car": 8e6, "acrobot": 2e6}
+TARGET = {"pendulum": 30e6, "mountain_car": 30e6, "acrobot": 12e6}
+KERNELS = {"pendulum": ("scalar", "lanes", "lanes-vector"), "mountain_car": ("scalar", "lanes", "lanes-vector"),
+           "acrobot": ("scalar",)}
 
 
 def benchmark_policy(problem, seed=0):
@@ -44,17 +59,47 @@ def peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
 
-def measure(problem, params, batch, min_seconds):
+def scalar_rollout(problem):
+    """The one-episode-at-a-time kernel whatever the batch size (for Gibbs problems)."""
+    if problem.name == "acrobot":
+        return problem.rollout
+    pol = problem.policy
+    placeholder = (np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
+
+    def rollout(params, episodes, key):
+        totals = np.zeros(episodes.shape)
+        steps = np.zeros(episodes.shape, dtype=np.int64)
+        gibbs_batch(problem.plant_id, params, episodes, np.zeros((0, 2)), pol.centres[0], pol.centres[1],
+                    pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.uint64(key), problem.max_steps, False,
+                    totals, steps, *placeholder, False)
+        return steps
+
+    return rollout
+
+
+def make_rollout(name, kernel):
+    if kernel == "scalar":
+        problem = make_problem(name)
+        run = scalar_rollout(problem)
+        if name == "acrobot":
+            return problem, lambda p, e, k: run(p, e, k).steps
+        return problem, run
+    problem = make_problem(name, maths="vector" if kernel == "lanes-vector" else "libm")
+    return problem, lambda p, e, k: problem.rollout(p, e, k).steps
+
+
+def measure(rollout, params, batch, min_seconds):
     """Steps/s over repeated calls of ``batch`` episodes until ``min_seconds`` have passed."""
     rows = np.repeat(params[None, :], batch, axis=0)
     next_episode = 0
-    problem.rollout(rows[:1], [[0]], 1)  # compile / load from cache outside the timing
+    rollout(rows[:1], np.zeros((1, 1), dtype=np.int64), 1)  # compile / load from cache outside the timing
+    rollout(rows, np.arange(batch).reshape(batch, 1), 1)
     steps = 0
     start = time.perf_counter()
     while True:
         episodes = np.arange(next_episode, next_episode + batch).reshape(batch, 1)
         next_episode += batch
-        steps += int(problem.rollout(rows, episodes, 12345).steps.sum())
+        steps += int(rollout(rows, episodes, 12345).sum())
         elapsed = time.perf_counter() - start
         if elapsed >= min_seconds:
             return steps / elapsed
@@ -63,30 +108,41 @@ def measure(problem, params, batch, min_seconds):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--plants", nargs="+", default=["pendulum", "mountain_car", "acrobot"])
-    parser.add_argument("--batches", nargs="+", type=int, default=[1, 25, 10000])
+    parser.add_argument("--batches", nargs="+", type=int, default=[1, 25, 256, 10000])
+    parser.add_argument("--kernels", nargs="+", default=["scalar", "lanes", "lanes-vector"],
+                        help="scalar, lanes (libm maths), lanes-vector (vector maths)")
+    parser.add_argument("--cores", nargs="+", type=int, help="numba threads to measure (default: 1 and all)")
     parser.add_argument("--min-seconds", type=float, default=1.0, help="time per measurement")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
 
     all_cores = numba.config.NUMBA_NUM_THREADS
+    cores_list = args.cores or sorted({1, all_cores})
     if not args.json:
         print(f"numba {numba.__version__}, {all_cores} threads available, float64")
-        print(f"{'plant':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs target':>9s} "
-              f"{'peak MB':>8s}")
+        print(f"{'plant':13s} {'kernel':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs scalar':>9s} "
+              f"{'vs target':>9s} {'peak MB':>8s}")
     for name in args.plants:
-        problem = make_problem(name)
-        params = benchmark_policy(problem)
+        params = benchmark_policy(make_problem(name))
+        kernels = [k for k in KERNELS[name] if k in args.kernels]
+        runs = {k: make_rollout(name, k)[1] for k in kernels}
         for batch in args.batches:
-            for cores in sorted({1, all_cores}):
+            for cores in cores_list:
                 numba.set_num_threads(cores)
-                rate = measure(problem, params, batch, args.min_seconds)
-                row = {"plant": name, "batch": batch, "cores": cores, "steps_per_s": round(rate),
-                       "peak_rss_mb": round(peak_rss_mb(), 1)}
-                if args.json:
-                    print(json.dumps(row), flush=True)
-                else:
-                    print(f"{name:13s} {batch:6d} {cores:5d} {rate:12,.0f} {rate / TARGET[name]:8.2f}x "
-                          f"{row['peak_rss_mb']:8.1f}", flush=True)
+                scalar = None
+                for kernel in kernels:
+                    rate = measure(runs[kernel], params, batch, args.min_seconds)
+                    scalar = rate if kernel == "scalar" else scalar
+                    row = {"plant": name, "kernel": kernel, "batch": batch, "cores": cores,
+                           "steps_per_s": round(rate), "peak_rss_mb": round(peak_rss_mb(), 1)}
+                    if scalar is not None:
+                        row["vs_scalar"] = round(rate / scalar, 3)
+                    if args.json:
+                        print(json.dumps(row), flush=True)
+                    else:
+                        ratio = f"{rate / scalar:8.2f}x" if scalar else f"{'-':>9s}"
+                        print(f"{name:13s} {kernel:13s} {batch:6d} {cores:5d} {rate:12,.0f} {ratio} "
+                              f"{rate / TARGET[name]:8.2f}x {row['peak_rss_mb']:8.1f}", flush=True)
     return 0
 
 

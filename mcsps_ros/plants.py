@@ -18,6 +18,7 @@ import numpy as np
 from numba import njit
 
 from .rng import PURPOSE_INIT, PURPOSE_NOISE, uniform01
+from .vmath import vcos, vsin
 
 # --------------------------------------------------------------------------
 # Inverted pendulum (paper section 3.1; Lagoudakis & Parr 2003)
@@ -35,7 +36,7 @@ PENDULUM_MAX_STEPS = 3000
 PENDULUM_INIT_HALF_WIDTH = 0.1  # theta, theta_dot ~ U[-0.1, 0.1]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pendulum_force(action, noise_u):
     """Applied force in N for action ``a`` in {-1, 0, 1} and ``noise_u`` in [0, 1).
 
@@ -44,18 +45,21 @@ def pendulum_force(action, noise_u):
     return PENDULUM_FORCE * (action + PENDULUM_NOISE * (2.0 * noise_u - 1.0))
 
 
-@njit(cache=True)
-def pendulum_step(theta, theta_dot, force):
+# error_model="numpy": no zero-division check (the divisors here never vanish), so that a loop over
+# episodes calling these steps can be vectorised; it changes no result.
+@njit(cache=True, error_model="numpy", inline="always")
+def pendulum_step(theta, theta_dot, force, vector=False):
     """One explicit-Euler step of tau = 0.1 s under ``force`` (N).
 
     theta_ddot = (g sin th - alpha m l sin(2 th) th_dot^2 / 2 - alpha cos(th) f)
                  / (4 l / 3 - alpha m l cos^2 th)        (paper, section 3.1)
     Both updates use the old state. Returns ``(theta, theta_dot, reward, done)``:
-    reward -1 and done once |theta| >= pi/2, else 0.
+    reward -1 and done once |theta| >= pi/2, else 0. ``vector``: sin and cos
+    from :mod:`mcsps_ros.vmath` instead of libm (the kernels' ``vector`` maths).
     """
     ml = PENDULUM_POLE_MASS * PENDULUM_POLE_LENGTH
-    cos_th = math.cos(theta)
-    sin_th = math.sin(theta)
+    cos_th = vcos(theta) if vector else math.cos(theta)
+    sin_th = vsin(theta) if vector else math.sin(theta)
     # sin(2 th) / 2 = sin th cos th: one trigonometric call fewer on the hot path.
     theta_ddot = (
         PENDULUM_GRAVITY * sin_th
@@ -91,16 +95,17 @@ CAR_INIT_X = (-0.75, -0.25)
 CAR_INIT_V = (-0.02, 0.02)
 
 
-@njit(cache=True)
-def mountain_car_step(x, x_dot, action):
+@njit(cache=True, error_model="numpy", inline="always")
+def mountain_car_step(x, x_dot, action, vector=False):
     """One step of the discrete-time car; ``action`` in {-1, 0, 1}.
 
     x_dot' = clip(x_dot + 0.001 a - 0.0025 cos(3 x), -0.07, 0.07) (old x);
     x' = x + x_dot'; at the left wall x' = -1.2, x_dot' = 0; at x' >= 0.5 the
     car is parked at the goal (x' = 0.5, x_dot' = 0), reward 0 and done;
-    otherwise reward -1. Returns ``(x, x_dot, reward, done)``.
+    otherwise reward -1. Returns ``(x, x_dot, reward, done)``. ``vector``: cos
+    from :mod:`mcsps_ros.vmath`.
     """
-    v = x_dot + CAR_THRUST * action - CAR_HILL * math.cos(3.0 * x)
+    v = x_dot + CAR_THRUST * action - CAR_HILL * (vcos(3.0 * x) if vector else math.cos(3.0 * x))
     v = min(max(v, -CAR_V_MAX), CAR_V_MAX)
     new_x = x + v
     if new_x <= CAR_X_MIN:
@@ -225,6 +230,9 @@ class InvertedPendulum:
     max_steps = PENDULUM_MAX_STEPS
     noisy = True
 
+    def __init__(self, vector=False):
+        self.vector = bool(vector)  # sin/cos from mcsps_ros.vmath (the kernels' "vector" maths)
+
     def initial_state(self, key, episode):
         """The start state of ``episode`` under rollout ``key``."""
         return np.array(pendulum_initial_state(key, episode))
@@ -235,7 +243,7 @@ class InvertedPendulum:
         Returns ``(next_state, reward, terminated, applied_force_N)``.
         """
         force = pendulum_force(action, uniform01(key, episode, step, PURPOSE_NOISE))
-        th, thd, reward, done = pendulum_step(state[0], state[1], force)
+        th, thd, reward, done = pendulum_step(float(state[0]), float(state[1]), force, self.vector)
         return np.array((th, thd)), reward, done, force
 
 
@@ -264,13 +272,16 @@ class MountainCar:
     max_steps = CAR_MAX_STEPS
     noisy = True  # the start state and the policy's toss are random
 
+    def __init__(self, vector=False):
+        self.vector = bool(vector)  # cos from mcsps_ros.vmath (the kernels' "vector" maths)
+
     def initial_state(self, key, episode):
         """The start state of ``episode`` under rollout ``key``."""
         return np.array(mountain_car_initial_state(key, episode))
 
     def step(self, state, action, key, episode, step):
         """Returns ``(next_state, reward, terminated, applied_thrust)``."""
-        x, v, reward, done = mountain_car_step(state[0], state[1], action)
+        x, v, reward, done = mountain_car_step(float(state[0]), float(state[1]), action, self.vector)
         return np.array((x, v)), reward, done, CAR_THRUST * action
 
 

@@ -14,6 +14,7 @@ from numba import njit
 
 from .plants import (ACRO_DT, ACRO_GRAVITY, ACRO_I1, ACRO_I2, ACRO_L1, ACRO_LC1, ACRO_LC2, ACRO_M1,
                      ACRO_M2, ACRO_MAX_TORQUE, CAR_V_MAX, CAR_X_MAX, CAR_X_MIN, acrobot_in_goal)
+from .vmath import vexp
 
 
 def check_parameters(params, size, what="policy"):
@@ -47,8 +48,22 @@ def _positive(value, name):
 # --------------------------------------------------------------------------
 # Gibbs (softmax) RBF policy over three actions
 # --------------------------------------------------------------------------
-@njit(cache=True)
-def gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, phi):
+@njit(cache=True, error_model="numpy", inline="always")
+def rbf_factor(x, centre, inv_two_sigma_sq, vector=False):
+    """exp(-(x - centre)^2 / (2 sigma^2)): one axis of a Gaussian RBF (``vector``: :func:`~mcsps_ros.vmath.vexp`)."""
+    d = x - centre
+    a = -d * d * inv_two_sigma_sq
+    return vexp(a) if vector else math.exp(a)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def rbf_scale(s, low, span):
+    """The state component as the RBFs see it: (s - low) / span."""
+    return (s - low) / span
+
+
+@njit(cache=True, error_model="numpy")
+def gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, phi, vector=False):
     """Fill ``phi[0..n0 n1 - 1]`` with the RBF features of state ``(s0, s1)``.
 
     The state is first scaled, s_k <- (s_k - low[k]) / span[k]; then
@@ -56,25 +71,37 @@ def gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, 
     (first axis outer), computed as a product of per-axis exponentials.
     ``phi`` needs n0 n1 + n1 floats (the tail is scratch).
     """
-    x0 = (s0 - low[0]) / span[0]
-    x1 = (s1 - low[1]) / span[1]
+    x0 = rbf_scale(s0, low[0], span[0])
+    x1 = rbf_scale(s1, low[1], span[1])
     n0 = centres0.shape[0]
     n1 = centres1.shape[0]
     tail = n0 * n1
     for k in range(n1):
-        d = x1 - centres1[k]
-        phi[tail + k] = math.exp(-d * d * inv_two_sigma_sq)
+        phi[tail + k] = rbf_factor(x1, centres1[k], inv_two_sigma_sq, vector)
     j = 0
     for a in range(n0):
-        d = x0 - centres0[a]
-        e0 = math.exp(-d * d * inv_two_sigma_sq)
+        e0 = rbf_factor(x0, centres0[a], inv_two_sigma_sq, vector)
         for k in range(n1):
             phi[j] = e0 * phi[tail + k]
             j += 1
 
 
-@njit(cache=True)
-def gibbs_weights(params, phi, n_features):
+@njit(cache=True, error_model="numpy", inline="always")
+def softmax_weights(l0, l1, l2, vector=False):
+    """exp(l_i - max_k l_k) for three logits (the top weight is exactly 1)."""
+    top = max(l0, max(l1, l2))
+    # The top weight is exp(0) = 1 exactly; skipping that call changes no bit (vexp(0) is 1 too).
+    if vector:
+        return (1.0 if l0 == top else vexp(l0 - top), 1.0 if l1 == top else vexp(l1 - top),
+                1.0 if l2 == top else vexp(l2 - top))
+    e0 = 1.0 if l0 == top else math.exp(l0 - top)
+    e1 = 1.0 if l1 == top else math.exp(l1 - top)
+    e2 = 1.0 if l2 == top else math.exp(l2 - top)
+    return e0, e1, e2
+
+
+@njit(cache=True, error_model="numpy")
+def gibbs_weights(params, phi, n_features, vector=False):
     """Unnormalised action weights exp(logit_i - max_k logit_k), logit_i = c_i + sum_j a_ij phi_j.
 
     Layout: ``params[i * (1 + n)]`` is c_i and the next n entries are a_ij
@@ -88,12 +115,7 @@ def gibbs_weights(params, phi, n_features):
         l0 += params[1 + j] * phi[j]
         l1 += params[stride + 1 + j] * phi[j]
         l2 += params[2 * stride + 1 + j] * phi[j]
-    top = max(l0, max(l1, l2))
-    # The top weight is exp(0) = 1 exactly; skipping that call changes no bit.
-    e0 = 1.0 if l0 == top else math.exp(l0 - top)
-    e1 = 1.0 if l1 == top else math.exp(l1 - top)
-    e2 = 1.0 if l2 == top else math.exp(l2 - top)
-    return e0, e1, e2
+    return softmax_weights(l0, l1, l2, vector)
 
 
 @njit(cache=True)
@@ -104,23 +126,32 @@ def gibbs_probabilities(params, phi, n_features):
     return e0 / total, e1 / total, e2 / total
 
 
-@njit(cache=True)
-def gibbs_rbf_action(params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, u, scratch):
-    """Draw an action in {-1, 0, +1} from the Gibbs RBF policy (paper 3.1, 3.2).
+@njit(cache=True, error_model="numpy", inline="always")
+def gibbs_choice(e0, e1, e2, u):
+    """The action in {-1, 0, +1} for weights ``e`` and toss ``u`` in [0, 1).
 
-    With u in [0, 1): a = -1 if u <= P0, 0 if u <= P0 + P1, else +1, with P
-    from the features of :func:`gibbs_rbf_features` (compared as
-    u (w0 + w1 + w2) <= w0 ... on the unnormalised weights, saving the
-    divisions). ``scratch`` holds n0 n1 + n1 floats.
+    a = -1 if u <= P0, 0 if u <= P0 + P1, else +1, compared as
+    u (e0 + e1 + e2) <= e0 ... on the unnormalised weights (no divisions).
     """
-    gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, scratch)
-    e0, e1, e2 = gibbs_weights(params, scratch, centres0.shape[0] * centres1.shape[0])
     t = u * (e0 + e1 + e2)
     if t <= e0:
         return -1
     if t <= e0 + e1:
         return 0
     return 1
+
+
+@njit(cache=True, error_model="numpy")
+def gibbs_rbf_action(params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, u, scratch, vector=False):
+    """Draw an action in {-1, 0, +1} from the Gibbs RBF policy (paper 3.1, 3.2).
+
+    With u in [0, 1): a = -1 if u <= P0, 0 if u <= P0 + P1, else +1, with P
+    from the features of :func:`gibbs_rbf_features` (see :func:`gibbs_choice`).
+    ``scratch`` holds n0 n1 + n1 floats. ``vector``: exp from :mod:`mcsps_ros.vmath`.
+    """
+    gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, scratch, vector)
+    e0, e1, e2 = gibbs_weights(params, scratch, centres0.shape[0] * centres1.shape[0], vector)
+    return gibbs_choice(e0, e1, e2, u)
 
 
 class GibbsRBFPolicy:
@@ -134,7 +165,8 @@ class GibbsRBFPolicy:
 
     n_actions = 3
 
-    def __init__(self, centres, sigma, state_low=(0.0, 0.0), state_span=(1.0, 1.0), bounds=(-100.0, 100.0)):
+    def __init__(self, centres, sigma, state_low=(0.0, 0.0), state_span=(1.0, 1.0), bounds=(-100.0, 100.0),
+                 vector=False):
         self.centres = tuple(_grid_axis(c, f"centres[{k}]") for k, c in enumerate(centres))
         if len(self.centres) != 2:
             raise ValueError(f"GibbsRBFPolicy needs centres for 2 state axes, got {len(self.centres)}")
@@ -146,24 +178,26 @@ class GibbsRBFPolicy:
         self.n_parameters = self.n_actions * (1 + self.centres[0].size * self.centres[1].size)
         self.n_features = self.centres[0].size * self.centres[1].size
         self._scratch = np.empty(self.n_features + self.centres[1].size)
+        self.vector = bool(vector)  # exp from mcsps_ros.vmath (the kernels' "vector" maths)
 
     @classmethod
     def for_pendulum(cls, centres=((-math.pi / 4, 0.0, math.pi / 4), (-1.0, 0.0, 1.0)), sigma=1.0,
-                     bounds=(-100.0, 100.0)):
+                     bounds=(-100.0, 100.0), vector=False):
         """Paper 3.1: 3 x 3 centres on the raw (theta, theta_dot), sigma = 1."""
-        return cls(centres, sigma, bounds=bounds)
+        return cls(centres, sigma, bounds=bounds, vector=vector)
 
     @classmethod
-    def for_mountain_car(cls, centres=((0.0, 0.5, 1.0), (0.0, 0.5, 1.0)), sigma=0.3, bounds=(-100.0, 100.0)):
+    def for_mountain_car(cls, centres=((0.0, 0.5, 1.0), (0.0, 0.5, 1.0)), sigma=0.3, bounds=(-100.0, 100.0),
+                         vector=False):
         """Paper 3.2: 3 x 3 centres on the state scaled to [0, 1], sigma = 0.3."""
         return cls(centres, sigma, state_low=(CAR_X_MIN, -CAR_V_MAX),
-                   state_span=(CAR_X_MAX - CAR_X_MIN, 2 * CAR_V_MAX), bounds=bounds)
+                   state_span=(CAR_X_MAX - CAR_X_MIN, 2 * CAR_V_MAX), bounds=bounds, vector=vector)
 
     def action(self, params, state, u):
         """The action in {-1, 0, 1} for ``state`` and toss ``u`` in [0, 1)."""
         return int(gibbs_rbf_action(params, float(state[0]), float(state[1]), self.centres[0], self.centres[1],
                                     self.inv_two_sigma_sq, self.state_low, self.state_span, float(u),
-                                    self._scratch))
+                                    self._scratch, self.vector))
 
 
 # --------------------------------------------------------------------------

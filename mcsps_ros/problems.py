@@ -12,13 +12,21 @@ which is how the tests check the kernels.
 from dataclasses import dataclass
 from typing import Optional
 
+import numba
 import numpy as np
 
 from . import plants, policies
 from .rng import PURPOSE_ACTION, PURPOSE_NOISE, uniform01
-from .rollout import MOUNTAIN_CAR_ID, PENDULUM_ID, acrobot_batch, gibbs_batch
+from .rollout import LANES, MOUNTAIN_CAR_ID, PENDULUM_ID, acrobot_batch, gibbs_batch, gibbs_lanes_batch
 
 PENDULUM_FITNESS_MODES = ("per_step", "sum")
+# "libm": exp/sin/cos from the C library (the results of every release so far, bit for bit);
+# "vector": mcsps_ros.vmath's branch-free versions, which let the lane kernels run in SIMD
+# (pendulum and mountain car). Within one mode an episode has the same bits on every path.
+MATHS = ("libm", "vector")
+# Batches of at least this many episodes (not recorded, 3 x 3 RBF grid) run in the lane kernel;
+# smaller ones in the one-episode-at-a-time kernel. Both give the same bits.
+LANE_MIN_EPISODES = 32
 
 
 @dataclass
@@ -114,8 +122,19 @@ class Problem:
         return np.ascontiguousarray(e, dtype=np.int64)
 
 
+def _check_maths(maths):
+    if maths not in MATHS:
+        raise ValueError(f"unknown maths {maths!r}; choose one of {MATHS}")
+    return maths
+
+
 class _GibbsProblem(Problem):
     plant_id = -1
+    maths = "libm"
+
+    @property
+    def vector(self):
+        return self.maths == "vector"
 
     def rollout(self, params, episodes, key, record=False, starts=None):
         params = self.check_parameters(params)
@@ -131,9 +150,15 @@ class _GibbsProblem(Problem):
         steps = np.zeros(episodes.shape, dtype=np.int64)
         states, commands, applied, rewards = self._buffers(n, record)
         pol = self.policy
-        gibbs_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1], pol.inv_two_sigma_sq,
-                    pol.state_low, pol.state_span, np.uint64(key), self.max_steps, record, totals, steps, states,
-                    commands, applied, rewards)
+        if not record and n >= LANE_MIN_EPISODES and pol.centres[0].size == 3 and pol.centres[1].size == 3:
+            chunks = max(1, min(numba.get_num_threads(), n // LANE_MIN_EPISODES))
+            gibbs_lanes_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1],
+                              pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.uint64(key), self.max_steps,
+                              LANES, chunks, totals, steps, self.vector)
+        else:
+            gibbs_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1],
+                        pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.uint64(key), self.max_steps, record,
+                        totals, steps, states, commands, applied, rewards, self.vector)
         return _result(totals, steps, record, states, commands, applied, rewards)
 
     def command(self, params, state, key, episode, step):
@@ -155,15 +180,13 @@ class _GibbsProblem(Problem):
             scratch = np.empty(pol.n_features + pol.centres[1].size)
             for t in range(self.max_steps):
                 u = uniform01.py_func(key, episode, t, PURPOSE_ACTION)
-                a = policies.gibbs_rbf_action.py_func(params, s[0], s[1], pol.centres[0], pol.centres[1],
-                                                      pol.inv_two_sigma_sq, pol.state_low, pol.state_span, u,
-                                                      scratch)
+                a = _py_gibbs_action(params, s[0], s[1], pol, u, scratch, self.vector)
                 if self.plant_id == PENDULUM_ID:
                     f = plants.pendulum_force.py_func(a, uniform01.py_func(key, episode, t, PURPOSE_NOISE))
-                    *s, r, done = plants.pendulum_step.py_func(s[0], s[1], f)
+                    *s, r, done = plants.pendulum_step.py_func(s[0], s[1], f, self.vector)
                 else:
                     f = plants.CAR_THRUST * a
-                    *s, r, done = plants.mountain_car_step.py_func(s[0], s[1], a)
+                    *s, r, done = plants.mountain_car_step.py_func(s[0], s[1], a, self.vector)
                 states.append(tuple(s))
                 commands.append(a)
                 applied.append(f)
@@ -189,12 +212,14 @@ class PendulumProblem(_GibbsProblem):
     # perfect 0; sum: -1 or 0, so only ties (set in __init__).
     selection_tolerance = 1e-3
 
-    def __init__(self, fitness="per_step", centres=None, sigma=1.0, bounds=(-100.0, 100.0)):
+    def __init__(self, fitness="per_step", centres=None, sigma=1.0, bounds=(-100.0, 100.0), maths="libm"):
         if fitness not in PENDULUM_FITNESS_MODES:
             raise ValueError(f"unknown pendulum fitness {fitness!r}; choose one of {PENDULUM_FITNESS_MODES}")
         kwargs = {} if centres is None else {"centres": centres}
-        super().__init__(plants.InvertedPendulum(),
-                         policies.GibbsRBFPolicy.for_pendulum(sigma=sigma, bounds=bounds, **kwargs))
+        self.maths = _check_maths(maths)
+        super().__init__(plants.InvertedPendulum(vector=self.vector),
+                         policies.GibbsRBFPolicy.for_pendulum(sigma=sigma, bounds=bounds, vector=self.vector,
+                                                              **kwargs))
         self.fitness_mode = fitness
         if fitness == "sum":
             self.selection_tolerance = 0.0
@@ -218,10 +243,12 @@ class MountainCarProblem(_GibbsProblem):
     # well inside the noise of a 30-trajectory mean (its standard error is several steps).
     selection_tolerance = 2.0
 
-    def __init__(self, centres=None, sigma=0.3, bounds=(-100.0, 100.0)):
+    def __init__(self, centres=None, sigma=0.3, bounds=(-100.0, 100.0), maths="libm"):
         kwargs = {} if centres is None else {"centres": centres}
-        super().__init__(plants.MountainCar(),
-                         policies.GibbsRBFPolicy.for_mountain_car(sigma=sigma, bounds=bounds, **kwargs))
+        self.maths = _check_maths(maths)
+        super().__init__(plants.MountainCar(vector=self.vector),
+                         policies.GibbsRBFPolicy.for_mountain_car(sigma=sigma, bounds=bounds, vector=self.vector,
+                                                                  **kwargs))
 
 
 class AcrobotProblem(Problem):
@@ -235,7 +262,10 @@ class AcrobotProblem(Problem):
     metric_name = "steps_in_goal"
     selection_tolerance = 0.0  # deterministic: a stored estimate is exact, only ties are close
 
-    def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0)):
+    def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0), maths="libm"):
+        if _check_maths(maths) != "libm":
+            raise ValueError("the acrobot has no vector kernel yet: use maths='libm'")
+        self.maths = maths
         super().__init__(plants.Acrobot(), policies.AcrobotRBFLQRPolicy(centres=centres, widths=widths,
                                                                          bounds=bounds))
 
@@ -282,6 +312,13 @@ class AcrobotProblem(Problem):
             rewards.append(r)
         torques = np.array(applied)
         return np.array(states), torques, torques.copy(), np.array(rewards)
+
+
+def _py_gibbs_action(params, s0, s1, pol, u, scratch, vector):
+    # The .py_func of the policy; the maths it calls (libm, or vmath's compiled functions, whose own
+    # .py_func give the same bits: tests/test_vector_kernels.py) are the only compiled pieces.
+    return policies.gibbs_rbf_action.py_func(params, s0, s1, pol.centres[0], pol.centres[1], pol.inv_two_sigma_sq,
+                                             pol.state_low, pol.state_span, u, scratch, vector)
 
 
 def _result(totals, steps, record, *per_step):

@@ -33,7 +33,7 @@ _S11 = np.uint64(11)
 _TO_UNIT = 1.0 / 9007199254740992.0  # 2**-53
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def mix64(z):
     """SplitMix64 finaliser: a bijective avalanche of a uint64."""
     z = (z ^ (z >> _S30)) * _MIX1
@@ -48,7 +48,7 @@ def stream_base(key, episode, purpose):
     return mix64(z + np.uint64(episode) * _EPISODE_STRIDE)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def stream_uniform(base, step):
     """``uniform01(key, episode, step, purpose)`` given ``base = stream_base(key, episode, purpose)``."""
     # Cast: an int64 base mixed with uint64 would be promoted to float64.

@@ -1,0 +1,162 @@
+"""The lane kernels and the vector maths (issue 10, section 1): accuracy, and the same bits on every path."""
+
+import math
+
+import numba
+import numpy as np
+import pytest
+from numba import njit
+
+from mcsps_ros import problems
+from mcsps_ros.plants import mountain_car_step, pendulum_step
+from mcsps_ros.problems import make_problem
+from mcsps_ros.search import MonteCarloSwarmPolicySearch
+from mcsps_ros.vmath import vcos, vexp, vsin
+
+KEY = 0x5EED_1234_ABCD
+GIBBS = ["pendulum", "mountain_car"]
+
+
+def _loop(f):
+    @njit
+    def run(x, out):
+        for i in range(x.size):
+            out[i] = f(x[i])
+
+    return run
+
+
+@njit
+def _libm(kind, x, out):
+    for i in range(x.size):
+        out[i] = math.exp(x[i]) if kind == 0 else (math.sin(x[i]) if kind == 1 else math.cos(x[i]))
+
+
+@pytest.mark.parametrize("f, kind, low, high, max_ulp", [
+    (vexp, 0, -745.0, 709.7, 1), (vexp, 0, -40.0, 0.0, 1),
+    (vsin, 1, -10.0, 10.0, 1), (vcos, 2, -10.0, 10.0, 1),
+    (vsin, 1, -8e5, 8e5, 2), (vcos, 2, -8e5, 8e5, 2)])
+def test_vector_maths_is_within_a_few_ulp_of_libm(f, kind, low, high, max_ulp):
+    x = np.random.default_rng(kind).uniform(low, high, 2_000_000)
+    ours, libm = np.empty_like(x), np.empty_like(x)
+    _loop(f)(x, ours)
+    _libm(kind, x, libm)
+    ulp = np.abs(ours - libm) / np.spacing(np.abs(libm))
+    assert ulp.max() <= max_ulp
+    # plain Python gives the compiled bits (the reference replays call .py_func)
+    with np.errstate(all="ignore"):
+        np.testing.assert_array_equal([f.py_func(v) for v in x[:3000]], ours[:3000])
+
+
+def test_vector_exp_edges():
+    assert vexp(0.0) == 1.0 and vexp(-0.0) == 1.0  # the softmax's top weight stays exactly 1
+    assert vexp(-800.0) == 0.0 and vexp(-745.0) == math.exp(-745.0)  # subnormal, rounded once
+    assert vsin(0.0) == 0.0 and vcos(0.0) == 1.0
+
+
+def _mixed_params(problem, balancing_policy, n, seed):
+    lo, hi = problem.bounds
+    params = np.random.default_rng(seed).uniform(lo, hi, (n, problem.n_parameters))
+    if problem.name == "pendulum":
+        params[::3] = balancing_policy  # long episodes beside ones that fall in a few steps
+    return params
+
+
+@pytest.mark.parametrize("maths", ["libm", "vector"])
+@pytest.mark.parametrize("name", GIBBS)
+def test_lane_kernel_gives_the_scalar_kernels_bits(name, maths, balancing_policy, monkeypatch):
+    problem = make_problem(name, maths=maths)
+    params = _mixed_params(problem, balancing_policy, 90, seed=1)
+    episodes = np.arange(270).reshape(90, 3)
+    lanes = problem.rollout(params, episodes, KEY)
+    monkeypatch.setattr(problems, "LANE_MIN_EPISODES", 10 ** 9)  # every batch through the scalar kernel
+    scalar = problem.rollout(params, episodes, KEY)
+    np.testing.assert_array_equal(lanes.totals, scalar.totals)
+    np.testing.assert_array_equal(lanes.steps, scalar.steps)
+    assert lanes.steps.max() > 1000 and lanes.steps.min() < 100  # lanes refilled at different times
+
+
+@pytest.mark.parametrize("name", GIBBS)
+def test_vector_episode_is_the_same_alone_in_any_batch_and_thread_count(name, balancing_policy):
+    problem = make_problem(name, maths="vector")
+    params = _mixed_params(problem, balancing_policy, 600, seed=2)
+    episodes = np.arange(1000, 1600).reshape(600, 1)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = problem.rollout(params, episodes, KEY)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        many = problem.rollout(params, episodes, KEY)
+        shuffled = np.random.default_rng(3).permutation(600)
+        other = problem.rollout(params[shuffled], episodes[shuffled], KEY)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(one.totals, many.totals)
+    np.testing.assert_array_equal(one.steps, many.steps)
+    np.testing.assert_array_equal(other.steps, many.steps[shuffled])
+    for k in (0, 3, 417):
+        alone = problem.rollout(params[k], episodes[k:k + 1], KEY)
+        assert (alone.totals[0, 0], alone.steps[0, 0]) == (many.totals[k, 0], many.steps[k, 0])
+
+
+@pytest.mark.parametrize("name", GIBBS)
+def test_vector_transitions_replay_through_the_scalar_reference(name, balancing_policy):
+    # Step by step: each recorded transition from its recorded state, action and noise through .py_func.
+    problem = make_problem(name, maths="vector")
+    params = _mixed_params(problem, balancing_policy, 3, seed=4)
+    result = problem.rollout(params, np.arange(6).reshape(3, 2), KEY, record=True)
+    checked = 0
+    for p in range(3):
+        for m in range(2):
+            t = int(result.steps[p, m])
+            states, commands, applied, rewards = problem.reference_episode(params[p], KEY, 2 * p + m)
+            assert len(rewards) == t
+            np.testing.assert_array_equal(commands, result.commands[p, m, :t])
+            np.testing.assert_allclose(result.states[p, m, :t + 1], states, rtol=0, atol=1e-9)
+            for s in range(t):
+                before = result.states[p, m, s]
+                if name == "pendulum":
+                    nxt = pendulum_step.py_func(before[0], before[1], result.applied[p, m, s], True)
+                else:
+                    nxt = mountain_car_step.py_func(before[0], before[1], int(result.commands[p, m, s]), True)
+                np.testing.assert_allclose(nxt[:2], result.states[p, m, s + 1], rtol=0, atol=1e-9)
+                assert nxt[2] == result.rewards[p, m, s]
+            checked += t
+    assert checked > 1000
+    # The lane kernel (not recorded) ends every episode where the recorded scalar run does.
+    plain = problem.rollout(params, np.arange(6).reshape(3, 2), KEY)
+    np.testing.assert_array_equal(plain.steps, result.steps)
+
+
+@pytest.mark.parametrize("name", GIBBS)
+def test_vector_episode_through_the_per_step_interface_of_the_nodes(name, balancing_policy):
+    # The ROS simulator calls problem.plant.step and the controller problem.command: the same bits.
+    problem = make_problem(name, maths="vector")
+    params = _mixed_params(problem, balancing_policy, 1, seed=5)[0]
+    batch = problem.rollout(np.repeat(params[None], 40, axis=0), np.arange(40).reshape(40, 1), KEY)
+    episode = 0
+    state = problem.plant.initial_state(KEY, episode)
+    total, steps, done = 0.0, 0, False
+    while not done and steps < problem.max_steps:
+        action = problem.command(params, state, KEY, episode, steps)
+        state, reward, done, _ = problem.plant.step(state, int(action), KEY, episode, steps)
+        total += reward
+        steps += 1
+    assert (total, steps) == (batch.totals[0, 0], batch.steps[0, 0])
+
+
+def test_libm_history_is_unchanged_by_the_lane_kernels(monkeypatch):
+    # The default maths through the lane kernels: the seed-0 history of every earlier release.
+    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0)
+    history = search.run(200)
+    assert (history[-1].best_metric, history[-1].trajectories_used, history[-1].best_index) == (2993.478, 10025, 0)
+    monkeypatch.setattr(problems, "LANE_MIN_EPISODES", 10 ** 9)
+    again = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0).run(200)
+    assert [r.as_dict() | {"seconds": 0} for r in history] == [r.as_dict() | {"seconds": 0} for r in again]
+
+
+def test_unknown_or_unsupported_maths():
+    with pytest.raises(ValueError, match="unknown maths"):
+        make_problem("pendulum", maths="fast")
+    with pytest.raises(ValueError, match="acrobot has no vector kernel"):
+        make_problem("acrobot", maths="vector")
