@@ -9,7 +9,8 @@ Each run is one ``experiment`` invocation (the equivalent command is printed)
 writing ``OUT/<run>/results.jsonl``; then ``report`` draws every figure into
 ``OUT/figures`` (or ``--figures``) and this script prints the headline
 numbers: share of pendulum trials at 3000 balancing steps and the mean
-iteration at which they got there, mean steps to goal at epoch 50 for the
+iteration at which they got there (and, for the pendulum run, the same shares
+for the final selection's choice), mean steps to goal at epoch 50 for the
 mountain car, mean and best steps in the goal box for the acrobot, wall time
 and training trajectories, the swarm-vs-gradient table and the
 personal-best ablation table.
@@ -25,8 +26,10 @@ from mcsps_ros.results import FILENAME, format_headline, headline, load_results
 
 # (run name, experiment arguments). Reduced sizes follow issue 4's suggestion; the
 # gradient gets a 20,000-trajectory budget (the swarm's 200 iterations use 10,025).
+# The pendulum run also records the final selection (issue 10): it runs after each trial's search, so the
+# history (the paper's pick) is the same as without it, and the headline and summary get an extra row.
 REDUCED = [
-    ("pendulum", ["--benchmark", "pendulum", "--trials", "20"]),
+    ("pendulum", ["--benchmark", "pendulum", "--trials", "20", "--final-selection"]),
     ("pendulum_keep", ["--benchmark", "pendulum", "--trials", "20", "--personal-best", "keep"]),
     ("pendulum_average", ["--benchmark", "pendulum", "--trials", "20", "--personal-best", "average"]),
     ("pendulum_gradient", ["--benchmark", "pendulum", "--method", "gradient", "--trials", "20",
@@ -37,7 +40,7 @@ REDUCED = [
 # Paper scale (swarm.md, "Protocol of the paper's figures"); the gradient gets the
 # paper's 200,000-trajectory budget.
 FULL = [
-    ("pendulum", ["--benchmark", "pendulum"]),
+    ("pendulum", ["--benchmark", "pendulum", "--final-selection"]),
     ("pendulum_keep", ["--benchmark", "pendulum", "--personal-best", "keep"]),
     ("pendulum_average", ["--benchmark", "pendulum", "--personal-best", "average"]),
     ("pendulum_gradient", ["--benchmark", "pendulum", "--method", "gradient", "--iterations", "20000",

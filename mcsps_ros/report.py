@@ -258,6 +258,11 @@ def _ablation_table(runs):
                      f"{h['final_metric_std']:.0f} | {100 * h['share_final_at_3000']:.0f} % | "
                      f"{100 * h['share_reached_3000']:.0f} % | {h['mean_iteration_to_3000']:.1f} | "
                      f"{h['trajectories_final_mean']:.0f} |")
+        if "share_selected_at_3000" in h:  # --final-selection: the chosen personal best, confirmation re-test
+            lines.append(f"| {res.config['swarm']['personal_best']}, final selection | {h['trials']} | "
+                         f"{h['selected_metric_mean']:.0f} +- {h['selected_metric_std']:.0f} | "
+                         f"{100 * h['share_selected_at_3000']:.0f} % | - | - | {h['trajectories_final_mean']:.0f} "
+                         f"+ {h['selection_trajectories_mean']:.0f} selection |")
     return "\n".join(lines)
 
 

@@ -207,3 +207,16 @@ def test_optimizer_node_logs_and_records_the_selected_policy(tmp_path):
     off = run_node_cmd("optimizer", "-r", f"__ns:={unique_namespace()}", *tiny[:-2], "-p", "bag_path:=none",
                        "-p", "final_selection:=false", timeout=90)
     assert off.returncode == 0 and "final selection" not in off.stderr, off.stderr
+
+
+def test_report_summary_shows_the_selection_as_an_extra_row(tmp_path):
+    from mcsps_ros import report
+
+    common = ["--benchmark", "pendulum", "--trials", "2", "--iterations", "3", "--retest", "10", "--workers", "1",
+              "--quiet"]
+    assert experiment.main(common + ["--final-selection", "--out", str(tmp_path / "sel")]) == 0
+    assert experiment.main(common + ["--personal-best", "keep", "--out", str(tmp_path / "keep")]) == 0
+    written = report.draw([tmp_path / "sel", tmp_path / "keep"], tmp_path / "fig", grid_trajectories=1)
+    summary = open(written[-1]).read()
+    assert "| reestimate, final selection | 2 |" in summary
+    assert "paper's pick vs final selection" in summary
