@@ -34,7 +34,7 @@ import time
 import numpy as np
 
 from .gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
-from .problems import PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
+from .problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
 from .results import FILENAME, ResultsWriter, format_headline, headline, load_results
 from .search import MonteCarloSwarmPolicySearch
 from .swarm import PERSONAL_BEST_MODES, UPDATES
@@ -64,6 +64,10 @@ def build_parser():
                    help="end a trial once its re-test metric reaches this value (e.g. 3000 for the pendulum)")
     p.add_argument("--fitness", choices=PENDULUM_FITNESS_MODES,
                    help="pendulum fitness: per_step (authors' code, default) or sum (paper's eq. 4)")
+    p.add_argument("--maths", choices=MATHS,
+                   help="exp/sin/cos of the rollouts: libm (default; the results of every release) or vector "
+                        "(SIMD lane kernels, pendulum and mountain car; a different, equally reproducible history: "
+                        "docs/kernels.md)")
     p.add_argument("--final-selection", action="store_true",
                    help="swarm: after each trial, re-test the personal bests tied with (or close to) the best on "
                         "fresh re-test trajectories and record the one that does best (the paper's pick stays "
@@ -98,7 +102,8 @@ def make_config(args):
         "retest": retest if args.retest is None else args.retest,
         "stop_at": args.stop_at,
         "final_selection": bool(args.final_selection),
-        "problem": {} if args.fitness is None else {"fitness": args.fitness},
+        "problem": {**({} if args.fitness is None else {"fitness": args.fitness}),
+                    **({} if args.maths is None else {"maths": args.maths})},
         "swarm": {"size": args.swarm_size, "topology": args.topology, "update": args.update,
                   "personal_best": args.personal_best},
         "gradient": {"learning_rate": args.learning_rate, "discount": args.discount,

@@ -160,3 +160,20 @@ def test_unknown_or_unsupported_maths():
         make_problem("pendulum", maths="fast")
     with pytest.raises(ValueError, match="acrobot has no vector kernel"):
         make_problem("acrobot", maths="vector")
+
+
+def test_experiment_runs_with_vector_maths(tmp_path):
+    from mcsps_ros import experiment
+    from mcsps_ros.results import load_results
+
+    argv = ["--benchmark", "mountain_car", "--trials", "1", "--iterations", "2", "--trajectories", "2", "--retest",
+            "40", "--seed", "4", "--workers", "1", "--quiet"]
+    assert experiment.main(argv + ["--maths", "vector", "--out", str(tmp_path / "v")]) == 0
+    res = load_results(tmp_path / "v")
+    assert res.config["problem"] == {"maths": "vector"}
+    again = MonteCarloSwarmPolicySearch(make_problem("mountain_car", maths="vector"), seed=res.trials[0]["seed"],
+                                        trajectories=2, retest_trajectories=40)
+    assert [r.best_metric for r in again.run(2)] == res.trials[0]["metric"]
+    args = experiment.build_parser().parse_args(["--benchmark", "acrobot", "--maths", "vector", "--out", "x"])
+    with pytest.raises(ValueError, match="acrobot has no vector kernel"):
+        experiment.make_config(args)
