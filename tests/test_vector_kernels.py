@@ -9,6 +9,7 @@ from numba import njit
 
 from mcsps_ros import problems
 from mcsps_ros.plants import mountain_car_step, pendulum_step
+from mcsps_ros.policies import gibbs_rbf_action
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.vmath import vcos, vexp, vsin
@@ -177,3 +178,35 @@ def test_experiment_runs_with_vector_maths(tmp_path):
     args = experiment.build_parser().parse_args(["--benchmark", "acrobot", "--maths", "vector", "--out", "x"])
     with pytest.raises(ValueError, match="acrobot has no vector kernel"):
         experiment.make_config(args)
+
+
+@njit
+def _differing_actions(params, states, us, c0, c1, inv, low, span):
+    scratch = np.empty(12)
+    diff = 0
+    for i in range(us.size):
+        p = params[i % params.shape[0]]
+        a = gibbs_rbf_action(p, states[i, 0], states[i, 1], c0, c1, inv, low, span, us[i], scratch, False)
+        b = gibbs_rbf_action(p, states[i, 0], states[i, 1], c0, c1, inv, low, span, us[i], scratch, True)
+        diff += a != b
+    return diff
+
+
+def test_the_two_maths_rarely_part_ways(balancing_policy):
+    # Not a contract (docs/kernels.md): how often libm and vector maths choose another action or end an
+    # episode at another step, on seeded samples.
+    pol = make_problem("pendulum").policy
+    rng = np.random.default_rng(0)
+    n = 2_000_000
+    # Moderate logits, so that the probabilities are not all 0 or 1 and many tosses land near a threshold.
+    params = rng.uniform(-100, 100, (1000, 30)) * rng.uniform(0, 0.05, (1000, 1))
+    states = np.column_stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-3, 3, n)])
+    assert _differing_actions(params, states, rng.random(n), pol.centres[0], pol.centres[1], pol.inv_two_sigma_sq,
+                              pol.state_low, pol.state_span) == 0
+    libm, vector = make_problem("pendulum"), make_problem("pendulum", maths="vector")
+    episodes = np.arange(2000).reshape(2000, 1)
+    good = np.repeat(balancing_policy[None], 2000, axis=0)
+    assert np.array_equal(libm.rollout(good, episodes, 5).steps, vector.rollout(good, episodes, 5).steps)
+    rand = np.random.default_rng(1).uniform(-100, 100, (2000, 30))
+    differ = int((libm.rollout(rand, episodes, 5).steps != vector.rollout(rand, episodes, 5).steps).sum())
+    assert 0 < differ <= 5  # measured: 1 of 2000 random-policy episodes ends at another step
