@@ -18,9 +18,14 @@ The gradient method's defaults: 20,000 steps of N = 10 trajectories (the
 paper's 200,000-trajectory budget), re-tested every 10 steps.
 
 Seeds: trial k uses the k-th child of ``SeedSequence(seed)``, so a trial's
-result does not depend on how many trials run or in which order. Trials run
-in worker processes (one numba thread each); Ctrl-C stops the run, keeps
-every finished trial in the results file and exits with status 130.
+result does not depend on how many trials run, in which order, or where.
+Trials run in worker processes (one numba thread each), or with
+``--scheduler tcp://HOST:8786`` on the workers of a running Dask cluster
+(``pip install 'mcsps_ros[cluster]'`` on every machine); Ctrl-C stops the
+run, keeps every finished trial in the results file and exits with status
+130. ``--resume OUT`` continues an interrupted results file: same options as
+the run that made it (``--trials`` may grow), finished trials kept, missing
+ones run.
 """
 
 import argparse
@@ -30,12 +35,13 @@ import os
 import signal
 import sys
 import time
+import uuid
 
 import numpy as np
 
 from .gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
 from .problems import PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
-from .results import FILENAME, ResultsWriter, format_headline, headline, load_results
+from .results import FILENAME, ResultsWriter, format_headline, headline, load_results, read_for_resume
 from .search import MonteCarloSwarmPolicySearch
 from .swarm import PERSONAL_BEST_MODES, UPDATES
 
@@ -56,10 +62,16 @@ def build_parser():
                    help="M, trajectories per fitness estimate (paper: 1 / 30 / 1); gradient: batch N (10)")
     p.add_argument("--retest", type=int, help="fresh trajectories to re-test the best (paper: 500 / 1000 / 1)")
     p.add_argument("--seed", type=int, default=0, help="run seed; trial k uses SeedSequence(seed).spawn()[k]")
-    p.add_argument("--out", required=True, help=f"output directory (gets {FILENAME})")
+    p.add_argument("--out", help=f"output directory (gets {FILENAME})")
     p.add_argument("--overwrite", action="store_true", help="replace an existing results file")
+    p.add_argument("--resume", metavar="OUT",
+                   help="continue the interrupted results file in OUT: give the options of the run that made it "
+                        "(--trials may grow); its finished trials are kept, the missing ones run")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="parallel trials (default: all cores; 1 runs in this process)")
+                   help="parallel trials (default: all cores; 1 runs in this process; ignored with --scheduler)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                   help="run the trials on the workers of this Dask scheduler instead of local processes "
+                        "(needs the cluster extra: pip install 'mcsps_ros[cluster]', on every machine)")
     p.add_argument("--stop-at", type=float,
                    help="end a trial once its re-test metric reaches this value (e.g. 3000 for the pendulum)")
     p.add_argument("--fitness", choices=PENDULUM_FITNESS_MODES,
@@ -120,13 +132,20 @@ def make_config(args):
     return config
 
 
-def trial_seeds(seed, n):
-    """Seed of each trial: 128 bits of the k-th child of ``SeedSequence(seed)``, as a list of ints.
+def trial_seed(seed, index):
+    """Seed of trial ``index``: 128 bits of the index-th child of ``SeedSequence(seed)``, as a list of ints.
 
-    (``MonteCarloSwarmPolicySearch`` feeds its seed to ``SeedSequence``, which
-    takes ints or lists of ints but not a ``SeedSequence`` object.)
+    The child is built from (seed, index) alone (``spawn_key=(index,)`` is what
+    ``spawn`` gives its index-th child), so any process on any machine gets it
+    without the others. (``MonteCarloSwarmPolicySearch`` feeds its seed to
+    ``SeedSequence``, which takes ints or lists of ints but not a ``SeedSequence``.)
     """
-    return [[int(x) for x in child.generate_state(4)] for child in np.random.SeedSequence(seed).spawn(n)]
+    return [int(x) for x in np.random.SeedSequence(seed, spawn_key=(index,)).generate_state(4)]
+
+
+def trial_seeds(seed, n):
+    """:func:`trial_seed` of trials 0 .. n-1."""
+    return [trial_seed(seed, k) for k in range(n)]
 
 
 def build_method(config, seed):
@@ -166,6 +185,10 @@ def run_trial(config, index, seed):
             **extra, "wall_seconds": time.perf_counter() - start}
 
 
+class RequestError(ValueError):
+    """A run that cannot start as asked (existing file, nothing to resume, other configuration, no cluster)."""
+
+
 def _one_thread():
     import numba
 
@@ -178,18 +201,97 @@ def _worker_init():
     _one_thread()
 
 
-def _run_indexed(job):
-    return run_trial(*job)
+def run_trial_at(config, seed, index):
+    """Trial ``index`` of the run of ``config`` from ``seed``: the one function every route calls.
+
+    Local pool, this process and Dask workers all run this, so a trial's
+    result cannot depend on the route.
+    """
+    _one_thread()  # a Dask worker runs no initializer of ours
+    return run_trial(config, index, trial_seed(seed, index))
+
+
+def _run_job(job):
+    return run_trial_at(*job)
+
+
+def _local_results(config, seed, indices, workers):
+    """Results of the trials ``indices`` as they finish, from local processes (or this one)."""
+    jobs = [(config, seed, k) for k in indices]
+    if workers == 1:
+        for job in jobs:
+            yield _run_job(job)
+        return
+    # spawn, not fork: a forked child of a process that has started numba's threads can hang.
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+        yield from pool.imap_unordered(_run_job, jobs)
+
+
+def connect(address):
+    """A Dask client of the scheduler at ``address`` whose workers have this package; ``RequestError`` if not.
+
+    The connection timeout is Dask's ``distributed.comm.timeouts.connect`` (30 s unless configured).
+    """
+    try:
+        from distributed import Client
+    except ImportError:
+        raise RequestError("--scheduler needs Dask distributed: pip install 'mcsps_ros[cluster]'") from None
+    from importlib.metadata import version
+
+    from . import __version__
+
+    from distributed.comm.addressing import parse_address
+    from distributed.comm.registry import get_backend
+
+    try:
+        scheme, location = parse_address(address)
+        get_backend(scheme).resolve_address(location)  # a bad address fails here, not in a half-made client
+        client = Client(address, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise RequestError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    # A worker without the package fails every trial sent to it: say so now. (Workers that join later
+    # are not checked.)
+    found = client.run(version, "mcsps_ros", on_error="return")
+    wrong = {w: v for w, v in found.items() if v != __version__}
+    if wrong:
+        client.close()
+        raise RequestError(f"Dask workers without mcsps_ros {__version__}: "
+                           + ", ".join(f"{w} ({v!r})" for w, v in sorted(wrong.items()))
+                           + "; pip install 'mcsps_ros[cluster]' on every worker machine")
+    return client
+
+
+def _dask_results(client, config, seed, indices):
+    """Results of the trials ``indices`` as they finish, from the Dask cluster of ``client``.
+
+    Dask re-runs a task whose worker is lost (``distributed.scheduler.allowed-failures`` times); closing
+    this generator cancels every trial not yet received (one already running finishes on its worker and
+    is dropped).
+    """
+    from distributed import as_completed
+
+    run = uuid.uuid4().hex[:12]  # keys of this run only: two runs on one cluster never share a task
+    futures = {client.submit(run_trial_at, config, seed, k, key=f"mcsps-trial-{k}-{run}", pure=False): k
+               for k in indices}
+    try:
+        for future, trial in as_completed(list(futures), loop=client.loop, with_results=True):
+            del futures[future]  # the worker may free it
+            yield trial
+    finally:
+        if futures:
+            client.cancel(list(futures))
 
 
 class Progress:
     """Trials done, elapsed time and a linear estimate of the time left, on stderr."""
 
-    def __init__(self, total, stream=sys.stderr, enabled=True):
+    def __init__(self, total, stream=None, enabled=True, initial=0):
+        stream = sys.stderr if stream is None else stream  # at call time: tests capture sys.stderr
         self.total, self.stream, self.enabled = total, stream, enabled
+        self.initial = initial  # trials done before this session (resume): not in the rate
         self.start = time.perf_counter()
         self.tty = hasattr(stream, "isatty") and stream.isatty()
-        self.update(0)
+        self.update(initial)
 
     @staticmethod
     def _clock(seconds):
@@ -202,7 +304,8 @@ class Progress:
         elapsed = time.perf_counter() - self.start
         width = 30
         bar = "#" * (width * done // self.total) + "." * (width - width * done // self.total)
-        left = self._clock(elapsed / done * (self.total - done)) if done else "?"
+        new = done - self.initial
+        left = self._clock(elapsed / new * (self.total - done)) if new else ("0:00:00" if done == self.total else "?")
         line = f"experiment [{bar}] {done}/{self.total} trials, {self._clock(elapsed)} elapsed, ~{left} left"
         self.stream.write(("\r" + line) if self.tty else (line + "\n"))
         if self.tty and done == self.total:
@@ -220,13 +323,14 @@ class _Interrupts:
     signals = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
-        self.critical = self.pending = False
+        self.critical = self.pending = self.fired = False
         self.previous = {}
 
     def _handler(self, signum, frame):
-        if self.critical:
+        if self.critical or self.fired:  # a second Ctrl-C does not cut the clean-up after the first
             self.pending = True
         else:
+            self.fired = True
             raise KeyboardInterrupt
 
     def __enter__(self):
@@ -244,49 +348,77 @@ class _Interrupts:
             yield
         finally:
             self.critical = False
-            if self.pending:
+            if self.pending and not self.fired:
+                self.fired = True
                 raise KeyboardInterrupt
 
 
-def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite=False):
-    """Run all trials of ``config``; return ``(path, interrupted)``. The results file is valid at every moment."""
-    os.makedirs(out_dir, exist_ok=True)
+def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite=False, scheduler=None,
+                   resume=False):
+    """Run all trials of ``config``; return ``(path, interrupted)``. The results file is valid at every moment.
+
+    ``scheduler``: address of a Dask scheduler to run the trials on (else local processes). ``resume``:
+    continue the results file in ``out_dir`` (same configuration, ``trials`` may grow): its finished trials
+    are kept, the others run. :class:`RequestError` (before anything is written) on a bad request.
+    """
     path = os.path.join(out_dir, FILENAME)
-    if os.path.exists(path) and not overwrite:
-        raise ValueError(f"{path} exists; pass --overwrite to replace it")
-    seeds = trial_seeds(seed, config["trials"])
-    jobs = [(config, k, s) for k, s in enumerate(seeds)]
-    workers = min(workers or os.cpu_count() or 1, len(jobs))
-    writer = ResultsWriter(path, config, seed)
-    bar = Progress(len(jobs), enabled=progress)
-    interrupted = False
+    earlier = None
+    if resume:
+        if not os.path.exists(path):
+            raise RequestError(f"nothing to resume: no {path}")
+        try:
+            earlier = read_for_resume(path, config, seed)
+        except ValueError as exc:  # not a results file, or another configuration
+            raise RequestError(str(exc)) from None
+    elif os.path.exists(path) and not overwrite:
+        raise RequestError(f"{path} exists; pass --overwrite to replace it, or --resume to continue it")
+    interrupted = True  # until every trial is in
+    client = writer = None
     with _Interrupts() as interrupts:
         try:
-            if workers == 1:
-                _one_thread()
-                trials = map(_run_indexed, jobs)
-                for trial in trials:
+            if scheduler:
+                client = connect(scheduler)  # before the file is touched
+            os.makedirs(out_dir, exist_ok=True)
+            with interrupts.deferred():
+                writer = ResultsWriter(path, config, seed, resume=earlier)
+            todo = [k for k in range(config["trials"]) if k not in writer.indices]
+            bar = Progress(config["trials"], enabled=progress, initial=writer.trials)
+            if not todo:
+                results = iter(())
+            elif client is not None:
+                results = _dask_results(client, config, seed, todo)
+            else:
+                results = _local_results(config, seed, todo, min(workers or os.cpu_count() or 1, len(todo)))
+            # closing: an interrupt stops the pool, or cancels the cluster's pending trials, right here.
+            with contextlib.closing(results):
+                for trial in results:
                     with interrupts.deferred():
                         writer.add_trial(trial)
                     bar.update(writer.trials)
-            else:
-                # spawn, not fork: a forked child of a process that has started numba's threads can hang.
-                with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-                    for trial in pool.imap_unordered(_run_indexed, jobs):
-                        with interrupts.deferred():
-                            writer.add_trial(trial)
-                        bar.update(writer.trials)
+            interrupted = writer.trials < config["trials"]
         except KeyboardInterrupt:
-            interrupted = True
+            if writer is None:
+                raise  # nothing written (a file being resumed is untouched)
         finally:
             interrupts.critical = True  # the footer is written whatever arrives now
-            writer.close(interrupted)
+            if writer is not None:
+                writer.close(interrupted)
+            if client is not None:
+                client.close()
     return path, interrupted
 
 
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.resume is not None:
+        if args.out is not None and os.path.abspath(args.out) != os.path.abspath(args.resume):
+            parser.error(f"--out {args.out} and --resume {args.resume} name different directories")
+        if args.overwrite:
+            parser.error("--resume keeps the results file, --overwrite replaces it: choose one")
+        args.out = args.resume
+    elif args.out is None:
+        parser.error("--out is required (or --resume OUT)")
     try:
         config = make_config(args)
     except ValueError as exc:
@@ -294,17 +426,24 @@ def main(argv=None):
     if not args.quiet:
         cfg = config
         extra = (f"swarm {cfg['swarm']}" if cfg["method"] == "swarm" else f"gradient {cfg['gradient']}")
+        where = (f"on the Dask cluster at {args.scheduler}" if args.scheduler
+                 else f"{min(args.workers, cfg['trials'])} workers")
         print(f"experiment: {cfg['benchmark']} / {cfg['method']}: {cfg['trials']} trials x {cfg['iterations']} "
               f"iterations, M = {cfg['trajectories']}, re-test {cfg['retest']}, seed {args.seed}, {extra}, "
-              f"{min(args.workers, cfg['trials'])} workers", file=sys.stderr)
+              f"{where}{', resuming ' + args.out if args.resume else ''}", file=sys.stderr)
     try:
         path, interrupted = run_experiment(config, args.seed, args.out, args.workers, not args.quiet,
-                                           args.overwrite)
-    except ValueError as exc:
+                                           args.overwrite, scheduler=args.scheduler,
+                                           resume=args.resume is not None)
+    except RequestError as exc:
         parser.error(str(exc))
+    except KeyboardInterrupt:
+        print("\nexperiment: interrupted before the results file was written", file=sys.stderr)
+        return 130
     results = load_results(path)
     if interrupted:
-        print(f"\nexperiment: interrupted; {len(results.trials)} finished trials kept in {path}", file=sys.stderr)
+        print(f"\nexperiment: interrupted; {len(results.trials)} finished trials kept in {path} "
+              f"(the same options with --resume {args.out} run the rest)", file=sys.stderr)
     print(format_headline(headline(results)))
     print(f"results: {path}")
     return 130 if interrupted else 0

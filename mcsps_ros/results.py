@@ -23,6 +23,13 @@ A results file is a text file of JSON objects, one per line:
 Each line is appended with one ``write`` and flushed to disk, so the file is
 valid after every finished trial, including after Ctrl-C; a reader ignores a
 torn last line (a hard kill mid-write) and a missing footer.
+
+``experiment --resume`` continues such a file: :func:`read_for_resume` checks
+the configuration against the header and keeps the trial lines, and
+:class:`ResultsWriter` rewrites the file from them (header with a ``resumed``
+list of times, the kept lines verbatim, no torn tail, no old footer) before
+appending the missing trials and a new footer (``trials_kept`` of
+``trials_finished``; ``wall_seconds`` of the last session).
 """
 
 import json
@@ -77,25 +84,43 @@ def _clean(value):
 
 
 class ResultsWriter:
-    """Append-only writer of one results file (header now, trials as they come, footer at the end)."""
+    """Append-only writer of one results file (header now, trials as they come, footer at the end).
 
-    def __init__(self, path, config, seed):
+    ``resume`` (from :func:`read_for_resume`) starts the new file with the
+    earlier file's trial lines, byte for byte, instead of an empty one.
+    """
+
+    def __init__(self, path, config, seed, resume=None):
         from . import __version__
 
         self.path = os.fspath(path)
         self.started = time.time()
-        self.trials = 0
+        now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         header = {"kind": "header", "format": FORMAT, "format_version": FORMAT_VERSION,
-                  "package_version": __version__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                  "seed": seed, "config": config, "fields": FIELDS}
-        # A fresh file, written whole before any trial line: a crash leaves either nothing or a header.
+                  "package_version": __version__, "created": now, "seed": seed, "config": config,
+                  "fields": FIELDS}
+        kept = {}
+        if resume is not None:
+            header["created"] = resume.header.get("created")
+            header["resumed"] = resume.header.get("resumed", []) + [now]
+            kept = resume.trial_lines
+        self.indices = set(kept)  # trial indices in the file: each is written once
+        self.kept = len(kept)
+        # The whole new file (header, kept trials) goes to a temporary file and replaces the old one in
+        # one rename: a crash leaves either the old file or the new one, never a mix.
         tmp = self.path + ".tmp"
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(json.dumps(_clean(header)) + "\n")
+            f.writelines(line + "\n" for line in kept.values())
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
         self._file = open(self.path, "a", encoding="utf-8")
+
+    @property
+    def trials(self):
+        """Trials in the file (kept from an earlier run and new)."""
+        return len(self.indices)
 
     def _append(self, obj):
         self._file.write(json.dumps(_clean(obj), separators=(",", ":")) + "\n")
@@ -103,16 +128,22 @@ class ResultsWriter:
         os.fsync(self._file.fileno())
 
     def add_trial(self, trial):
-        """Append one finished trial (a dict as made by ``experiment.run_trial``)."""
+        """Append one finished trial (a dict as made by ``experiment.run_trial``); False if its index is in already.
+
+        (A trial can arrive twice, e.g. re-run by Dask after its worker was lost; the first one stays.)
+        """
+        if trial["trial"] in self.indices:
+            return False
         self._append({"kind": "trial", **trial})
-        self.trials += 1
+        self.indices.add(trial["trial"])
+        return True
 
     def close(self, interrupted=False):
         """Append the footer and close the file."""
         if self._file.closed:
             return
         self._append({"kind": "footer", "interrupted": bool(interrupted), "trials_finished": self.trials,
-                      "wall_seconds": time.time() - self.started})
+                      "trials_kept": self.kept, "wall_seconds": time.time() - self.started})
         self._file.close()
 
 
@@ -179,13 +210,14 @@ class Results:
         return it, traj
 
 
-def load_results(path):
-    """Read a results file (or the ``results.jsonl`` inside a directory); ``ValueError`` if it is not one."""
+def _parse(path):
+    """``(path, header, trials, footer, torn)`` of a results file; trials map index -> (line, object)."""
     path = os.fspath(path)
     if os.path.isdir(path):
         path = os.path.join(path, FILENAME)
     with open(path, encoding="utf-8") as f:
         lines = f.read().split("\n")
+    last = max((n for n, line in enumerate(lines) if line.strip()), default=-1)
     header, trials, footer, torn = None, {}, None, 0
     for number, line in enumerate(lines):
         if not line.strip():
@@ -193,7 +225,7 @@ def load_results(path):
         try:
             obj = json.loads(line)
         except json.JSONDecodeError:
-            if number >= len(lines) - 2:  # only the last line may be torn by a hard kill
+            if number == last:  # only the last line may be torn by a hard kill
                 torn += 1
                 continue
             raise ValueError(f"{path}: line {number + 1} is not JSON") from None
@@ -201,7 +233,7 @@ def load_results(path):
         if kind == "header":
             header = obj
         elif kind == "trial":
-            trials[obj["trial"]] = obj
+            trials[obj["trial"]] = (line, obj)
         elif kind == "footer":
             footer = obj
     if header is None or header.get("format") != FORMAT:
@@ -209,7 +241,76 @@ def load_results(path):
     if header.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: results format version {header.get('format_version')} is not supported "
                          f"(this package reads version {FORMAT_VERSION})")
-    return Results(path, header, [trials[k] for k in sorted(trials)], footer, torn)
+    return path, header, trials, footer, torn
+
+
+def load_results(path):
+    """Read a results file (or the ``results.jsonl`` inside a directory); ``ValueError`` if it is not one."""
+    path, header, trials, footer, torn = _parse(path)
+    return Results(path, header, [trials[k][1] for k in sorted(trials)], footer, torn)
+
+
+def _flatten(config, prefix=""):
+    out = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def config_differences(header, config, seed):
+    """What differs between a results file's header and a run of ``config`` from ``seed``, as readable lines.
+
+    Every configuration field counts, plus the run seed and the package version; ``trials`` may grow
+    (trial k depends on the seed and k only, so more trials extend the same run) but not shrink.
+    """
+    from . import __version__
+
+    def show(value):
+        return "(not set)" if value is _MISSING else json.dumps(value)
+
+    old = _flatten(header["config"])
+    new = _flatten(json.loads(json.dumps(_clean(config))))  # as it would be stored
+    old.update(seed=header.get("seed"), package_version=header.get("package_version"))
+    new.update(seed=_clean(seed), package_version=__version__)
+    out = []
+    for name in sorted(set(old) | set(new)):
+        a, b = old.get(name, _MISSING), new.get(name, _MISSING)
+        if a == b or (name == "trials" and a is not _MISSING and b is not _MISSING and b > a):
+            continue
+        note = " (--trials may grow on resume, not shrink)" if name == "trials" else ""
+        out.append(f"{name}: {show(a)} in the file, {show(b)} here{note}")
+    return out
+
+
+_MISSING = object()
+
+
+@dataclass
+class Resumable:
+    """What :func:`read_for_resume` keeps of an interrupted file: its header and trial lines by index."""
+
+    path: str
+    header: dict
+    trial_lines: dict   # index -> the line as stored (without its newline)
+    torn_lines: int
+    footer: dict = None
+
+
+def read_for_resume(path, config, seed):
+    """The finished trials of a results file that a run of ``config`` from ``seed`` can continue.
+
+    A missing footer and a torn last line (a hard kill) are fine; a different configuration is a
+    ``ValueError`` naming each differing field with both values. Nothing is written.
+    """
+    path, header, trials, footer, torn = _parse(path)
+    differences = config_differences(header, config, seed)
+    if differences:
+        raise ValueError(f"cannot resume {path}: it was made with a different configuration: "
+                         + "; ".join(differences) + " (give the options of the run that made it)")
+    return Resumable(path, header, {k: line for k, (line, _) in trials.items()}, torn, footer)
 
 
 def headline(results):
