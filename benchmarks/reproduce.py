@@ -4,6 +4,7 @@
     python benchmarks/reproduce.py --full               # paper scale: days on 2 cores
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
+    python benchmarks/reproduce.py --full --scheduler tcp://HOST:8786 --resume   # on a Dask cluster; continue
 
 Each run is one ``experiment`` invocation (the equivalent command is printed)
 writing ``OUT/<run>/results.jsonl``; then ``report`` draws every figure into
@@ -50,15 +51,19 @@ FULL = [
 ]
 
 
-def run(name, argv, out_dir, seed, workers, progress):
+def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False):
     """One experiment; returns the results path and its wall time in s."""
     target = os.path.join(out_dir, name)
-    argv = argv + ["--seed", str(seed), "--out", target]
+    resume = resume and os.path.exists(os.path.join(target, FILENAME))
+    argv = argv + ["--seed", str(seed), "--resume" if resume else "--out", target]
+    if scheduler:
+        argv += ["--scheduler", scheduler]
     print(f"\n== {name}: experiment {' '.join(argv)}", flush=True)
     args = experiment.build_parser().parse_args(argv)
     config = experiment.make_config(args)
     start = time.perf_counter()
-    path, interrupted = experiment.run_experiment(config, seed, target, workers, progress, overwrite=True)
+    path, interrupted = experiment.run_experiment(config, seed, target, workers, progress, overwrite=not resume,
+                                                  scheduler=scheduler, resume=resume)
     if interrupted:
         raise KeyboardInterrupt
     return path, time.perf_counter() - start
@@ -72,6 +77,9 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=2009)
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--only", nargs="+", help="run only these runs (names as in the list above)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the trials on this Dask cluster")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the results files already in OUT (complete ones are kept as they are)")
     p.add_argument("--report-only", action="store_true", help="do not run; redraw from OUT")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
@@ -88,14 +96,17 @@ def main(argv=None):
             if args.report_only:
                 paths.append(os.path.join(args.out, name, FILENAME))
                 continue
-            path, seconds = run(name, run_argv, args.out, args.seed, args.workers, not args.quiet)
+            path, seconds = run(name, run_argv, args.out, args.seed, args.workers, not args.quiet, args.scheduler,
+                                args.resume)
             paths.append(path)
             print(format_headline(headline(load_results(path))), flush=True)
     except KeyboardInterrupt:
-        print("\nreproduce: interrupted; the finished trials of the current run are kept", file=sys.stderr)
+        print("\nreproduce: interrupted; the finished trials of the current run are kept (--resume continues)",
+              file=sys.stderr)
         return 130
     if not args.report_only:
-        print(f"\nall runs: {time.perf_counter() - total:.0f} s wall on {args.workers} workers")
+        where = f"the Dask cluster at {args.scheduler}" if args.scheduler else f"{args.workers} workers"
+        print(f"\nall runs: {time.perf_counter() - total:.0f} s wall on {where}")
     figures = args.figures or os.path.join(args.out, "figures")
     start = time.perf_counter()
     written = report.draw([p for p in paths if os.path.exists(p)], figures)

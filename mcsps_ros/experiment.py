@@ -359,7 +359,7 @@ def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite
 
     ``scheduler``: address of a Dask scheduler to run the trials on (else local processes). ``resume``:
     continue the results file in ``out_dir`` (same configuration, ``trials`` may grow): its finished trials
-    are kept, the others run. :class:`RequestError` (before anything is written) on a bad request.
+    are kept, the others run; a complete file is left as it is. :class:`RequestError` (before anything is written) on a bad request.
     """
     path = os.path.join(out_dir, FILENAME)
     earlier = None
@@ -370,6 +370,9 @@ def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite
             earlier = read_for_resume(path, config, seed)
         except ValueError as exc:  # not a results file, or another configuration
             raise RequestError(str(exc)) from None
+        complete = earlier.footer is not None and not earlier.footer.get("interrupted")
+        if complete and set(earlier.trial_lines) >= set(range(config["trials"])):
+            return path, False  # nothing to run: the file (and its wall time) stays as it is
     elif os.path.exists(path) and not overwrite:
         raise RequestError(f"{path} exists; pass --overwrite to replace it, or --resume to continue it")
     interrupted = True  # until every trial is in

@@ -102,6 +102,13 @@ def test_resume_drops_a_torn_line_or_an_old_footer(tmp_path, reference, tail):
     assert load_results(path).footer["trials_kept"] == 2
 
 
+def test_resume_of_a_complete_file_leaves_it_as_it_is(tmp_path):
+    path = run(FAST + ["--workers", "1"], tmp_path)
+    before = path.read_bytes()
+    assert experiment.main(FAST + ["--workers", "1", "--quiet", "--resume", str(tmp_path)]) == 0
+    assert path.read_bytes() == before
+
+
 def test_resume_may_grow_the_trials(tmp_path, reference):
     run(FAST + ["--workers", "1"], tmp_path)
     grown = [a if a != "4" else "6" for a in FAST]
