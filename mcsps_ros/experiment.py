@@ -236,8 +236,6 @@ def connect(address):
         from distributed import Client
     except ImportError:
         raise RequestError("--scheduler needs Dask distributed: pip install 'mcsps_ros[cluster]'") from None
-    from importlib.metadata import version
-
     from . import __version__
 
     from distributed.comm.addressing import parse_address
@@ -249,9 +247,14 @@ def connect(address):
         client = Client(address, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         raise RequestError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    def probe():  # nested, so pickled by value: it runs on a worker that cannot import this package
+        import mcsps_ros
+
+        return mcsps_ros.__version__
+
     # A worker without the package fails every trial sent to it: say so now. (Workers that join later
     # are not checked.)
-    found = client.run(version, "mcsps_ros", on_error="return")
+    found = client.run(probe, on_error="return")
     wrong = {w: v for w, v in found.items() if v != __version__}
     if wrong:
         client.close()

@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import sysconfig
 import time
 from types import SimpleNamespace
 
@@ -18,6 +19,7 @@ import dask
 import pytest
 from distributed import Client
 
+import mcsps_ros
 from mcsps_ros import experiment
 from mcsps_ros.results import FILENAME, load_results
 
@@ -56,9 +58,9 @@ def wait_for(condition, timeout, what, procs=()):
         time.sleep(0.05)
 
 
-def start(args, log):
+def start(args, log, **kwargs):
     """A process in a session of its own (killing its group ends a worker's nanny and worker both)."""
-    return subprocess.Popen(args, stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
+    return subprocess.Popen(args, stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True, **kwargs)
 
 
 def stop(proc):
@@ -212,6 +214,32 @@ def test_ctrl_c_on_a_cluster_keeps_finished_trials_and_resume_completes(cluster,
     assert trial_lines(path) == slow_reference
     ran = {int(k.split("-")[2]) for k in trial_workers(cluster.client, since)}
     assert ran == set(range(8)) - kept  # only the missing trials ran
+
+
+def test_a_worker_without_the_package_is_named_before_anything_runs(cluster, tmp_path, capsys):
+    """A worker of the same Python that cannot import mcsps_ros: no site (-S), so no editable-install hook."""
+    client = cluster.client
+    env = {**os.environ, "PYTHONPATH": sysconfig.get_paths()["purelib"]}
+    log = tmp_path / "bare.log"
+    proc = start([sys.executable, "-S", "-m", "distributed.cli.dask_worker", cluster.address, "--nthreads", "1",
+                  "--no-nanny", "--no-dashboard", "--name", "bare", "--local-directory", str(tmp_path / "w")],
+                 log, env=env, cwd=tmp_path)
+
+    def bare():
+        return [a for a, w in client.scheduler_info()["workers"].items() if w.get("name") == "bare"]
+    try:
+        address = wait_for(bare, STARTUP, "worker without the package", [(proc, log)])[0]
+        with pytest.raises(SystemExit) as exc:
+            experiment.main(["--trials", "2", "--iterations", "1", "--scheduler", cluster.address, "--quiet",
+                             "--out", str(tmp_path / "out")])
+    finally:
+        stop(proc)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"Dask workers without mcsps_ros {mcsps_ros.__version__}: {address} (ModuleNotFoundError" in err
+    assert "No module named 'mcsps_ros'" in err
+    assert not (tmp_path / "out" / FILENAME).exists()
+    wait_for(lambda: not bare(), 60, "bare worker gone")
 
 
 @pytest.mark.parametrize("address, reason", [
