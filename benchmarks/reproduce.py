@@ -100,6 +100,8 @@ def main(argv=None):
                                 args.resume)
             paths.append(path)
             print(format_headline(headline(load_results(path))), flush=True)
+    except experiment.RequestError as exc:  # e.g. --resume on files of another configuration
+        p.error(str(exc))
     except KeyboardInterrupt:
         print("\nreproduce: interrupted; the finished trials of the current run are kept (--resume continues)",
               file=sys.stderr)

@@ -18,7 +18,7 @@ A results file is a text file of JSON objects, one per line:
    personal best, its re-test metrics and the trajectories it used; see
    :class:`mcsps_ros.search.FinalSelection`); older files simply lack it.
 3. ``{"kind": "footer", ...}`` when the run ends: completed or interrupted,
-   trials finished, wall time.
+   trials finished (and of those, kept from before a resume), wall time.
 
 Each line is appended with one ``write`` and flushed to disk, so the file is
 valid after every finished trial, including after Ctrl-C; a reader ignores a
