@@ -25,6 +25,14 @@ TIMEOUT = 30.0
 KEY = 0x5EED_1234_ABCD  # any 63-bit rollout key
 
 
+def assert_same_episodes(got, want, atol=1e-12):
+    """Recorded rollouts through ROS equal the batch engine's: lengths and returns exactly, per-step arrays to atol."""
+    np.testing.assert_array_equal(got.steps, want.steps)
+    np.testing.assert_array_equal(got.totals, want.totals)
+    for name in ("states", "commands", "applied", "rewards"):
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=atol, err_msg=name)
+
+
 def policy(problem):
     """A policy with varied episodes: a short batch search on the noisy problems, random for the acrobot."""
     if problem.noisy:
@@ -275,10 +283,7 @@ def test_an_episode_whose_first_step_never_comes_is_started_again(ros, simulator
         got = rollouts.rollout(params[None, :], episodes, KEY, record=True)
         want = problem.rollout(params[None, :], episodes, KEY, record=True)
         assert rollouts.restarts == 1  # the first episode, once
-        np.testing.assert_array_equal(got.steps, want.steps)
-        np.testing.assert_array_equal(got.totals, want.totals)
-        for name in ("states", "commands", "applied", "rewards"):
-            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=1e-12, err_msg=name)
+        assert_same_episodes(got, want)
     finally:
         probe.close()
         for node in nodes:
@@ -335,10 +340,7 @@ def test_a_restart_while_the_abandoned_run_is_going_gives_the_batch_episode(ros)
         assert probe.wait(lambda: any('"end"' in m.data for m in probe.messages[topics.EPISODE]), TIMEOUT)
         ends = [json.loads(m.data) for m in probe.messages[topics.EPISODE] if '"end"' in m.data]
         assert [e["commands_dropped"] for e in ends] == [1]
-        np.testing.assert_array_equal(got.steps, want.steps)
-        np.testing.assert_array_equal(got.totals, want.totals)
-        for name in ("states", "commands", "applied", "rewards"):
-            np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=1e-12, err_msg=name)
+        assert_same_episodes(got, want)
     finally:
         probe.close()
         for node in nodes:
