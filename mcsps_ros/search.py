@@ -91,6 +91,14 @@ class IterationRecord:
         return asdict(self)
 
 
+RECORD_FIELDS = ("iteration", "best_estimate", "best_metric", "trajectories_used", "best_index", "seconds")
+
+
+def record_dict(record):
+    """``record.as_dict()``, without ``dataclasses.asdict``'s deep copy (checkpoints convert whole histories)."""
+    return {name: getattr(record, name) for name in RECORD_FIELDS}
+
+
 # Final selection: at most this many personal bests are re-tested (ranked by stored estimate), in at
 # most this many rounds of fresh re-test trajectories each.
 SELECTION_CANDIDATES = 8
@@ -265,3 +273,77 @@ class MonteCarloSwarmPolicySearch:
             if callback is not None and callback(record) is False:
                 break
         return self.history
+
+    # -- checkpoints (issue 11, section 3) ----------------------------------------------------------
+    def configuration(self):
+        """What a checkpoint must share with this search to continue it (JSON-able, compared field by field).
+
+        The evaluator's kind is not in it: the batch and the ros evaluator give the same history by design,
+        so a checkpoint of one may be continued on the other.
+        """
+        sw = self.swarm
+        seed = self.seed
+        if isinstance(seed, np.random.SeedSequence):
+            seed = {"entropy": seed.entropy, "spawn_key": list(seed.spawn_key)}
+        return {
+            "benchmark": self.problem.name,
+            "maths": getattr(self.problem, "maths", "libm"),
+            "fitness": getattr(self.problem, "fitness_mode", None),
+            "seed": seed,
+            "trajectories": self.evaluator.trajectories,
+            "retest_trajectories": self.retest_trajectories,
+            "swarm.size": sw.size,
+            "swarm.topology": sw.topology.name,
+            "swarm.update": sw.update,
+            "swarm.personal_best": sw.personal_best,
+            "swarm.noisy": sw.noisy,
+            "swarm.inertia": sw.inertia,
+            "swarm.cognitive": sw.cognitive,
+            "swarm.social": sw.social,
+            "swarm.lower": sw.lower.tolist(),
+            "swarm.upper": sw.upper.tolist(),
+        }
+
+    def state(self, with_history=True):
+        """Everything the next iteration depends on, as plain data; only between two iterations.
+
+        The swarm (arrays, counters, generator), the training evaluator's next episode and trajectory
+        count, the re-tester's, its cached last re-test (it decides whether the next re-test uses
+        episodes) and the history. Restored with :meth:`restore` into a search built with the same
+        :meth:`configuration`, the run continues with the bits an uninterrupted run has.
+        ``with_history=False`` leaves the history out (``None``), for a snapshot taken every iteration.
+        """
+        sw = self.swarm
+        if sw._pending is not None or sw._cursor != 0:
+            raise RuntimeError("a search state is taken between iterations only (the swarm is mid-sweep)")
+        return {
+            "swarm": sw.state(),
+            "evaluator": {"next_episode": self.evaluator.next_episode,
+                          "trajectories_used": self.evaluator.trajectories_used},
+            "retester": {"next_episode": self.retester.next_episode,
+                         "trajectories_used": self.retester.trajectories_used},
+            "retested": None if self._retested is None else {"position": self._retested[0].tolist(),
+                                                             "metric": self._retested[1]},
+            "history": [record_dict(r) for r in self.history] if with_history else None,
+        }
+
+    def restore(self, state):
+        """Continue from a :meth:`state`; ``ValueError`` if it does not fit this search."""
+        history = [IterationRecord(int(r["iteration"]), float(r["best_estimate"]), float(r["best_metric"]),
+                                   int(r["trajectories_used"]), int(r["best_index"]), float(r["seconds"]))
+                   for r in state["history"]]
+        retested = state["retested"]
+        if retested is not None:
+            position = np.array(retested["position"], dtype=np.float64)
+            if position.shape != (self.swarm.dimension,):
+                raise ValueError(f"search state: the cached re-test position has shape {position.shape}")
+            retested = (position, float(retested["metric"]))
+        if history and history[-1].iteration != int(state["swarm"]["iteration"]):
+            raise ValueError(f"search state: history ends at iteration {history[-1].iteration}, the swarm is at "
+                             f"{state['swarm']['iteration']}")
+        self.swarm.restore(state["swarm"])
+        for evaluator, counts in ((self.evaluator, state["evaluator"]), (self.retester, state["retester"])):
+            evaluator.next_episode = int(counts["next_episode"])
+            evaluator.trajectories_used = int(counts["trajectories_used"])
+        self._retested = retested
+        self.history = history

@@ -250,3 +250,56 @@ class ParticleSwarm:
         target = self.iteration + 1 if self.initialised else 0
         while not self.initialised or self.iteration < target:
             self.tell(evaluate(self.ask()))
+
+    # -- checkpoints ----------------------------------------------------------
+    def state(self):
+        """Everything the swarm's next move depends on, as plain Python data (lists, ints, floats, str).
+
+        Arrays become nested lists of Python floats (exact through JSON: ``repr`` round-trips), the
+        generator its ``bit_generator.state`` dict of ints. A pending ``ask()`` (mid-request) is
+        included, so a state can be taken between any two calls, mid-sweep too.
+        """
+        return {
+            "dimension": self.dimension, "size": self.size,
+            "positions": self.positions.tolist(), "velocities": self.velocities.tolist(),
+            "best_positions": self.best_positions.tolist(), "best_fitness": self.best_fitness.tolist(),
+            "best_samples": self.best_samples.tolist(),
+            "iteration": self.iteration, "initialised": self.initialised, "evaluations": self.evaluations,
+            "cursor": self._cursor,
+            "pending": None if self._pending is None else self._pending.tolist(),
+            "request": None if self._pending is None else self._request.tolist(),
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def restore(self, state):
+        """Put back a :meth:`state` of a swarm built with the same arguments; ``ValueError`` if it cannot be."""
+        s, d = self.size, self.dimension
+        if (state["size"], state["dimension"]) != (s, d):
+            raise ValueError(f"swarm state of {state['size']} particles x {state['dimension']} parameters, this "
+                             f"swarm has {s} x {d}")
+        if state["rng"].get("bit_generator") != self.rng.bit_generator.state["bit_generator"]:
+            raise ValueError(f"swarm state's generator is {state['rng'].get('bit_generator')!r}, this swarm's "
+                             f"{self.rng.bit_generator.state['bit_generator']!r}")
+
+        def array(name, shape, dtype=np.float64):
+            a = np.array(state[name], dtype=dtype)
+            if a.shape != shape:
+                raise ValueError(f"swarm state: {name} has shape {a.shape}, expected {shape}")
+            return a
+
+        positions, velocities = array("positions", (s, d)), array("velocities", (s, d))
+        best_positions, best_fitness = array("best_positions", (s, d)), array("best_fitness", (s,))
+        best_samples = array("best_samples", (s,), np.int64)
+        cursor = int(state["cursor"])
+        if not 0 <= cursor < s:
+            raise ValueError(f"swarm state: cursor {cursor} outside 0 .. {s - 1}")
+        pending = request = None
+        if state["pending"] is not None:
+            pending = np.array(state["pending"], dtype=np.int64)
+            request = np.array(state["request"], dtype=np.float64).reshape(-1, d)
+        self.rng.bit_generator.state = state["rng"]  # numpy checks the dict's keys and types
+        self.positions, self.velocities = positions, velocities
+        self.best_positions, self.best_fitness, self.best_samples = best_positions, best_fitness, best_samples
+        self.iteration, self.initialised = int(state["iteration"]), bool(state["initialised"])
+        self.evaluations, self._cursor = int(state["evaluations"]), cursor
+        self._pending, self._request = pending, request

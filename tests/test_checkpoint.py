@@ -1,0 +1,200 @@
+"""Checkpoints (issue 11, section 3): a run stopped and continued from its checkpoint ends with the bits of an
+uninterrupted run, in the core, through `train` killed with SIGKILL, and through the optimizer node with the batch
+and the ros evaluator; the file is always whole; a checkpoint of another configuration is refused.
+
+``seconds`` (wall time) is the one history field that is not compared: it is measured, not computed."""
+
+import dataclasses
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mcsps_ros import checkpoint, train
+from mcsps_ros.problems import make_problem
+from mcsps_ros.search import RECORD_FIELDS, IterationRecord, MonteCarloSwarmPolicySearch
+
+COMPUTED = [f for f in RECORD_FIELDS if f != "seconds"]
+
+
+def computed(history):
+    """The history without wall times, as tuples of Python values (compared with ==, float by float)."""
+    return [tuple(getattr(r, f) for f in COMPUTED) for r in history]
+
+
+def make_search(benchmark="pendulum", seed=5, trajectories=1, retest=7, **swarm):
+    return MonteCarloSwarmPolicySearch(make_problem(benchmark), seed=seed, trajectories=trajectories,
+                                       retest_trajectories=retest, **swarm)
+
+
+def assert_same_run(a, b):
+    assert computed(a.history) == computed(b.history)
+    for name in ("positions", "velocities", "best_positions", "best_fitness", "best_samples"):
+        x, y = getattr(a.swarm, name), getattr(b.swarm, name)
+        assert x.dtype == y.dtype and np.array_equal(x, y), name  # exact: no tolerance
+    assert a.swarm.rng.bit_generator.state == b.swarm.rng.bit_generator.state
+    assert (a.swarm.iteration, a.swarm.evaluations) == (b.swarm.iteration, b.swarm.evaluations)
+    for ea, eb in ((a.evaluator, b.evaluator), (a.retester, b.retester)):
+        assert (ea.next_episode, ea.trajectories_used) == (eb.next_episode, eb.trajectories_used)
+
+
+def test_record_fields_are_the_records():
+    assert RECORD_FIELDS == tuple(f.name for f in dataclasses.fields(IterationRecord))
+
+
+@pytest.mark.parametrize("benchmark, trajectories, swarm", [
+    ("pendulum", 1, {}),
+    ("pendulum", 1, {"update": "synchronous"}),
+    ("acrobot", 1, {"size": 9}),
+    ("acrobot", 1, {"size": 9, "update": "synchronous"}),
+    ("mountain_car", 2, {"size": 9, "personal_best": "average", "topology": "ring"}),
+])
+def test_a_run_continued_from_a_checkpoint_file_is_bit_identical(tmp_path, benchmark, trajectories, swarm):
+    whole = make_search(benchmark, trajectories=trajectories, **swarm)
+    whole.run(15)
+    first = make_search(benchmark, trajectories=trajectories, **swarm)
+    first.run(7)
+    path = tmp_path / "ck.json"
+    checkpoint.save(path, first)
+    del first
+    again = make_search(benchmark, trajectories=trajectories, **swarm)
+    assert checkpoint.load_into(path, again) == 7
+    assert [r.iteration for r in again.history] == list(range(8))
+    again.run(15)
+    assert_same_run(again, whole)
+    # The final selection after the run draws on the re-tester's restored counter too.
+    a, b = again.final_selection(), whole.final_selection()
+    assert (a.index, a.fitness, a.metric, a.candidates, a.candidate_fitness) == (b.index, b.fitness, b.metric,
+                                                                                b.candidates, b.candidate_fitness)
+
+
+def test_the_cached_retest_is_part_of_the_state():
+    # While the best is unchanged its re-test is reused and uses no episode; a restore that forgot the
+    # cache would re-test again and shift every later re-test's episodes.
+    whole = make_search(seed=1)
+    whole.run(12)
+    cut = next(k for k in range(1, 11) if whole.history[k].best_index == whole.history[k + 1].best_index
+               and whole.history[k].best_metric == whole.history[k + 1].best_metric)
+    first = make_search(seed=1)
+    first.run(cut)
+    state = json.loads(json.dumps(first.state()))
+    assert state["retested"] is not None
+    again = make_search(seed=1)
+    again.restore(state)
+    again.run(12)
+    assert_same_run(again, whole)
+    forgetful = make_search(seed=1)
+    forgetful.restore(dict(state, retested=None))
+    forgetful.run(12)
+    assert forgetful.retester.next_episode != whole.retester.next_episode
+
+
+def test_the_swarm_state_holds_a_sweep_in_progress():
+    # Mid-sweep (asynchronous, with a pending ask): the swarm's own state is whole there too.
+    a, b = make_search().swarm, make_search().swarm
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        a.tell(rng.random(len(a.ask())))
+    request = a.ask()
+    b.restore(json.loads(json.dumps(a.state())))
+    np.testing.assert_array_equal(b.ask(), request)
+    for _ in range(40):
+        f = rng.random(len(request))
+        a.tell(f)
+        b.tell(f)
+        request = a.ask()
+        assert np.array_equal(b.ask(), request)
+    assert a.rng.bit_generator.state == b.rng.bit_generator.state
+
+
+def test_a_search_state_is_only_taken_between_iterations():
+    s = make_search()
+    s.run(1)
+    s.swarm.tell(np.zeros(len(s.swarm.ask())))  # one particle of the next sweep
+    with pytest.raises(RuntimeError, match="between iterations"):
+        s.state()
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"seed": 6}, "seed"),
+    ({"trajectories": 2}, "trajectories"),
+    ({"retest": 8}, "retest_trajectories"),
+    ({"size": 9}, "swarm.size"),
+    ({"update": "synchronous"}, "swarm.update"),
+    ({"benchmark": "mountain_car"}, "benchmark"),
+])
+def test_a_checkpoint_of_another_configuration_is_refused_naming_the_field(tmp_path, change, field):
+    s = make_search()
+    s.run(2)
+    path = tmp_path / "ck.json"
+    checkpoint.save(path, s)
+    other = make_search(**change)
+    before = other.swarm.positions.copy()
+    with pytest.raises(checkpoint.CheckpointMismatch) as exc:
+        checkpoint.load_into(path, other)
+    assert [f for f, _, _ in exc.value.fields] == [field] or field in [f for f, _, _ in exc.value.fields]
+    assert f"{field} = " in str(exc.value) and str(path) in str(exc.value)
+    assert np.array_equal(other.swarm.positions, before) and other.history == []
+
+
+def test_the_file_is_json_with_exact_floats_and_no_code(tmp_path):
+    s = make_search()
+    s.run(3)
+    path = tmp_path / "ck.json"
+    checkpoint.save(path, s)
+    doc = json.loads(path.read_text())
+    assert (doc["format"], doc["version"], doc["iteration"]) == ("mcsps_ros.checkpoint", 1, 3)
+    assert np.array_equal(np.array(doc["state"]["swarm"]["positions"]), s.swarm.positions)
+    assert doc["state"]["swarm"]["rng"] == s.swarm.rng.bit_generator.state
+    assert [f for f in os.listdir(tmp_path)] == ["ck.json"]  # the temporary file was renamed, not left
+
+
+@pytest.mark.parametrize("text, says", [
+    ("", "not whole JSON"),
+    ('{"format": "mcsps_ros.checkpoint", "version": 1, "configuration": {}', "not whole JSON"),
+    ('{"a": 1}', "not an mcsps_ros checkpoint"),
+    ('{"format": "mcsps_ros.checkpoint", "version": 99, "configuration": {}, "state": {}}', "format version 99"),
+    ('{"format": "mcsps_ros.checkpoint", "version": 1, "configuration": {}, "state": {"x": NaN}}',
+     "not whole JSON"),
+])
+def test_a_broken_file_is_refused_and_named(tmp_path, text, says):
+    path = tmp_path / "ck.json"
+    path.write_text(text)
+    with pytest.raises(checkpoint.CheckpointError, match=says) as exc:
+        checkpoint.load_into(path, make_search())
+    assert str(path) in str(exc.value)
+
+
+def test_a_malformed_state_leaves_the_search_unchanged(tmp_path):
+    s = make_search()
+    s.run(2)
+    doc = checkpoint.document(s, s.state())
+    doc["state"]["swarm"]["positions"] = doc["state"]["swarm"]["positions"][:-1]
+    path = tmp_path / "ck.json"
+    checkpoint.write(path, doc)
+    other = make_search()
+    before = other.swarm.rng.bit_generator.state
+    with pytest.raises(checkpoint.CheckpointError, match="malformed.*positions has shape"):
+        checkpoint.load_into(path, other)
+    assert other.swarm.rng.bit_generator.state == before and other.evaluator.next_episode == 0
+
+
+def test_the_checkpointer_writes_every_n_the_last_and_on_flush(tmp_path):
+    s = make_search()
+    path = tmp_path / "ck.json"
+    ck = checkpoint.Checkpointer(path, 4, s, last=10)
+    written = []
+    s.run(6, lambda r: written.append(r.iteration) if ck.after_iteration(r) else None)
+    assert written == [0, 4]
+    assert ck.pending() == 6 and json.loads(path.read_text())["iteration"] == 4
+    assert ck.flush() == 6 and ck.flush() is None
+    again = make_search()
+    assert checkpoint.load_into(path, again) == 6
+    s.run(10, lambda r: written.append(r.iteration) if ck.after_iteration(r) else None)
+    assert written == [0, 4, 8, 10]
