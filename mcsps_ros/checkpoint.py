@@ -25,6 +25,8 @@ import tempfile
 
 from .search import record_dict
 
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)  # read once, at import: os.umask can only be read by setting it
 FORMAT = "mcsps_ros.checkpoint"
 VERSION = 1
 
@@ -54,6 +56,7 @@ def write(path, document):
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes it 0600; a checkpoint is an ordinary file
         with os.fdopen(fd, "wb") as f:
             f.write(text)
             f.flush()

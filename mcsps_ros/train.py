@@ -5,8 +5,10 @@ M = 1 trajectory per estimate, the best re-tested on 500 fresh trajectories.
 """
 
 import argparse
+import os
 import sys
 
+from . import checkpoint
 from .problems import PROBLEMS, PROTOCOL, make_problem
 from .search import MonteCarloSwarmPolicySearch
 from .swarm import PERSONAL_BEST_MODES, UPDATES
@@ -29,7 +31,23 @@ def build_parser():
     p.add_argument("--final-selection", action=argparse.BooleanOptionalAction, default=True,
                    help="after the run, re-test the personal bests tied with (or close to) the best on fresh "
                         "re-test trajectories and return the one that does best (default: on)")
+    p.add_argument("--checkpoint", metavar="PATH",
+                   help="write the run's state to PATH (JSON, atomically) every --checkpoint-every iterations, at "
+                        "the end and on Ctrl-C; if PATH exists, continue the run it holds (same configuration "
+                        "required) instead of starting over")
+    p.add_argument("--checkpoint-every", type=_positive, default=10, metavar="N",
+                   help="iterations between checkpoints (default 10)")
     return p
+
+
+def _positive(text):
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
 
 
 def main(argv=None):
@@ -46,15 +64,40 @@ def main(argv=None):
     except ValueError as exc:
         print(f"train: {exc}", file=sys.stderr)
         return 2
+    checkpointer, resumed = None, None
+    if args.checkpoint:
+        try:
+            if os.path.exists(args.checkpoint):
+                resumed = checkpoint.load_into(args.checkpoint, search)
+                if resumed > iterations:
+                    raise checkpoint.CheckpointError(f"checkpoint {args.checkpoint} is at iteration {resumed}, "
+                                                     f"beyond --iterations {iterations}")
+            checkpointer = checkpoint.Checkpointer(args.checkpoint, args.checkpoint_every, search, last=iterations)
+        except checkpoint.CheckpointError as exc:
+            print(f"train: {exc}", file=sys.stderr)
+            return 2
     print(f"MCSPS on {args.benchmark}: {args.swarm_size} particles, {iterations} iterations, M = {m}, "
           f"best re-tested on {retest} trajectories, seed {args.seed}")
+    if resumed is not None:
+        print(f"resuming from {args.checkpoint} at iteration {resumed}", flush=True)
 
     def report(r):
         if r.iteration % args.every == 0 or r.iteration == iterations:
             print(f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  "
                   f"{problem.metric_name} {r.best_metric:8.1f}  trajectories {r.trajectories_used}")
+        if checkpointer is not None:
+            checkpointer.after_iteration(r)
 
-    history = search.run(iterations, report)
+    try:
+        history = search.run(iterations, report)
+    except KeyboardInterrupt:
+        # The file stays whole whenever the interruption came; write the last whole iteration if it is not yet.
+        saved = checkpointer.flush() if checkpointer is not None else None
+        where = f"; {args.checkpoint} holds iteration {checkpointer.written}" if checkpointer is not None else ""
+        done = f"after iteration {search.history[-1].iteration}" if search.history else "before iteration 0"
+        print(f"train: interrupted {done}{where}"
+              f"{' (written now)' if saved is not None else ''}", file=sys.stderr)
+        return 130
     total = sum(r.seconds for r in history)
     print(f"final best: {problem.metric_name} {history[-1].best_metric:.1f} (mean over {retest} fresh "
           f"trajectories), {history[-1].trajectories_used} trajectories, {total:.1f} s")

@@ -198,3 +198,106 @@ def test_the_checkpointer_writes_every_n_the_last_and_on_flush(tmp_path):
     assert checkpoint.load_into(path, again) == 6
     s.run(10, lambda r: written.append(r.iteration) if ck.after_iteration(r) else None)
     assert written == [0, 4, 8, 10]
+
+
+# -- train, killed with SIGKILL ------------------------------------------------------------------------------------
+TRAIN = ["--iterations", "30", "--trajectories", "3", "--retest", "20", "--seed", "4", "--every", "1"]
+
+
+def train_cmd(*args):
+    return [sys.executable, "-m", "mcsps_ros.train", *TRAIN, *args]
+
+
+def file_iteration(path):
+    """The iteration of the checkpoint at ``path``, or -1 while there is none; any file there must be whole."""
+    if not os.path.exists(path):
+        return -1
+    return checkpoint.read(path)["iteration"]
+
+
+def reference_run(tmp_path, capsys):
+    """The uninterrupted run, in-process: its printed lines and its final checkpoint (the whole history)."""
+    path = tmp_path / "reference.json"
+    assert train.main([*TRAIN, "--checkpoint", str(path)]) == 0
+    return capsys.readouterr().out.splitlines(), checkpoint.read(path)
+
+
+def without_seconds(history):
+    return [{k: v for k, v in r.items() if k != "seconds"} for r in history]
+
+
+def test_train_killed_at_random_points_ends_with_the_uninterrupted_history(tmp_path, capsys):
+    ref_lines, ref = reference_run(tmp_path, capsys)
+    path = str(tmp_path / "run.json")
+    rng = random.Random(11)
+    seen, kills = -1, 0
+    while kills < 5:
+        proc = subprocess.Popen(train_cmd("--checkpoint", path, "--checkpoint-every", "1"), stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        # Once the run has checkpointed past the last kill, kill it a random moment later (mid-write or not).
+        while file_iteration(path) <= seen and proc.poll() is None:
+            assert time.monotonic() < deadline, "no checkpoint progress"
+            time.sleep(0.01)
+        time.sleep(rng.uniform(0.0, 0.2))
+        if proc.poll() is not None:
+            break  # the run finished before the kill (a quiet, fast machine): what remains is tested below
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+        proc.communicate()
+        kills += 1
+        # Whatever moment the kill came, the file is a whole checkpoint that continues the run.
+        fresh = make_search(seed=4, trajectories=3, retest=20)
+        seen = checkpoint.load_into(path, fresh)
+        assert [r.iteration for r in fresh.history] == list(range(seen + 1))
+        assert computed(fresh.history) == [tuple(r[f] for f in COMPUTED) for r in ref["state"]["history"][:seen + 1]]
+    assert kills >= 2, "the run ended before it could be killed twice: make it longer"
+    assert seen < 30
+    res = subprocess.run(train_cmd("--checkpoint", path, "--checkpoint-every", "1"), capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert f"resuming from {path} at iteration {seen}" in lines
+    final = checkpoint.read(path)
+    assert final["iteration"] == 30
+    assert without_seconds(final["state"]["history"]) == without_seconds(ref["state"]["history"])  # every float
+    assert final["state"]["swarm"] == ref["state"]["swarm"] and final["state"]["retester"] == ref["state"]["retester"]
+    # What the continued run prints is what the uninterrupted one printed from there (timings aside).
+    # (lines: the header, iteration 0 .. 30, final best, final selection; continued: header, resuming line, ...)
+    assert ref_lines[seen + 2].startswith(f"iteration {seen + 1:5d} ") and lines[2].startswith(
+        f"iteration {seen + 1:5d} ")
+    assert ([line for line in lines[2:] if not line.startswith("final best")]
+            == [line for line in ref_lines[seen + 2:] if not line.startswith("final best")])
+
+
+WRITER = """
+import sys
+from mcsps_ros import checkpoint
+n = 0
+while True:
+    doc = {"format": checkpoint.FORMAT, "version": checkpoint.VERSION, "iteration": n, "configuration": {},
+           "state": {"values": [n + k / 7 for k in range(60000)]}}
+    checkpoint.write(sys.argv[1], doc)
+    n += 1
+"""
+
+
+def test_a_writer_killed_at_random_moments_always_leaves_a_whole_file(tmp_path):
+    path = str(tmp_path / "ck.json")
+    rng = random.Random(3)
+    last = -1
+    for _ in range(15):
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, path])
+        deadline = time.monotonic() + 60
+        while file_iteration(path) <= last:  # this writer has replaced the file at least once
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.005)
+        time.sleep(rng.uniform(0.0, 0.05))  # a 60,000-float write takes tens of ms: kills land inside writes
+        proc.kill()
+        proc.wait(timeout=30)
+        doc = checkpoint.read(path)  # never torn
+        assert doc["iteration"] > last
+        assert doc["state"]["values"][-1] == doc["iteration"] + 59999 / 7
+        last = doc["iteration"]
+    # A kill may leave its temporary file (never read): nothing else is ever beside the checkpoint.
+    assert all(n == "ck.json" or (n.startswith(".ck.json.") and n.endswith(".tmp")) for n in os.listdir(tmp_path))
