@@ -26,6 +26,8 @@
     bag_episodes: 3                # episodes of the final best policy in the MCAP
     display_controller: controller # controller node that gets each new best ("" = none)
     log_every: 10                  # log a progress line every N iterations
+    checkpoint_path: ""            # checkpoint file, continued if it exists ("" = no checkpoints)
+    checkpoint_every: 10           # iterations between two checkpoints
     final_selection: true          # after the run, pick the best of the personal bests tied with the best
 
     # ---- simulator ---------------------------------------------------------------------------------

@@ -141,6 +141,9 @@ class Checkpointer:
     def __init__(self, path, every, search, last=None):
         if int(every) != every or every < 1:
             raise ValueError(f"checkpoint interval must be an integer >= 1, got {every!r}")
+        folder = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(folder):
+            raise CheckpointError(f"cannot write checkpoint {path}: the folder {folder} does not exist")
         self.path, self.every, self.search, self.last = path, int(every), search, last
         self.written = search.swarm.iteration if search.swarm.initialised else None
         self._snapshot = None  # (state without history, history length) of the last whole iteration

@@ -146,6 +146,10 @@ SCHEMA = {
                                     "evaluator's own controller"),
         "log_every": Param("int", 10, "log progress every N iterations (every progress message is published)",
                            low=1, high=10 ** 7),
+        "checkpoint_path": Param("str", "", "checkpoint file (JSON) written every checkpoint_every iterations, at "
+                                 "the end and on SIGINT/SIGTERM; if it exists at start, the run it holds continues "
+                                 "(same configuration required, else exit 2); empty: no checkpoints"),
+        "checkpoint_every": Param("int", 10, "iterations between two checkpoints", low=1, high=10 ** 7),
         "final_selection": Param("bool", True, "after the run, re-test the personal bests tied with (or close to) "
                                  "the best on fresh re-test trajectories; the final log line and the MCAP use the "
                                  "one that does best (false: the swarm's best, the paper's pick)"),

@@ -86,7 +86,10 @@ def main(argv=None):
             print(f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  "
                   f"{problem.metric_name} {r.best_metric:8.1f}  trajectories {r.trajectories_used}")
         if checkpointer is not None:
-            checkpointer.after_iteration(r)
+            try:
+                checkpointer.after_iteration(r)
+            except OSError as exc:  # the previous checkpoint stays whole; the next due write tries again
+                print(f"train: cannot write checkpoint {args.checkpoint}: {exc}", file=sys.stderr)
 
     try:
         history = search.run(iterations, report)

@@ -18,7 +18,9 @@ import pytest
 
 from mcsps_ros import checkpoint, train
 from mcsps_ros.problems import make_problem
+from mcsps_ros.recording import read_recording
 from mcsps_ros.search import RECORD_FIELDS, IterationRecord, MonteCarloSwarmPolicySearch
+from ros_helpers import output, run_node_cmd, start_node, stop, unique_namespace
 
 COMPUTED = [f for f in RECORD_FIELDS if f != "seconds"]
 
@@ -301,3 +303,124 @@ def test_a_writer_killed_at_random_moments_always_leaves_a_whole_file(tmp_path):
         last = doc["iteration"]
     # A kill may leave its temporary file (never read): nothing else is ever beside the checkpoint.
     assert all(n == "ck.json" or (n.startswith(".ck.json.") and n.endswith(".tmp")) for n in os.listdir(tmp_path))
+
+
+# -- the optimizer node, interrupted and started again -------------------------------------------------------------
+def node_run(ns, tmp_path, tag, values):
+    """Start the optimizer with ``values``; its logs go to a folder of its own, ``tmp_path/tag``."""
+    logs = tmp_path / tag
+    logs.mkdir()
+    return start_node("optimizer", ns, *[a for k, v in values.items() for a in ("-p", f"{k}:={v}")],
+                      log_dir=str(logs))
+
+
+def log_of(proc):
+    return output(proc)[1]
+
+
+def wait_for_line(proc, text, timeout=180.0):
+    """Wait (polling the log, with a deadline that only bounds a hang) until ``proc`` has logged ``text``."""
+    deadline = time.monotonic() + timeout
+    while text not in log_of(proc):
+        assert proc.poll() is None and time.monotonic() < deadline, log_of(proc)
+        time.sleep(0.05)
+
+
+def progress_line(r):
+    return (f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  balancing_steps "
+            f"{r.best_metric:8.1f}  trajectories {r.trajectories_used}  ")
+
+
+def assert_continued_like_the_batch_run(first_log, second_log, path, resumed_at, search, bag):
+    assert f"resuming from {path} at iteration {resumed_at}" in second_log, second_log
+    for r in search.history:
+        # Iterations after the checkpoint are the continued run's own (their trajectory counts carry on).
+        assert progress_line(r) in (second_log if r.iteration > resumed_at else first_log), (r, second_log)
+    assert progress_line(search.history[resumed_at]) not in second_log  # not run again
+    sel = search.final_selection()
+    recording = read_recording(bag)
+    meta = recording.metadata
+    assert (recording.policies[0] == sel.position).all()  # every float
+    assert (meta["best_estimate"], meta["best_metric"], meta["iterations"], meta["trajectories_used"]) == (
+        sel.estimate, sel.metric, search.history[-1].iteration, search.history[-1].trajectories_used)
+    final = checkpoint.read(path)
+    assert [tuple(r[f] for f in COMPUTED) for r in final["state"]["history"]] == computed(search.history)
+
+
+def test_the_optimizer_stopped_by_sigint_continues_from_its_checkpoint(tmp_path):
+    # checkpoint_every is beyond the run: the only checkpoint before the end is the one written on SIGINT.
+    path, bag = str(tmp_path / "opt.json"), str(tmp_path / "best.mcap")
+    values = {"seed": 9, "iterations": 40, "trajectories": 3, "retest_trajectories": 20, "log_every": 1,
+              "checkpoint_path": path, "checkpoint_every": 1000, "bag_path": bag}
+    ns = unique_namespace()
+    first = node_run(ns, tmp_path, "first", values)
+    try:
+        wait_for_line(first, "iteration     5 ")
+        first.send_signal(signal.SIGINT)
+        assert first.wait(timeout=60) == 130, log_of(first)
+    finally:
+        first.kill()
+    resumed_at = checkpoint.read(path)["iteration"]
+    assert 5 <= resumed_at < 40 and f"wrote checkpoint {path} at iteration {resumed_at}" in log_of(first)
+    assert not os.path.exists(bag)
+    second = node_run(ns, tmp_path, "second", values)
+    try:
+        assert second.wait(timeout=180) == 0, log_of(second)
+    finally:
+        second.kill()
+    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=9, trajectories=3, retest_trajectories=20)
+    search.run(40)
+    assert_continued_like_the_batch_run(log_of(first), log_of(second), path, resumed_at, search, bag)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_the_optimizer_on_the_ros_evaluator_continues_from_its_checkpoint(tmp_path, sig):
+    # SIGKILL lands between two checkpoints (every 3 iterations); SIGINT mid-episode, where the search is
+    # mid-iteration: the checkpoint written then is the last whole iteration's.
+    path, bag = str(tmp_path / "opt.json"), str(tmp_path / "best.mcap")
+    values = {"seed": 7, "iterations": 9, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1,
+              "evaluator": "ros", "episode_timeout": 5.0, "checkpoint_path": path, "checkpoint_every": 3,
+              "bag_path": bag}
+    ns, logs = unique_namespace(), str(tmp_path)
+    pair = [start_node("simulator", ns, "-p", "mode:=lockstep", log_dir=logs), start_node("controller", ns,
+                                                                                          log_dir=logs)]
+    try:
+        first = node_run(ns, tmp_path, "first", values)
+        try:
+            wait_for_line(first, "iteration     4 ")
+            first.send_signal(sig)
+            assert first.wait(timeout=60) == (-9 if sig == signal.SIGKILL else 130), log_of(first)
+        finally:
+            first.kill()
+        resumed_at = checkpoint.read(path)["iteration"]
+        assert 3 <= resumed_at < 9, resumed_at
+        if sig == signal.SIGKILL:
+            assert resumed_at % 3 == 0  # nothing was written at the kill
+        second = node_run(ns, tmp_path, "second", values)
+        try:
+            assert second.wait(timeout=180) == 0, log_of(second)
+        finally:
+            second.kill()
+    finally:
+        codes = stop(*pair)
+    assert "ros evaluator" in log_of(second)
+    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=7, trajectories=1, retest_trajectories=5,
+                                         size=4)
+    search.run(9)
+    assert_continued_like_the_batch_run(log_of(first), log_of(second), path, resumed_at, search, bag)
+    assert codes == [0, 0]
+
+
+def test_the_optimizer_refuses_a_checkpoint_of_another_configuration(tmp_path):
+    path = str(tmp_path / "opt.json")
+    common = ["-r", f"__ns:={unique_namespace()}", "-p", "swarm.size:=4", "-p", "retest_trajectories:=5", "-p",
+              "bag_path:=none", "-p", f"checkpoint_path:={path}"]
+    res = run_node_cmd("optimizer", *common, "-p", "iterations:=3", timeout=120)
+    assert res.returncode == 0 and checkpoint.read(path)["iteration"] == 3, res.stderr
+    before = open(path).read()
+    res = run_node_cmd("optimizer", *common, "-p", "iterations:=6", "-p", "seed:=1", "-p", "swarm.update:=synchronous",
+                       timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert (f"checkpoint {path} was written by a run of another configuration: seed = 0 in the checkpoint, 1 here; "
+            f'swarm.update = "asynchronous" in the checkpoint, "synchronous" here') in res.stderr, res.stderr
+    assert open(path).read() == before  # refused, not overwritten

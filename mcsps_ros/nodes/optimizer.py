@@ -28,7 +28,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from .. import config, topics
+from .. import checkpoint, config, topics
 from ..problems import make_problem
 from ..search import MonteCarloSwarmPolicySearch
 from .common import LATCHED_QOS, UPDATE_QOS, declare_parameters, policy_request, resolve, run_node
@@ -126,6 +126,7 @@ class OptimizerNode(Node):
     def run(self, executor):
         """Run the search to the end; returns the exit status."""
         p = self.p
+        checkpoints = self.open_checkpoint()  # before the pairs: a wrong checkpoint stops the node at once
         if p["evaluator"] == "ros":
             rollouts = RosRollouts(self.problem, self, executor, EVALUATION_CONTROLLER, p["episode_timeout"],
                                    pairs=p["pairs"])
@@ -140,7 +141,9 @@ class OptimizerNode(Node):
             except RosEvaluationError as exc:
                 self.get_logger().error(f"ros evaluator: {exc}; stopping")
                 return 1
-            self.search.evaluator = make_ros_evaluator(rollouts, like=self.search.evaluator)
+            batch = self.search.evaluator
+            self.search.evaluator = make_ros_evaluator(rollouts, like=batch)
+            self.search.evaluator.trajectories_used = batch.trajectories_used  # a resumed run's count
         self.get_logger().info(
             f"MCSPS on {p['benchmark']}: {p['swarm.size']} particles, {p['iterations']} iterations, "
             f"M = {p['trajectories']}, best re-tested on {p['retest_trajectories']} trajectories, seed {p['seed']}, "
@@ -150,6 +153,8 @@ class OptimizerNode(Node):
             if not self.context.ok():
                 raise ExternalShutdownException()  # SIGINT/SIGTERM during the iteration
             self.report(record)
+            if checkpoints is not None:
+                self.write_checkpoint(checkpoints, record)
             executor.spin_once(timeout_sec=0)  # serve replies; raises once the node is shut down
             return True
 
@@ -159,6 +164,9 @@ class OptimizerNode(Node):
             self.get_logger().error(f"ros evaluator failed at iteration {self.search.swarm.iteration}: {exc}; "
                                     f"stopping")
             return 1
+        finally:
+            if checkpoints is not None:  # stopped (signal, failed pair): the last whole iteration, if not yet written
+                self.write_checkpoint(checkpoints)
         last = history[-1]
         metric, chosen = last.best_metric, ""
         if p["final_selection"]:
@@ -206,6 +214,39 @@ class OptimizerNode(Node):
             return False
         self.get_logger().info(f"wrote {path} ({self.p['bag_episodes']} episodes of the final best policy)")
         return True
+
+    # -- checkpoints (issue 11, section 3) --------------------------------------------------------------
+    def open_checkpoint(self):
+        """The :class:`~mcsps_ros.checkpoint.Checkpointer` of ``checkpoint_path`` (``None``: not asked for).
+
+        If the file exists, its run is restored into the search first; a checkpoint of another
+        configuration, or an unreadable one, is a configuration error (exit 2) naming the fields.
+        """
+        path, last = self.p["checkpoint_path"], self.p["iterations"]
+        if not path:
+            return None
+        try:
+            if os.path.exists(path):
+                iteration = checkpoint.load_into(path, self.search)
+                if iteration > last:
+                    raise checkpoint.CheckpointError(f"checkpoint {path} is at iteration {iteration}, beyond "
+                                                     f"iterations = {last}")
+                self.get_logger().info(f"resuming from {path} at iteration {iteration}")
+            return checkpoint.Checkpointer(path, self.p["checkpoint_every"], self.search, last=last)
+        except checkpoint.CheckpointError as exc:
+            raise config.ConfigError(f"node {self.get_fully_qualified_name()}: {exc}") from None
+
+    def write_checkpoint(self, checkpoints, record=None):
+        """After ``record``'s iteration: snapshot, and write when due; without a record: write the last snapshot
+        if it is not yet (a run being stopped). A failed write is logged and the run goes on: the file stays whole."""
+        try:
+            if record is not None:
+                checkpoints.after_iteration(record)
+            elif checkpoints.flush() is not None:
+                self.get_logger().info(f"wrote checkpoint {checkpoints.path} at iteration {checkpoints.written}, "
+                                       f"the last whole one")
+        except OSError as exc:
+            self.get_logger().error(f"cannot write checkpoint {self.p['checkpoint_path']}: {exc}")
 
 
 def main(argv=None):
