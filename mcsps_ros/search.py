@@ -284,7 +284,11 @@ class MonteCarloSwarmPolicySearch:
         sw = self.swarm
         seed = self.seed
         if isinstance(seed, np.random.SeedSequence):
-            seed = {"entropy": seed.entropy, "spawn_key": list(seed.spawn_key)}
+            entropy = seed.entropy
+            seed = {"entropy": [int(e) for e in entropy] if isinstance(entropy, (list, tuple, np.ndarray))
+                    else int(entropy), "spawn_key": [int(k) for k in seed.spawn_key]}
+        elif isinstance(seed, (int, np.integer)):
+            seed = int(seed)
         return {
             "benchmark": self.problem.name,
             "maths": getattr(self.problem, "maths", "libm"),

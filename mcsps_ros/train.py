@@ -82,14 +82,15 @@ def main(argv=None):
         print(f"resuming from {args.checkpoint} at iteration {resumed}", flush=True)
 
     def report(r):
-        if r.iteration % args.every == 0 or r.iteration == iterations:
-            print(f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  "
-                  f"{problem.metric_name} {r.best_metric:8.1f}  trajectories {r.trajectories_used}")
+        # Snapshot first: once a line is printed, Ctrl-C keeps that iteration.
         if checkpointer is not None:
             try:
                 checkpointer.after_iteration(r)
             except OSError as exc:  # the previous checkpoint stays whole; the next due write tries again
                 print(f"train: cannot write checkpoint {args.checkpoint}: {exc}", file=sys.stderr)
+        if r.iteration % args.every == 0 or r.iteration == iterations:
+            print(f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  "
+                  f"{problem.metric_name} {r.best_metric:8.1f}  trajectories {r.trajectories_used}")
 
     try:
         history = search.run(iterations, report)

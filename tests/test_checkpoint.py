@@ -424,3 +424,46 @@ def test_the_optimizer_refuses_a_checkpoint_of_another_configuration(tmp_path):
     assert (f"checkpoint {path} was written by a run of another configuration: seed = 0 in the checkpoint, 1 here; "
             f'swarm.update = "asynchronous" in the checkpoint, "synchronous" here') in res.stderr, res.stderr
     assert open(path).read() == before  # refused, not overwritten
+
+
+def test_train_stopped_by_ctrl_c_writes_the_last_whole_iteration_and_continues(tmp_path, capsys):
+    _, ref = reference_run(tmp_path, capsys)
+    path = str(tmp_path / "run.json")
+    # Every 1000: the only checkpoint before the end is the one written on Ctrl-C.
+    proc = subprocess.Popen([*train_cmd("--checkpoint", path, "--checkpoint-every", "1000")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            start_new_session=True)
+    try:
+        while not proc.stdout.readline().startswith("iteration     5 "):  # a line per iteration (--every 1)
+            assert proc.poll() is None, proc.stderr.read()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    at = checkpoint.read(path)["iteration"]
+    assert 5 <= at < 30 and f"{path} holds iteration {at} (written now)" in err and "Traceback" not in err, err
+    res = subprocess.run(train_cmd("--checkpoint", path), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and f"resuming from {path} at iteration {at}" in res.stdout, res.stderr
+    assert without_seconds(checkpoint.read(path)["state"]["history"]) == without_seconds(ref["state"]["history"])
+
+
+def test_train_refuses_another_configuration_or_fewer_iterations(tmp_path, capsys):
+    path = str(tmp_path / "run.json")
+    assert train.main(["--iterations", "3", "--retest", "5", "--swarm-size", "4", "--checkpoint", path]) == 0
+    before = open(path).read()
+    assert train.main(["--iterations", "3", "--retest", "5", "--swarm-size", "5", "--trajectories", "2",
+                       "--checkpoint", path]) == 2
+    err = capsys.readouterr().err
+    assert (f"train: checkpoint {path} was written by a run of another configuration: swarm.size = 4 in the "
+            f"checkpoint, 5 here; trajectories = 1 in the checkpoint, 2 here") in err, err
+    assert train.main(["--iterations", "2", "--retest", "5", "--swarm-size", "4", "--checkpoint", path]) == 2
+    assert f"checkpoint {path} is at iteration 3, beyond --iterations 2" in capsys.readouterr().err
+    assert open(path).read() == before
+    # More iterations than the checkpoint's run: it goes on to the new count.
+    assert train.main(["--iterations", "5", "--retest", "5", "--swarm-size", "4", "--checkpoint", path]) == 0
+    assert f"resuming from {path} at iteration 3" in capsys.readouterr().out
+    assert checkpoint.read(path)["iteration"] == 5
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--checkpoint", path, "--checkpoint-every", "0"])
+    assert exc.value.code == 2 and "argument --checkpoint-every: must be an integer >= 1" in capsys.readouterr().err
