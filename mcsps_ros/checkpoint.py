@@ -125,7 +125,7 @@ def load_into(path, search):
         raise CheckpointMismatch(path, diffs)
     try:
         search.restore(doc["state"])
-    except (KeyError, TypeError, ValueError, IndexError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
         raise CheckpointError(f"checkpoint {path} is malformed: {type(exc).__name__}: {exc}") from None
     return search.swarm.iteration
 

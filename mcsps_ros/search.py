@@ -345,9 +345,10 @@ class MonteCarloSwarmPolicySearch:
         if history and history[-1].iteration != int(state["swarm"]["iteration"]):
             raise ValueError(f"search state: history ends at iteration {history[-1].iteration}, the swarm is at "
                              f"{state['swarm']['iteration']}")
-        self.swarm.restore(state["swarm"])
-        for evaluator, counts in ((self.evaluator, state["evaluator"]), (self.retester, state["retester"])):
-            evaluator.next_episode = int(counts["next_episode"])
-            evaluator.trajectories_used = int(counts["trajectories_used"])
+        counters = [(evaluator, int(counts["next_episode"]), int(counts["trajectories_used"]))
+                    for evaluator, counts in ((self.evaluator, state["evaluator"]), (self.retester, state["retester"]))]
+        self.swarm.restore(state["swarm"])  # last check that can fail: nothing is changed before it
+        for evaluator, next_episode, used in counters:
+            evaluator.next_episode, evaluator.trajectories_used = next_episode, used
         self._retested = retested
         self.history = history

@@ -297,9 +297,10 @@ class ParticleSwarm:
         if state["pending"] is not None:
             pending = np.array(state["pending"], dtype=np.int64)
             request = np.array(state["request"], dtype=np.float64).reshape(-1, d)
-        self.rng.bit_generator.state = state["rng"]  # numpy checks the dict's keys and types
+        iteration, initialised, evaluations = int(state["iteration"]), bool(state["initialised"]), int(
+            state["evaluations"])
+        self.rng.bit_generator.state = state["rng"]  # numpy checks the dict's keys and types; last that can fail
         self.positions, self.velocities = positions, velocities
         self.best_positions, self.best_fitness, self.best_samples = best_positions, best_fitness, best_samples
-        self.iteration, self.initialised = int(state["iteration"]), bool(state["initialised"])
-        self.evaluations, self._cursor = int(state["evaluations"]), cursor
-        self._pending, self._request = pending, request
+        self.iteration, self.initialised, self.evaluations = iteration, initialised, evaluations
+        self._cursor, self._pending, self._request = cursor, pending, request

@@ -2,6 +2,8 @@
 
 Defaults are the paper's pendulum protocol: 25 particles, 200 iterations,
 M = 1 trajectory per estimate, the best re-tested on 500 fresh trajectories.
+``--checkpoint PATH`` saves the run as it goes and continues it when PATH
+exists (:mod:`mcsps_ros.checkpoint`).
 """
 
 import argparse
@@ -97,7 +99,8 @@ def main(argv=None):
     except KeyboardInterrupt:
         # The file stays whole whenever the interruption came; write the last whole iteration if it is not yet.
         saved = checkpointer.flush() if checkpointer is not None else None
-        where = f"; {args.checkpoint} holds iteration {checkpointer.written}" if checkpointer is not None else ""
+        where = ("" if checkpointer is None else f"; no checkpoint written" if checkpointer.written is None
+                 else f"; {args.checkpoint} holds iteration {checkpointer.written}")
         done = f"after iteration {search.history[-1].iteration}" if search.history else "before iteration 0"
         print(f"train: interrupted {done}{where}"
               f"{' (written now)' if saved is not None else ''}", file=sys.stderr)

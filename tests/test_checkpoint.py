@@ -373,10 +373,11 @@ def test_the_optimizer_stopped_by_sigint_continues_from_its_checkpoint(tmp_path)
     assert_continued_like_the_batch_run(log_of(first), log_of(second), path, resumed_at, search, bag)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, None])
 def test_the_optimizer_on_the_ros_evaluator_continues_from_its_checkpoint(tmp_path, sig):
-    # SIGKILL lands between two checkpoints (every 3 iterations); SIGINT mid-episode, where the search is
-    # mid-iteration: the checkpoint written then is the last whole iteration's.
+    # SIGKILL lands between two checkpoints (every 3 iterations); SIGINT wherever it lands (often mid-episode,
+    # the search mid-iteration): the checkpoint written then is the last whole iteration's. None: a finished
+    # 4-iteration batch run, continued to 9 on the ros evaluator (both give the same history by design).
     path, bag = str(tmp_path / "opt.json"), str(tmp_path / "best.mcap")
     values = {"seed": 7, "iterations": 9, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1,
               "evaluator": "ros", "episode_timeout": 5.0, "checkpoint_path": path, "checkpoint_every": 3,
@@ -385,11 +386,18 @@ def test_the_optimizer_on_the_ros_evaluator_continues_from_its_checkpoint(tmp_pa
     pair = [start_node("simulator", ns, "-p", "mode:=lockstep", log_dir=logs), start_node("controller", ns,
                                                                                           log_dir=logs)]
     try:
-        first = node_run(ns, tmp_path, "first", values)
+        if sig is None:
+            first = node_run(ns, tmp_path, "first", {**values, "evaluator": "batch", "iterations": 4,
+                                                     "bag_path": "none"})
+        else:
+            first = node_run(ns, tmp_path, "first", values)
         try:
-            wait_for_line(first, "iteration     4 ")
-            first.send_signal(sig)
-            assert first.wait(timeout=60) == (-9 if sig == signal.SIGKILL else 130), log_of(first)
+            if sig is None:
+                assert first.wait(timeout=120) == 0, log_of(first)
+            else:
+                wait_for_line(first, "iteration     4 ")
+                first.send_signal(sig)
+                assert first.wait(timeout=60) == (-9 if sig == signal.SIGKILL else 130), log_of(first)
         finally:
             first.kill()
         resumed_at = checkpoint.read(path)["iteration"]
