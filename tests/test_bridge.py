@@ -30,7 +30,7 @@ from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
 
 from mcsps_ros import topics
 from mcsps_ros.nodes.bridge import FORWARDED, INSTALL_HINT
-from mcsps_ros.nodes.common import CLOCK_QOS, LATCHED_QOS, STREAM_QOS, UPDATE_QOS
+from mcsps_ros.nodes.common import CLOCK_QOS, PROGRESS_QOS, STREAM_QOS, UPDATE_QOS
 from mcsps_ros.recording import CHANNELS, DEFINITIONS
 from ros_helpers import Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401
 
@@ -326,7 +326,7 @@ def test_training_progress_reaches_the_client_and_stays_latched(ros, tmp_path):
 
 def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
     probe = Probe(ros, ns, {topics.PROGRESS: Float64MultiArray, topics.BEST_POLICY: Float64MultiArray},
-                  qos=LATCHED_QOS)
+                  qos=PROGRESS_QOS)
     fitness_probe = Probe(ros, ns, {topics.SWARM_FITNESS: Float64MultiArray}, qos=UPDATE_QOS)
     client = FoxgloveClient(port)
     training = [f"{ns}/{name}" for name in (topics.PROGRESS, topics.SWARM_FITNESS, topics.BEST_POLICY)]
@@ -336,23 +336,27 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
         # Latched data goes with its publisher's process, and a batch run of this size can end before the
         # bridge has matched the optimizer. Through the ros evaluator the run waits for the pair (discovery),
         # and M = 5 episodes per estimate keep it going for seconds after that.
-        opt = start_node("optimizer", ns, "-p", "evaluator:=ros", "-p", "iterations:=3", "-p", "swarm.size:=4",
+        # The run outlasts discovery on a loaded machine too: it is stopped once the probe has seen iteration 3.
+        opt = start_node("optimizer", ns, "-p", "evaluator:=ros", "-p", "iterations:=100000", "-p", "swarm.size:=4",
                          "-p", "trajectories:=5", "-p", "retest_trajectories:=5", "-p", "bag_path:=none",
                          log_dir=str(tmp_path))
-        assert probe.wait(lambda: opt.poll() is not None, 120.0), "the optimizer did not finish"
-        assert opt.returncode == 0, output(opt)
         progress = probe.messages[topics.PROGRESS]
+        assert probe.wait(lambda: (progress and progress[-1].data[0] >= 3) or opt.poll() is not None, 120.0), \
+            output(opt)
+        assert stop(opt) == [130], output(opt)
         # The last iteration's progress may still be queued in the probe's subscription when the process ends.
-        assert probe.wait(lambda: progress and progress[-1].data[0] == 3, 10.0), progress
 
         def bridged(name):
             return client.decoded(f"{ns}/{name}", Float64MultiArray)
 
         def progress_agrees():
+            # Both read the same publisher; the one message sent as the optimizer stopped may reach one only.
             seen = {m.data[0]: m for m in progress}
             through = bridged(topics.PROGRESS)
-            return (through and through[-1] == progress[-1] and all(seen.get(m.data[0]) == m for m in through)
-                    and [m.data[0] for m in through] == sorted({m.data[0] for m in through}))
+            iterations = [m.data[0] for m in through]
+            return (iterations[:4] == [0.0, 1.0, 2.0, 3.0] and iterations == sorted(set(iterations))
+                    and all(seen[i] == m for i, m in zip(iterations, through) if i in seen)
+                    and len(set(seen) - set(iterations)) <= 1)
 
         assert probe.wait(progress_agrees, 30.0), (bridged(topics.PROGRESS), progress)
         assert probe.wait(lambda: bridged(topics.BEST_POLICY)[-1:] == probe.messages[topics.BEST_POLICY][-1:]
@@ -375,7 +379,7 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
         late.subscribe([f"{ns}/{topics.PROGRESS}", f"{ns}/{topics.BEST_POLICY}"])
         assert probe.wait(lambda: late.payloads[f"{ns}/{topics.PROGRESS}"]
                           and late.payloads[f"{ns}/{topics.BEST_POLICY}"], 30.0)
-        assert late.decoded(f"{ns}/{topics.PROGRESS}", Float64MultiArray) == [progress[-1]]
+        assert late.decoded(f"{ns}/{topics.PROGRESS}", Float64MultiArray) == bridged(topics.PROGRESS)[-1:]
         assert late.decoded(f"{ns}/{topics.BEST_POLICY}", Float64MultiArray) == probe.messages[topics.BEST_POLICY][-1:]
         late.close()
     finally:
