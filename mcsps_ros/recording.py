@@ -42,8 +42,8 @@ import numpy as np
 
 from . import __version__
 from .plants import PLANTS
-from .topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, COMMAND_JOINT, DEFAULT_NAMESPACE, EPISODE, JOINTS, REWARD,
-                     STATE,
+from .topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, COMMAND_JOINT, DEFAULT_NAMESPACE, EPISODE, JOINTS,
+                     POLICY_PARAMETER, REWARD, STATE,
                      joints_to_state, state_tag, state_to_joints)
 
 FORMAT = "mcsps_ros/recording/2"   # 2: commands are tagged JointStates (effort[0]), states carry their tags
@@ -274,24 +274,29 @@ class McapRecorder:
     def write_policy(self, t_ns, params):
         """Write the policy parameters (latched ``best_policy``); episodes that follow use them."""
         data = [float(v) for v in np.ravel(params)]
-        self._write([(BEST_POLICY, t_ns, {"layout": {"dim": [{"label": "parameters", "size": len(data),
+        self._write([(BEST_POLICY, t_ns, {"layout": {"dim": [{"label": POLICY_PARAMETER, "size": len(data),
                                                                "stride": len(data)}], "data_offset": 0},
                                           "data": data})])
 
-    def write_episode(self, start_ns, dt, episode, key, states, commands, applied, rewards, total=None, **extra):
+    def write_episode(self, start_ns, dt, episode, key, states, commands, applied, rewards, total=None,
+                      terminated=False, **extra):
         """Write a whole episode (arrays as in :class:`~mcsps_ros.problems.Rollouts`, ``T = len(rewards)``)
-        framed by its events, from ``start_ns`` with step ``dt`` (s). Returns the start time of the next one."""
+        framed by its events, from ``start_ns`` with step ``dt`` (s). Returns the start time of the next one.
+
+        The events carry the fields the simulator's live ones do (``mode`` is ``"batch"``: the compiled
+        engine ran the episode, so no command was ever dropped)."""
         step = dt_ns(dt)
         n = len(rewards)
-        common = {"episode": int(episode), "key": int(key)}
-        self.write_episode_event(start_ns, {"event": "start", **common})
+        common = {"benchmark": self.benchmark, "mode": "batch", "episode": int(episode), "key": int(key)}
+        self.write_episode_event(start_ns, {"event": "start", **common, "state": [float(v) for v in states[0]]})
         for t in range(n):
             self.write_step(start_ns + t * step, states[t], commands[t], applied[t], rewards[t],
                             state_tag(key, episode, t))
         end_ns = start_ns + n * step
         self.write_step(end_ns, states[n], tag=state_tag(key, episode, n, final=True))
         total = float(np.sum(rewards[:n])) if total is None else float(total)
-        self.write_episode_event(end_ns, {"event": "end", **common, "steps": n, "return": total, **extra})
+        self.write_episode_event(end_ns, {"event": "end", **common, "steps": n, "return": total,
+                                          "terminated": bool(terminated), "commands_dropped": 0, **extra})
         return end_ns + step
 
     def close(self):
@@ -416,9 +421,12 @@ def record_best_policy(problem, params, path, key, episodes=3, metadata=None, na
         t_ns = 0
         for m in range(recorded):
             n = int(result.steps[0, m])
+            # Whether the episode ended by itself (fall, goal) or at the cap: the last step again, through the
+            # plant's own step function.
+            done = problem.plant.step(result.states[0, m, n - 1], result.commands[0, m, n - 1], key, m, n - 1)[2]
             t_ns = rec.write_episode(t_ns, problem.plant.dt, m, key, result.states[0, m, :n + 1],
                                      result.commands[0, m, :n], result.applied[0, m, :n],
-                                     result.rewards[0, m, :n], total=result.totals[0, m])
+                                     result.rewards[0, m, :n], total=result.totals[0, m], terminated=done)
         m = recorded
     except RecordingInterrupted as exc:
         exc.episodes, exc.left = m, rec.abort()

@@ -52,6 +52,16 @@ def png_size(n_panels):
 
 def render_png(recording, out):
     """Plot ``recording`` (a :class:`~mcsps_ros.recording.Recording`) to the PNG ``out``; returns the panel count."""
+    import matplotlib.pyplot as plt
+
+    fig, n_panels = draw(recording)
+    fig.savefig(out, dpi=DPI)            # no tight bbox: the size stays png_size(n_panels)
+    plt.close(fig)
+    return n_panels
+
+
+def draw(recording):
+    """``(Figure, panel count)``: one panel per state component (angles unwrapped), command, applied, reward."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -71,7 +81,12 @@ def render_png(recording, out):
         t = e.times_ns / 1e9                   # s of simulated time
         label = f"episode {e.episode} ({e.steps} steps, return {e.total:g})"
         for i in range(dim):
-            axes[i].plot(t, e.states[:, i], lw=0.8, label=label)
+            values = e.states[:, i]
+            if i < len(units) and units[i] == "rad" and len(values):
+                # The acrobot's dynamics wrap th1 at the hanging position and th2 at pi: plot the angle
+                # continuously (the same angle, without the 2 pi jumps of a sawtooth).
+                values = np.unwrap(values)
+            axes[i].plot(t, values, lw=0.8, label=label)
         n = e.steps                            # per-step quantities are plotted at the start of their step
         for ax, values in zip(axes[dim:], (e.commands, e.applied, e.rewards)):
             ax.step(t[:n], values, where="post", lw=0.8)
@@ -83,9 +98,7 @@ def render_png(recording, out):
         axes[0].legend(loc="upper right", fontsize="small")
     fig.suptitle(f"{recording.metadata.get('benchmark')}: {recording.path.name}")
     fig.tight_layout()
-    fig.savefig(out, dpi=DPI)            # no tight bbox: the size stays png_size(len(panels))
-    plt.close(fig)
-    return len(panels)
+    return fig, len(panels)
 
 
 def check_publishable(recording):

@@ -118,6 +118,14 @@ def test_rosbags_reads_the_same_with_the_jazzy_types(recorded):
     assert [(e["event"], e["episode"]) for e in events] == [(k, i) for i in range(len(expected))
                                                            for k in ("start", "end")]
     assert [e["steps"] for e in events if e["event"] == "end"] == [len(e[3]) for e in expected]
+    # The fields of the simulator's live events, and the live best-policy label.
+    starts, ends = events[0::2], events[1::2]
+    assert all(e["benchmark"] == problem.name and e["mode"] == "batch" for e in events)
+    assert [e["state"] for e in starts] == [list(e[0][0]) for e in expected]
+    # Terminated: the pendulum fell (its last reward is -1) before the 3000-step cap; the acrobot never ends.
+    assert [e["terminated"] for e in ends] == [problem.name == "pendulum" and e[3][-1] == -1.0 for e in expected]
+    assert all(e["commands_dropped"] == 0 for e in ends)
+    assert policy.layout.dim[0].label == "policy_parameters"
 
 
 def test_file_has_what_ros2_bag_play_needs(recorded):

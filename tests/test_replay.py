@@ -365,3 +365,25 @@ def test_a_topic_ros_refuses_is_one_error_line_when_publishing(tmp_path):
     assert published.stderr.startswith(f"replay: error: {path}: cannot publish on topic '/mcsps/not a name!'")
     assert published.stderr.count("\n") == 1, published.stderr
     assert rendered.returncode == 0, rendered.stderr   # rendering reads only the recording's own topics
+
+
+def test_the_plot_shows_the_acrobots_angles_without_wrap_jumps(tmp_path):
+    # Hanging at rest th1 sits exactly on the dynamics' wrap (3 pi/2 == -pi/2): the smallest swing makes
+    # the state jump by 2 pi. The plot draws the angle, not the jumps, and matches the states otherwise.
+    import matplotlib.pyplot as plt
+
+    from mcsps_ros.problems import make_problem
+    from mcsps_ros.recording import read_recording, record_best_policy
+    from mcsps_ros.replay import draw
+
+    problem = make_problem("acrobot")
+    path = tmp_path / "swing.mcap"
+    record_best_policy(problem, np.full(problem.n_parameters, 0.3), path, key=1, episodes=1)
+    recording = read_recording(path)
+    th1 = recording.episodes[0].states[:, 0]
+    assert np.max(np.abs(np.diff(th1))) > np.pi  # the recorded state does wrap
+    fig, _ = draw(recording)
+    plotted = fig.axes[0].lines[0].get_ydata()
+    plt.close(fig)
+    assert np.max(np.abs(np.diff(plotted))) < 1.0  # one 0.01 s step never turns the arm by a radian
+    np.testing.assert_allclose(np.mod(plotted, 2 * np.pi), np.mod(th1, 2 * np.pi), atol=1e-9)
