@@ -233,7 +233,7 @@ def test_train_killed_at_random_points_ends_with_the_uninterrupted_history(tmp_p
     path = str(tmp_path / "run.json")
     rng = random.Random(11)
     seen, kills = -1, 0
-    while kills < 5:
+    while kills < 5 and seen < 20:  # leave iterations to continue; a kill may still land after the last one
         proc = subprocess.Popen(train_cmd("--checkpoint", path, "--checkpoint-every", "1"), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 120
@@ -254,7 +254,6 @@ def test_train_killed_at_random_points_ends_with_the_uninterrupted_history(tmp_p
         assert [r.iteration for r in fresh.history] == list(range(seen + 1))
         assert computed(fresh.history) == [tuple(r[f] for f in COMPUTED) for r in ref["state"]["history"][:seen + 1]]
     assert kills >= 2, "the run ended before it could be killed twice: make it longer"
-    assert seen < 30
     res = subprocess.run(train_cmd("--checkpoint", path, "--checkpoint-every", "1"), capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 0, res.stderr
@@ -266,8 +265,9 @@ def test_train_killed_at_random_points_ends_with_the_uninterrupted_history(tmp_p
     assert final["state"]["swarm"] == ref["state"]["swarm"] and final["state"]["retester"] == ref["state"]["retester"]
     # What the continued run prints is what the uninterrupted one printed from there (timings aside).
     # (lines: the header, iteration 0 .. 30, final best, final selection; continued: header, resuming line, ...)
-    assert ref_lines[seen + 2].startswith(f"iteration {seen + 1:5d} ") and lines[2].startswith(
-        f"iteration {seen + 1:5d} ")
+    if seen < 30:  # else the kill came after the last checkpoint: only the final lines are left to print
+        assert ref_lines[seen + 2].startswith(f"iteration {seen + 1:5d} ") and lines[2].startswith(
+            f"iteration {seen + 1:5d} ")
     assert ([line for line in lines[2:] if not line.startswith("final best")]
             == [line for line in ref_lines[seen + 2:] if not line.startswith("final best")])
 

@@ -225,9 +225,11 @@ class Pair:
         so a mixed-up controller would accept every swap."""
         getter = self.node.create_client(GetParameters, f"{self.controller}/get_parameters")
         try:
+            # A request sent before the client has matched the service is lost: wait for it first.
+            if not spin_until(executor, getter.service_is_ready, timeout):
+                raise RosEvaluationError(f"controller {self.controller} offers no GetParameters service")
             future = getter.call_async(GetParameters.Request(names=["benchmark"]))
-            if not (spin_until(executor, getter.service_is_ready, timeout) and spin_until(executor, future.done,
-                                                                                            timeout)):
+            if not spin_until(executor, future.done, timeout):
                 raise RosEvaluationError(f"controller {self.controller} did not answer GetParameters")
             benchmark = future.result().values[0].string_value
         finally:
