@@ -25,6 +25,7 @@ ENCAPSULATION_LE = b"\x00\x01\x00\x00"
 _HEADER = 4  # encapsulation bytes before the payload; alignment counts from here
 
 _FLOAT64 = struct.Struct("<d")
+_U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
 _TIME = struct.Struct("<iI")
 
 
@@ -111,48 +112,43 @@ def read_joint_state(data):
     names what is wrong with bytes that are not such a message.
     """
     order = _byte_order(data, "JointState")
-    view = memoryview(data)[_HEADER:]
-    offset = 8  # stamp: int32 sec, uint32 nanosec
-
-    def uint32():
-        nonlocal offset
-        offset += _pad(offset, 4)
-        value = struct.unpack_from(order + "I", view, offset)[0]
-        offset += 4
-        return value
-
-    def string():
-        nonlocal offset
-        length = uint32()
-        if length == 0 or offset + length > len(view):
-            raise ValueError(f"JointState: string of {length} bytes at offset {offset} does not fit")
-        text = bytes(view[offset:offset + length - 1]).decode()
-        offset += length
-        return text
-
-    def doubles():
-        nonlocal offset
-        count = uint32()
-        if 8 * count > len(view) - offset:
-            raise ValueError(f"JointState: {count} doubles at offset {offset} do not fit in {len(data)} bytes")
-        if count:
-            offset += _pad(offset, 8)
-        values = struct.unpack_from(f"{order}{count}d", view, offset)
-        offset += 8 * count
-        return values
-
+    view = bytes(data[_HEADER:])
+    size = len(view)
+    u32 = _U32[order]
     try:
         sec, nanosec = struct.unpack_from(order + "iI", view, 0)
-        frame_id = string()
-        names = tuple(string() for _ in range(uint32()))
-        positions = doubles()
-        velocities = doubles()
-        efforts = doubles()
+        offset = 8  # after the stamp: int32 sec, uint32 nanosec
+        strings = []
+        count = 1   # the frame_id, then the names once their count is read
+        while count:
+            offset += -offset % 4
+            length = u32.unpack_from(view, offset)[0]
+            offset += 4
+            if length == 0 or offset + length > size:
+                raise ValueError(f"JointState: string of {length} bytes at offset {offset} does not fit")
+            strings.append(view[offset:offset + length - 1].decode())
+            offset += length
+            count -= 1
+            if len(strings) == 1:
+                offset += -offset % 4
+                count = u32.unpack_from(view, offset)[0]
+                offset += 4
+        arrays = []
+        for _ in range(3):  # position, velocity, effort
+            offset += -offset % 4
+            n = u32.unpack_from(view, offset)[0]
+            offset += 4
+            if 8 * n > size - offset:
+                raise ValueError(f"JointState: {n} doubles at offset {offset} do not fit in {len(data)} bytes")
+            if n:
+                offset += -offset % 8
+            arrays.append(struct.unpack_from(f"{order}{n}d", view, offset))
+            offset += 8 * n
     except struct.error as exc:
         raise ValueError(f"JointState: {len(data)} bytes, truncated ({exc})") from None
     except UnicodeDecodeError as exc:
         raise ValueError(f"JointState: frame_id is not UTF-8 ({exc})") from None
-    return sec * 1_000_000_000 + nanosec, frame_id, names, positions, velocities, efforts
+    return (sec * 1_000_000_000 + nanosec, strings[0], tuple(strings[1:]), *arrays)
 
 
 def read_frame_id(data):

@@ -17,8 +17,7 @@ import functools
 import json
 import math
 import time
-from dataclasses import dataclass
-from typing import Optional
+from typing import NamedTuple, Optional
 
 from .. import topics
 from . import cdr
@@ -30,8 +29,8 @@ class Rejected(ValueError):
     """A message that is well-formed on the wire but not acceptable here; the text says why."""
 
 
-@dataclass(frozen=True)
-class State:
+# Named tuples, not dataclasses: one is built per lockstep step, and a frozen dataclass costs a microsecond.
+class State(NamedTuple):
     """A plant state from the ``state`` topic: ``tag`` is ``(key, episode, step, final)`` or ``None``."""
 
     stamp_ns: int
@@ -40,8 +39,7 @@ class State:
     values: list
 
 
-@dataclass(frozen=True)
-class Command:
+class Command(NamedTuple):
     """A command from the ``command`` topic: ``tag`` is the ``(key, episode, step)`` it answers, or ``None``."""
 
     stamp_ns: int
@@ -57,9 +55,8 @@ def _tag(frame_id):
 
 
 def _finite(values, what):
-    for v in values:
-        if not math.isfinite(v):
-            raise Rejected(f"{what} has a non-finite entry {v!r}")
+    if not all(map(math.isfinite, values)):
+        raise Rejected(f"{what} has a non-finite entry {next(v for v in values if not math.isfinite(v))!r}")
 
 
 def _names(names, want, what):
