@@ -254,12 +254,15 @@ class McapRecorder:
     def write_step(self, t_ns, state, command=None, applied=None, reward=None, tag=""):
         """Write ``/clock`` and the state at ``t_ns`` (ns), then the step's command, applied force/torque
         (N or N m) and reward, each if given (leave them out for an episode's last state). ``tag`` is the
-        state's ``frame_id`` (:func:`mcsps_ros.topics.state_tag`); the command carries it too, as live."""
-        positions, velocities = state_to_joints(self.benchmark, state)
+        state's ``frame_id`` (:func:`mcsps_ros.topics.state_tag`); the command carries it too, as live.
+        ``state=None`` writes only the step's outcome, for a state written (and published) before."""
         stamp = _stamp(t_ns)
-        items = [(CLOCK, t_ns, {"clock": stamp}),
-                 (STATE, t_ns, {"header": {"stamp": stamp, "frame_id": tag}, "name": self.joint_names,
-                                "position": positions, "velocity": velocities, "effort": []})]
+        items = []
+        if state is not None:
+            positions, velocities = state_to_joints(self.benchmark, state)
+            items += [(CLOCK, t_ns, {"clock": stamp}),
+                      (STATE, t_ns, {"header": {"stamp": stamp, "frame_id": tag}, "name": self.joint_names,
+                                     "position": positions, "velocity": velocities, "effort": []})]
         if command is not None:
             items.append((COMMAND, t_ns, {"header": {"stamp": stamp, "frame_id": tag}, "name": [self.command_joint],
                                           "position": [], "velocity": [], "effort": [float(command)]}))

@@ -74,7 +74,7 @@ def test_seeded_episodes_through_ros_equal_the_batch_engine(ros, tmp_path, bench
         if problem.noisy:
             assert len(set(via_ros.steps.ravel())) > 1  # different seeds, different episodes
         # Lockstep drives /clock: one dt per step, never backwards.
-        assert probe.wait(lambda: len(probe.messages[topics.CLOCK]) > 0, 5.0)
+        assert probe.wait(lambda: len(probe.messages[topics.CLOCK]) > 0, TIMEOUT)
         ns_times = [m.clock.sec * 10 ** 9 + m.clock.nanosec for m in probe.messages[topics.CLOCK]]
         dt_ns = round(problem.plant.dt * 1e9)
         assert all(b > a for a, b in zip(ns_times, ns_times[1:]))
@@ -370,7 +370,7 @@ def test_lockstep_pairs_side_by_side_keep_their_own_simulated_time(ros, tmp_path
                 rollouts.rollout(np.zeros((1, problem.n_parameters)), np.array([[episode]]), KEY)
         for (problem, probe, _), ns in zip(loops, pairs):
             clocks = probe.messages[f"{ns}/clock"]
-            assert probe.wait(lambda: len(clocks) > 10, 5.0)
+            assert probe.wait(lambda: len(clocks) > 10, TIMEOUT)
             times = [m.clock.sec * 10 ** 9 + m.clock.nanosec for m in clocks]
             dt_ns = round(problem.plant.dt * 1e9)
             assert all(b > a for a, b in zip(times, times[1:])), ns  # one simulator's time, never another's
@@ -457,8 +457,8 @@ def test_lockstep_clock_drives_nodes_on_sim_time(ros, tmp_path):
         assert node.get_clock().now().nanoseconds == 0  # no /clock yet: sim time stands at 0
         rollouts.rollout(np.zeros((1, problem.n_parameters)), np.array([[0]]), 0)
         clocks = probe.messages[topics.CLOCK]
-        assert probe.wait(lambda: clocks and clocks[-1].clock.sec == 20, 5.0)  # 2000 steps of 0.01 s
-        assert probe.wait(lambda: node.get_clock().now().nanoseconds == 20 * 10 ** 9, 5.0)
+        assert probe.wait(lambda: clocks and clocks[-1].clock.sec == 20, TIMEOUT)  # 2000 steps of 0.01 s
+        assert probe.wait(lambda: node.get_clock().now().nanoseconds == 20 * 10 ** 9, TIMEOUT)
     finally:
         probe.close()
         ros.drop(node)

@@ -108,12 +108,9 @@ class SimulatorNode(Node):
         self.total += reward
         self.sim_ns += self.dt_ns
         final = done or self.step_index >= self.problem.max_steps
-        if self.recorder is not None:
-            self.recorder.write_step(before_ns, before, command, applied, reward,
+        if self.recorder is not None:  # the state before was recorded when it was published
+            self.recorder.write_step(before_ns, None, command, applied, reward,
                                      topics.state_tag(self.key, self.episode, self.step_index - 1))
-            if final:
-                self.recorder.write_step(self.sim_ns, self.state,
-                                         tag=topics.state_tag(self.key, self.episode, self.step_index, True))
         # The state first: it is the controller's cue, the rest is off the round trip's critical path.
         self._publish_state(final)
         if self.clock_pub is not None:
@@ -129,6 +126,8 @@ class SimulatorNode(Node):
     def _publish_state(self, final):
         stamp = self.sim_ns if self.lockstep else self.get_clock().now().nanoseconds
         tag = topics.state_tag(self.key, self.episode, self.step_index, final)
+        if self.recorder is not None:  # every state a subscriber sees is in the file, an abandoned start's too
+            self.recorder.write_step(self.sim_ns, self.state, tag=tag)
         self.state_pub.publish(self.state_encoder.encode(stamp, tag, *topics.state_to_joints(self.benchmark,
                                                                                              self.state)))
 
