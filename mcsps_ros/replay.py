@@ -171,9 +171,14 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
     import rclpy
     from rclpy.duration import Duration
     from rclpy.exceptions import NameValidationException
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=args)
+    from .nodes import signals
+
+    # As in the nodes (.nodes.signals): a signal is only recorded, and the loop stops between two publishes;
+    # rclpy's own handler would shut the context down under a publish in progress.
+    signals.install()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("replay")
     try:
         publishers = {}
@@ -193,18 +198,17 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
         node.get_logger().info(f"replaying {len(ordered)} messages over "
                                f"{(ordered[-1].log_time - first) / 1e9 / speed:.2f} s (speed {speed:g})")
         for m in ordered:
-            delay = start + (m.log_time - first) / 1e9 / speed - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            if not rclpy.ok():
-                return False  # SIGINT / SIGTERM: rclpy has shut the context down
+            due = start + (m.log_time - first) / 1e9 / speed
+            while time.monotonic() < due and signals.received() is None:
+                time.sleep(min(0.1, max(0.0, due - time.monotonic())))  # slices: a signal ends the wait soon
+            if signals.received() is not None:
+                node.get_logger().info(f"{signals.signal_name(signals.received())}: stopping the replay")
+                return False
             publishers[m.topic].publish(m.data)
         # Give reliable subscribers the tail of the log before the publishers go away.
         for pub in publishers.values():
             pub.wait_for_all_acked(Duration(seconds=2.0))
-        return True
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return False
+        return signals.received() is None
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
