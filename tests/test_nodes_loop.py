@@ -175,7 +175,7 @@ def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path
         assert (rec.header, list(rec.name), list(rec.position), list(rec.velocity)) == (
             live.header, list(live.name), list(live.position), list(live.velocity))
     live_events = [json.loads(m.data) for m in probe.messages[topics.EPISODE]]
-    assert [e.end_event for e in recording.episodes] == [e for e in live_events if e["event"] == "end"]
+    assert [e.end_event for e in complete] == [e for e in live_events if e["event"] == "end"]
     step_ns = round(problem.plant.dt * 1e9)
     for before, after in zip(recording.episodes, recording.episodes[1:]):
         assert after.times_ns[0] == before.times_ns[-1] + step_ns
