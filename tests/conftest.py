@@ -31,6 +31,50 @@ if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+def _descendants(root):
+    """Pids of every living descendant of ``root`` (from /proc; empty where there is none)."""
+    children = {}
+    for entry in os.listdir("/proc") if os.path.isdir("/proc") else ():
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue  # gone meanwhile
+            children.setdefault(ppid, []).append(int(entry))
+    found, todo = [], [root]
+    while todo:
+        for pid in children.get(todo.pop(), ()):
+            found.append(pid)
+            todo.append(pid)
+    return found
+
+
+def _kill_descendants():
+    # Nodes run in sessions of their own, so a signal to pytest does not reach them: a killed run would
+    # leave them publishing on its domain (and /clock) for whichever run takes that domain id next.
+    for pid in _descendants(os.getpid()):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+
+
+def _terminated(signum, frame):
+    _kill_descendants()
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+
+
+for _sig in (signal.SIGTERM, signal.SIGHUP):
+    signal.signal(_sig, _terminated)
+
+
+def pytest_unconfigure(config):
+    """Whatever a test left running (it should not) ends with the run."""
+    _kill_descendants()
+
+
 @pytest.fixture(scope="session")
 def balancing_policy():
     """Pendulum parameters that balance for thousands of steps, from a short seeded search."""
