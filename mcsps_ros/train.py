@@ -8,6 +8,7 @@ exists (:mod:`mcsps_ros.checkpoint`).
 
 import argparse
 import os
+import signal
 import sys
 
 from . import checkpoint
@@ -109,6 +110,16 @@ def main(argv=None):
             print(f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  "
                   f"{problem.metric_name} {r.best_metric:8.1f}  trajectories {r.trajectories_used}")
 
+    caught = []
+
+    def interrupt(signum, frame):
+        # SIGTERM (a supervisor, `timeout`, `kill`) ends the run as Ctrl-C does; a second signal waits for
+        # the clean-up of the first (the checkpoint is written atomically either way).
+        if not caught:
+            caught.append(signal.Signals(signum).name)
+            raise KeyboardInterrupt
+
+    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         history = search.run(iterations, report)
     except KeyboardInterrupt:
@@ -117,9 +128,12 @@ def main(argv=None):
         where = ("" if checkpointer is None else f"; no checkpoint written" if checkpointer.written is None
                  else f"; {args.checkpoint} holds iteration {checkpointer.written}")
         done = f"after iteration {search.history[-1].iteration}" if search.history else "before iteration 0"
-        print(f"train: interrupted {done}{where}"
+        print(f"train: interrupted by {caught[0] if caught else 'SIGINT'} {done}{where}"
               f"{' (written now)' if saved is not None else ''}", file=sys.stderr)
         return 130
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     total = sum(r.seconds for r in history)
     print(f"final best: {problem.metric_name} {history[-1].best_metric:.1f} (mean over {retest} fresh "
           f"trajectories), {history[-1].trajectories_used} trajectories, {total:.1f} s")

@@ -434,7 +434,8 @@ def test_the_optimizer_refuses_a_checkpoint_of_another_configuration(tmp_path):
     assert open(path).read() == before  # refused, not overwritten
 
 
-def test_train_stopped_by_ctrl_c_writes_the_last_whole_iteration_and_continues(tmp_path, capsys):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_train_stopped_by_a_signal_writes_the_last_whole_iteration_and_continues(tmp_path, capsys, sig):
     _, ref = reference_run(tmp_path, capsys)
     path = str(tmp_path / "run.json")
     # Every 1000: the only checkpoint before the end is the one written on Ctrl-C.
@@ -444,13 +445,14 @@ def test_train_stopped_by_ctrl_c_writes_the_last_whole_iteration_and_continues(t
     try:
         while not proc.stdout.readline().startswith("iteration     5 "):  # a line per iteration (--every 1)
             assert proc.poll() is None, proc.stderr.read()
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
     assert proc.returncode == 130, err
     at = checkpoint.read(path)["iteration"]
     assert 5 <= at < 30 and f"{path} holds iteration {at} (written now)" in err and "Traceback" not in err, err
+    assert f"train: interrupted by {signal.Signals(sig).name} after iteration " in err, err
     res = subprocess.run(train_cmd("--checkpoint", path), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and f"resuming from {path} at iteration {at}" in res.stdout, res.stderr
     assert without_seconds(checkpoint.read(path)["state"]["history"]) == without_seconds(ref["state"]["history"])
