@@ -363,14 +363,24 @@ def test_the_optimizer_stopped_by_sigint_continues_from_its_checkpoint(tmp_path)
     resumed_at = checkpoint.read(path)["iteration"]
     assert 5 <= resumed_at < 40 and f"wrote checkpoint {path} at iteration {resumed_at}" in log_of(first)
     assert not os.path.exists(bag)
+    # A watcher of the continued run gets the whole history on `progress`, the restored iterations first.
+    monitor = subprocess.Popen([sys.executable, "-m", "mcsps_ros.nodes.monitor", "--count", "41", "--ros-args", "-r",
+                                f"__ns:={ns}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
     second = node_run(ns, tmp_path, "second", values)
     try:
         assert second.wait(timeout=180) == 0, log_of(second)
+        watched, err = monitor.communicate(timeout=60)
     finally:
         second.kill()
+        monitor.kill()
+    assert monitor.returncode == 0, err
     search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=9, trajectories=3, retest_trajectories=20)
     search.run(40)
     assert_continued_like_the_batch_run(log_of(first), log_of(second), path, resumed_at, search, bag)
+    rows = [line.split() for line in watched.splitlines() if line.strip()[:1].isdigit()]
+    assert [int(r[0]) for r in rows] == list(range(41)), watched
+    assert [r[2] for r in rows] == [f"{r.best_metric:.1f}" for r in search.history], watched  # as printed
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, None])

@@ -94,13 +94,16 @@ class OptimizerNode(Node):
         return self.create_client(SetParameters, f"{target}/set_parameters")
 
     # -- reporting ------------------------------------------------------------------------------
+    def publish_progress(self, record):
+        self.progress_pub.publish(array_msg(
+            [record.iteration, record.best_estimate, record.best_metric, record.trajectories_used, record.seconds],
+            ",".join(topics.PROGRESS_FIELDS)))
+
     def report(self, record):
         """Publish one iteration's progress, the swarm's fitnesses and (if changed) the best policy."""
         # Fitnesses first, so a monitor shows them on this iteration's progress line.
         self.fitness_pub.publish(array_msg(self.search.swarm.best_fitness, "personal_best_estimate"))
-        self.progress_pub.publish(array_msg(
-            [record.iteration, record.best_estimate, record.best_metric, record.trajectories_used, record.seconds],
-            ",".join(topics.PROGRESS_FIELDS)))
+        self.publish_progress(record)
         position, _ = self.search.best()
         if self.best_position is None or not np.array_equal(position, self.best_position):
             self.best_position = position
@@ -129,6 +132,9 @@ class OptimizerNode(Node):
         """Run the search to the end and write the MCAP; returns the exit status (130: interrupted)."""
         p = self.p
         checkpoints = self.open_checkpoint()  # before the pairs: a wrong checkpoint stops the node at once
+        # A resumed run's progress starts from iteration 0 too (transient_local): a watcher sees one history.
+        for record in self.search.history:
+            self.publish_progress(record)
         if p["evaluator"] == "ros":
             rollouts = RosRollouts(self.problem, self, executor, EVALUATION_CONTROLLER, p["episode_timeout"],
                                    pairs=p["pairs"])
