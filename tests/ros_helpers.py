@@ -18,9 +18,10 @@ from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
 from mcsps_ros.nodes.common import STREAM_QOS, spin_until
+from mcsps_ros.nodes.ros_evaluator import ResentCall
 
 __all__ = ["ros", "unique_namespace", "start_node", "stop", "Probe", "spin_until", "STREAM_QOS", "run_node_cmd",
-           "output", "RosEnv"]
+           "output", "RosEnv", "call_service"]
 
 
 class RosEnv:
@@ -54,6 +55,25 @@ def ros():
 def unique_namespace():
     """A fresh namespace, so tests sharing a ROS domain never see each other's nodes."""
     return f"/t{uuid.uuid4().hex[:10]}"
+
+
+def call_service(env, client, request, timeout=120.0):
+    """The response to ``request`` (resent until answered: a loaded machine can lose the first reply;
+    every request the tests send is idempotent). The timeout only bounds a hang."""
+    assert spin_until(env.executor, client.service_is_ready, timeout), f"no service {client.srv_name}"
+    call = ResentCall(client, request, time.monotonic())
+    reply = []
+
+    def answered():
+        response = call.poll(time.monotonic())
+        if response is not None:
+            reply.append(response)
+        return bool(reply)
+
+    if not spin_until(env.executor, answered, timeout):
+        call.cancel()
+        raise AssertionError(f"no answer from {client.srv_name} in {timeout:.0f} s")
+    return reply[0]
 
 
 def node_command(name, namespace=None, *ros_args):

@@ -11,16 +11,14 @@ from sensor_msgs.msg import JointState
 
 from mcsps_ros import topics
 from mcsps_ros.problems import make_problem
-from ros_helpers import (Probe, output, ros, run_node_cmd, spin_until, start_node, stop,  # noqa: F401 (ros: fixture)
-                         unique_namespace)
+from ros_helpers import (Probe, call_service, output, ros, run_node_cmd, spin_until,  # noqa: F401 (ros: fixture)
+                         start_node, stop, unique_namespace)
 
 TIMEOUT = 20.0
 
 
 def call(env, client, request):
-    future = client.call_async(request)
-    assert spin_until(env.executor, future.done, TIMEOUT), "no answer from the controller"
-    return future.result()
+    return call_service(env, client, request)
 
 
 def set_request(value, kind=Parameter.Type.DOUBLE_ARRAY):

@@ -12,7 +12,7 @@ from mcsps_ros import topics
 from mcsps_ros.nodes.common import LATCHED_QOS
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
-from ros_helpers import Probe, output, ros, run_node_cmd, start_node, stop, unique_namespace  # noqa: F401
+from ros_helpers import Probe, call_service, output, ros, run_node_cmd, start_node, stop, unique_namespace  # noqa: F401
 
 TINY = {"seed": 3, "iterations": 3, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1}
 
@@ -72,11 +72,10 @@ def test_monitor_shows_live_progress(ros, tmp_path):
         assert probe.wait(lambda: probe.messages[topics.BEST_POLICY] or opt.poll() is not None, 60.0)
         # How many bests the probe sees depends on when discovery completes (the best may have settled
         # by then); the latched final one always arrives, and the controller must hold it.
-        assert probe.wait(lambda: opt.poll() is not None, 60.0)
+        assert probe.wait(lambda: opt.poll() is not None, 300.0)  # a hang guard (about 15 s on a quiet machine)
         assert opt.returncode == 0, output(opt)
-        future = getter.call_async(GetParameters.Request(names=[topics.POLICY_PARAMETER]))
-        assert probe.wait(future.done, 10.0)
-        held = future.result().values[0].double_array_value
+        reply = call_service(ros, getter, GetParameters.Request(names=[topics.POLICY_PARAMETER]))
+        held = reply.values[0].double_array_value
         # The last best the probe saw is the final one (latched) and the one the controller holds.
         np.testing.assert_array_equal(held, probe.messages[topics.BEST_POLICY][-1].data)
         assert np.any(np.asarray(held) != 0.0)

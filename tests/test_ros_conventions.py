@@ -12,18 +12,14 @@ from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.parameter import parameter_value_to_python
 
 from mcsps_ros import config
-from ros_helpers import Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
+from ros_helpers import (Probe, call_service, output, ros, start_node, stop,  # noqa: F401 (ros: fixture)
+                         unique_namespace)
 
 TIMEOUT = 60.0
 
 
 def call(ros_env, client, request):
-    future = client.call_async(request)
-    deadline = time.monotonic() + TIMEOUT
-    while not future.done():
-        assert time.monotonic() < deadline, "no answer"
-        ros_env.executor.spin_once(timeout_sec=0.05)
-    return future.result()
+    return call_service(ros_env, client, request)
 
 
 def dump(ros_env, probe, node_name):

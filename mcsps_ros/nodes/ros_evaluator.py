@@ -35,6 +35,36 @@ from .common import STREAM_QOS, policy_request, spin_until
 
 
 RESTART_AFTER = 1.0  # s without progress before the reset is sent again (a healthy pair steps in under 1 ms)
+# s without a reply before a parameter request is sent again. service_is_ready() says the request can reach
+# the server, not that the server's reply writer has matched this client yet: on a loaded machine the first
+# reply can be lost. Both requests are idempotent (read a parameter; set the same policy), so resending is safe.
+RESEND_AFTER = 2.0
+
+
+class ResentCall:
+    """A service request sent again every :data:`RESEND_AFTER` s until one of its copies is answered."""
+
+    def __init__(self, client, request, now):
+        self.client, self.request = client, request
+        self.futures = [client.call_async(request)]
+        self.sent = self.last_sent = now
+
+    def poll(self, now):
+        """The response once a copy is answered, else ``None`` (after resending if it is time)."""
+        for future in self.futures:
+            if future.done():
+                self.cancel()
+                return future.result()
+        if now - self.last_sent >= RESEND_AFTER:
+            self.futures.append(self.client.call_async(self.request))
+            self.last_sent = now
+        return None
+
+    def cancel(self):
+        for future in self.futures:
+            if not future.done():
+                self.client.remove_pending_request(future)
+        self.futures = []
 
 
 class RosEvaluationError(RuntimeError):
@@ -151,7 +181,7 @@ class Pair:
         self.restarts = 0            # episodes started again (lost resets, other nodes' resets)
         self.next_request = 1        # request numbers of resets, never reused
         self.job = None              # (index, key, episode, params) being run
-        self.swap = None             # (future, sent at) of a pending SetParameters
+        self.swap = None             # the pending SetParameters (a ResentCall)
         self.run = None              # the EpisodeRun in progress
         self.collected = None        # record=True: per-step values of the current start
 
@@ -228,10 +258,21 @@ class Pair:
             # A request sent before the client has matched the service is lost: wait for it first.
             if not spin_until(executor, getter.service_is_ready, timeout):
                 raise RosEvaluationError(f"controller {self.controller} offers no GetParameters service")
-            future = getter.call_async(GetParameters.Request(names=["benchmark"]))
-            if not spin_until(executor, future.done, timeout):
-                raise RosEvaluationError(f"controller {self.controller} did not answer GetParameters")
-            benchmark = future.result().values[0].string_value
+            call = ResentCall(getter, GetParameters.Request(names=["benchmark"]), time.monotonic())
+            reply = []
+
+            def answered():
+                if not reply:
+                    response = call.poll(time.monotonic())
+                    if response is not None:
+                        reply.append(response)
+                return bool(reply)
+
+            if not spin_until(executor, answered, timeout):
+                call.cancel()
+                raise RosEvaluationError(f"controller {self.controller} did not answer GetParameters within "
+                                         f"{timeout:.1f} s")
+            benchmark = reply[0].values[0].string_value
         finally:
             self.node.destroy_client(getter)
         if benchmark != self.problem.name:
@@ -246,7 +287,7 @@ class Pair:
         if self.loaded is not None and np.array_equal(self.loaded, params):
             self._begin(now)
         else:
-            self.swap = (self.param_client.call_async(policy_request(params)), now)
+            self.swap = ResentCall(self.param_client, policy_request(params), now)
 
     def _begin(self, now):
         _, key, episode, _ = self.job
@@ -287,16 +328,16 @@ class Pair:
     def poll(self, now):
         """``(index, total, steps, collected)`` once the job is done, else ``None``."""
         if self.swap is not None:
-            future, sent = self.swap
-            if future.done():
+            response = self.swap.poll(now)
+            if response is not None:
                 self.swap = None
-                result = future.result().results[0]
+                result = response.results[0]
                 if not result.successful:
                     raise RosEvaluationError(f"controller {self.controller} refused the policy: {result.reason}")
                 self.loaded = np.array(self.job[3], dtype=np.float64)
                 self._begin(now)
-            elif now - sent > self.episode_timeout:
-                self.param_client.remove_pending_request(future)
+            elif now - self.swap.sent > self.episode_timeout:
+                self.swap.cancel()
                 self.swap = None
                 raise PairFailed(f"controller {self.controller} did not answer SetParameters within "
                                  f"{self.episode_timeout:.1f} s: {self.missing()}")
