@@ -106,8 +106,9 @@ def output(proc):
     return tuple(texts)
 
 
-def stop(*procs, sig=signal.SIGINT, timeout=10.0):
-    """Signal every process and wait for it (SIGKILL after ``timeout``); returns their exit codes."""
+def stop(*procs, sig=signal.SIGINT, timeout=60.0):
+    """Signal every process and wait for it (SIGKILL after ``timeout``, a hang guard: a node stops in well
+    under a second on a quiet machine, but a loaded one can take many); returns their exit codes."""
     for p in procs:
         if p.poll() is None:
             p.send_signal(sig)
