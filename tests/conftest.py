@@ -76,6 +76,24 @@ def pytest_unconfigure(config):
 
 
 @pytest.fixture(scope="session")
+def ros():
+    """rclpy for the whole run (a :class:`ros_helpers.RosEnv`): one context, so one DDS participant in this process.
+
+    Fast DDS can deadlock when two participants of one process discover each other (its intraprocess
+    path takes their locks in opposite orders: eProsima/Fast-DDS#1016, #6193); seen here as a test run
+    hung inside ``Node()``. Per-module contexts left such participants alive side by side.
+    """
+    import rclpy
+    from ros_helpers import RosEnv
+
+    env = RosEnv()
+    try:
+        yield env
+    finally:
+        rclpy.try_shutdown(context=env.context)
+
+
+@pytest.fixture(scope="session")
 def balancing_policy():
     """Pendulum parameters that balance for thousands of steps, from a short seeded search."""
     from mcsps_ros.problems import make_problem

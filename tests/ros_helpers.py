@@ -20,7 +20,7 @@ from rclpy.node import Node
 from mcsps_ros.nodes.common import STREAM_QOS, spin_until
 from mcsps_ros.nodes.ros_evaluator import ResentCall
 
-__all__ = ["ros", "unique_namespace", "start_node", "stop", "Probe", "spin_until", "STREAM_QOS", "run_node_cmd",
+__all__ = ["unique_namespace", "start_node", "stop", "Probe", "spin_until", "STREAM_QOS", "run_node_cmd",
            "output", "RosEnv", "call_service"]
 
 
@@ -40,16 +40,6 @@ class RosEnv:
     def drop(self, node):
         self.executor.remove_node(node)
         node.destroy_node()
-
-
-@pytest.fixture(scope="module")
-def ros():
-    """rclpy initialised for a test module (its own context); yields a :class:`RosEnv`."""
-    env = RosEnv()
-    try:
-        yield env
-    finally:
-        rclpy.try_shutdown(context=env.context)
 
 
 def unique_namespace():

@@ -32,7 +32,7 @@ from mcsps_ros import topics
 from mcsps_ros.nodes.bridge import FORWARDED, INSTALL_HINT
 from mcsps_ros.nodes.common import CLOCK_QOS, PROGRESS_QOS, STREAM_QOS, UPDATE_QOS
 from mcsps_ros.recording import CHANNELS, DEFINITIONS
-from ros_helpers import Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401
+from ros_helpers import Probe, output, start_node, stop, unique_namespace
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
 pytest.importorskip("foxglove")

@@ -2,6 +2,7 @@
 
 import os
 import re
+import uuid
 
 import pytest
 
@@ -58,26 +59,23 @@ def test_shipped_files_are_valid_and_hold_the_paper_protocol(benchmark):
 
 
 @pytest.mark.parametrize("benchmark", [None] + sorted(PAPER_PROTOCOL))
-def test_nodes_declare_the_paper_protocol_by_default(benchmark):
+def test_nodes_declare_the_paper_protocol_by_default(ros, benchmark):
     """What an optimizer node declares with no params file (through the function its __init__ calls):
     the paper's protocol for its benchmark, the pendulum's when none is given."""
-    import rclpy
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     from mcsps_ros.nodes.common import declare_parameters
 
-    context = rclpy.Context()
-    rclpy.init(context=context)
+    overrides = [] if benchmark is None else [Parameter("benchmark", value=benchmark)]
+    node = Node("optimizer", namespace=f"/t{uuid.uuid4().hex[:10]}", context=ros.context,
+                parameter_overrides=overrides)
     try:
-        overrides = [] if benchmark is None else [Parameter("benchmark", value=benchmark)]
-        node = Node("optimizer", context=context, parameter_overrides=overrides)
         values = declare_parameters(node, "optimizer")
         declared = {name: node.get_parameter(name).value for name in ("iterations", "trajectories",
                                                                        "retest_trajectories", *PAPER_SWARM)}
-        node.destroy_node()
     finally:
-        rclpy.try_shutdown(context=context)
+        node.destroy_node()
     iterations, m, retest = PAPER_PROTOCOL[benchmark or "pendulum"]
     assert {name: values[name] for name in declared} == declared   # what the node goes on to use
     assert declared == {"iterations": iterations, "trajectories": m, "retest_trajectories": retest, **PAPER_SWARM}

@@ -21,7 +21,7 @@ from mcsps_ros import topics
 from mcsps_ros.nodes.common import PROGRESS_QOS, STREAM_QOS
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
-from ros_helpers import Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
+from ros_helpers import Probe, output, start_node, stop, unique_namespace
 
 TIMEOUT = 60.0
 MESSAGES = 1000  # random messages per topic

@@ -19,7 +19,7 @@ from mcsps_ros.nodes.simulator import SimulatorNode
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes.common import LATCHED_QOS
-from ros_helpers import STREAM_QOS, Probe, output, ros, start_node, stop, unique_namespace  # noqa: F401 (ros: fixture)
+from ros_helpers import STREAM_QOS, Probe, output, start_node, stop, unique_namespace
 
 TIMEOUT = 30.0
 KEY = 0x5EED_1234_ABCD  # any 63-bit rollout key

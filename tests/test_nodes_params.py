@@ -11,8 +11,7 @@ from sensor_msgs.msg import JointState
 
 from mcsps_ros import topics
 from mcsps_ros.problems import make_problem
-from ros_helpers import (Probe, call_service, output, ros, run_node_cmd, spin_until,  # noqa: F401 (ros: fixture)
-                         start_node, stop, unique_namespace)
+from ros_helpers import Probe, call_service, output, run_node_cmd, spin_until, start_node, stop, unique_namespace
 
 TIMEOUT = 20.0
 

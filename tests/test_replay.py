@@ -37,9 +37,7 @@ def short_recording(tmp_path_factory):
     return path, read_recording(path)
 
 
-def test_replay_republishes_states_clock_and_policy_at_the_recorded_rate(short_recording):
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
+def test_replay_republishes_states_clock_and_policy_at_the_recorded_rate(ros, short_recording):
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
@@ -47,11 +45,8 @@ def test_replay_republishes_states_clock_and_policy_at_the_recorded_rate(short_r
 
     path, recording = short_recording
     namespace = f"/replay_{uuid.uuid4().hex[:8]}"   # remapped, so parallel runs never mix
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-    node = rclpy.create_node("replay_probe", context=context)
-    executor.add_node(node)
+    executor = ros.executor
+    node = ros.node(f"replay_probe_{uuid.uuid4().hex[:6]}", "/")
     got = {"state": [], "clock": [], "policy": [], "reward": []}
     reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     node.create_subscription(JointState, f"{namespace}/state",
@@ -81,8 +76,7 @@ def test_replay_republishes_states_clock_and_policy_at_the_recorded_rate(short_r
         if child.poll() is None:
             child.kill()
         _, stderr = child.communicate(timeout=10)
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        ros.drop(node)
     assert child.returncode == 0, stderr
 
     recorded = np.concatenate([e.states for e in recording.episodes])

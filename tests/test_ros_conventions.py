@@ -12,8 +12,7 @@ from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.parameter import parameter_value_to_python
 
 from mcsps_ros import config
-from ros_helpers import (Probe, call_service, output, ros, start_node, stop,  # noqa: F401 (ros: fixture)
-                         unique_namespace)
+from ros_helpers import Probe, call_service, output, start_node, stop, unique_namespace
 
 TIMEOUT = 60.0
 

@@ -21,7 +21,7 @@ from sensor_msgs.msg import JointState
 
 from mcsps_ros import topics
 from mcsps_ros.recording import read_recording
-from ros_helpers import Probe, node_command, ros, unique_namespace  # noqa: F401 (ros: fixture)
+from ros_helpers import Probe, node_command, unique_namespace
 
 DEADLINE = 60.0  # for any single event; only reached if something hangs
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
