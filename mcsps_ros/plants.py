@@ -147,15 +147,15 @@ ACRO_GOAL_TH2 = math.pi / 4
 ACRO_GOAL_DTH = math.pi / 2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def acrobot_in_goal(th1, th2, dth1, dth2):
     """True inside the goal box G: th1 in [pi/4, 3pi/4], |th2| <= pi/4, |dth| <= pi/2."""
     return (ACRO_GOAL_TH1[0] <= th1 <= ACRO_GOAL_TH1[1] and abs(th2) <= ACRO_GOAL_TH2
             and abs(dth1) <= ACRO_GOAL_DTH and abs(dth2) <= ACRO_GOAL_DTH)
 
 
-@njit(cache=True)
-def acrobot_step(th1, th2, dth1, dth2, torque):
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_step(th1, th2, dth1, dth2, torque, vector=False):
     """One explicit-Euler step of dt = 0.01 s under ``torque`` (N m) on joint 2.
 
     D(q) q_ddot + h + phi = (0, tau), solved by Cramer's rule; all four
@@ -163,9 +163,10 @@ def acrobot_step(th1, th2, dth1, dth2, torque):
     [-pi/2, 3pi/2], th2 into [-pi, pi], th1_dot is clamped to +-9 pi and
     th2_dot to +-4 pi. Returns ``(th1, th2, dth1, dth2, reward, done)`` with
     reward 1 when the post-step state is in the goal box; never done.
+    ``vector``: sin and cos from :mod:`mcsps_ros.vmath` instead of libm.
     """
-    c2 = math.cos(th2)
-    s2 = math.sin(th2)
+    c2 = vcos(th2) if vector else math.cos(th2)
+    s2 = vsin(th2) if vector else math.sin(th2)
     d11 = (ACRO_M1 * ACRO_LC1 * ACRO_LC1
            + ACRO_M2 * (ACRO_L1 * ACRO_L1 + ACRO_LC2 * ACRO_LC2 + 2.0 * ACRO_L1 * ACRO_LC2 * c2)
            + ACRO_I1 + ACRO_I2)
@@ -173,8 +174,8 @@ def acrobot_step(th1, th2, dth1, dth2, torque):
     d22 = ACRO_M2 * ACRO_LC2 * ACRO_LC2 + ACRO_I2
     h1 = -ACRO_M2 * ACRO_L1 * ACRO_LC2 * s2 * (dth2 * dth2 + 2.0 * dth1 * dth2)
     h2 = ACRO_M2 * ACRO_L1 * ACRO_LC2 * s2 * dth1 * dth1
-    phi2 = ACRO_M2 * ACRO_LC2 * ACRO_GRAVITY * math.cos(th1 + th2)
-    phi1 = (ACRO_M1 * ACRO_LC1 + ACRO_M2 * ACRO_L1) * ACRO_GRAVITY * math.cos(th1) + phi2
+    phi2 = ACRO_M2 * ACRO_LC2 * ACRO_GRAVITY * (vcos(th1 + th2) if vector else math.cos(th1 + th2))
+    phi1 = (ACRO_M1 * ACRO_LC1 + ACRO_M2 * ACRO_L1) * ACRO_GRAVITY * (vcos(th1) if vector else math.cos(th1)) + phi2
     # Cramer's rule on [[d11, d12], [d12, d22]] q_ddot = (-h1 - phi1, tau - h2 - phi2).
     rhs1 = -h1 - phi1
     rhs2 = torque - h2 - phi2
@@ -309,6 +310,9 @@ class Acrobot:
     max_steps = ACRO_MAX_STEPS
     noisy = False
 
+    def __init__(self, vector=False):
+        self.vector = bool(vector)  # sin/cos from mcsps_ros.vmath (the kernels' "vector" maths)
+
     def initial_state(self, key=0, episode=0):
         """(3pi/2, 0, 0, 0): hanging down at rest."""
         return np.array(ACRO_INITIAL_STATE)
@@ -316,7 +320,8 @@ class Acrobot:
     def step(self, state, torque, key=0, episode=0, step=0):
         """Returns ``(next_state, reward, terminated, applied_torque_Nm)``."""
         torque = float(min(max(torque, -ACRO_MAX_TORQUE), ACRO_MAX_TORQUE))
-        *s, reward, done = acrobot_step(state[0], state[1], state[2], state[3], torque)
+        *s, reward, done = acrobot_step(float(state[0]), float(state[1]), float(state[2]), float(state[3]), torque,
+                                        self.vector)
         return np.array(s), reward, done, torque
 
 

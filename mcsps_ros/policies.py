@@ -14,7 +14,7 @@ from numba import njit
 
 from .plants import (ACRO_DT, ACRO_GRAVITY, ACRO_I1, ACRO_I2, ACRO_L1, ACRO_LC1, ACRO_LC2, ACRO_M1,
                      ACRO_M2, ACRO_MAX_TORQUE, CAR_V_MAX, CAR_X_MAX, CAR_X_MIN, acrobot_in_goal)
-from .vmath import vexp
+from .vmath import vexp, vsin, vtanh
 
 
 def check_parameters(params, size, what="policy"):
@@ -203,8 +203,38 @@ class GibbsRBFPolicy:
 # --------------------------------------------------------------------------
 # Acrobot: tanh RBF swing-up, LQR inside the goal box
 # --------------------------------------------------------------------------
-@njit(cache=True)
-def acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch):
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_angle_exponent(th, centre, inv_two_s_sq, vector=False):
+    """-sin^2(th - centre) / (2 s^2) (``th`` in rad; ``vector``: sin from :mod:`mcsps_ros.vmath`)."""
+    s = vsin(th - centre) if vector else math.sin(th - centre)
+    return -s * s * inv_two_s_sq
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_angle_factor(th, centre, inv_two_s_sq, vector=False):
+    """exp(-sin^2(th - centre) / (2 s^2)): one angle axis of the acrobot's RBFs (``th`` in rad).
+
+    ``vector``: sin and exp from :mod:`mcsps_ros.vmath`.
+    """
+    a = acrobot_angle_exponent(th, centre, inv_two_s_sq, vector)
+    return vexp(a) if vector else math.exp(a)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_lqr_torque(th1, th2, dth1, dth2, g0, g1, g2, g3):
+    """clip(-K . (th1 - pi/2, th2, th1_dot, th2_dot), -2, 2) in N m, K = (g0, g1, g2, g3)."""
+    u = -(g0 * (th1 - 0.5 * math.pi) + g1 * th2 + g2 * dth1 + g3 * dth2)
+    return min(max(u, -ACRO_MAX_TORQUE), ACRO_MAX_TORQUE)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_squash(acc, vector=False):
+    """2 tanh(acc) in N m: the swing-up torque from the RBF sum (``vector``: :func:`~mcsps_ros.vmath.vtanh`)."""
+    return ACRO_MAX_TORQUE * (vtanh(acc) if vector else math.tanh(acc))
+
+
+@njit(cache=True, error_model="numpy")
+def acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch, vector=False):
     """Torque in [-2, 2] N m for the pre-step state (paper equation 6, corrected).
 
     Inside the goal box: tau = clip(-K . (th1 - pi/2, th2, th1_dot, th2_dot), -2, 2).
@@ -212,28 +242,26 @@ def acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, g
     - sin^2(th2 - m2)/(2 s2^2) - (th1_dot - m3)^2/(2 s3^2) - (th2_dot - m4)^2/(2 s4^2)))
     over the grid m1 x m2 x m3 x m4 (m1 outer), as a product of per-axis
     exponentials. ``inv_two_s_sq[k]`` is 1 / (2 s_k^2); ``scratch`` holds
-    len(m2) + len(m3) + len(m4) floats.
+    len(m2) + len(m3) + len(m4) floats. ``vector``: sin, exp and tanh from
+    :mod:`mcsps_ros.vmath`. The sums run in this order (``inner`` over the
+    last axis from 0.0, then ``acc``): the lane kernel
+    (:func:`mcsps_ros.rollout.acrobot_lanes`) repeats it operation for operation.
     """
     if acrobot_in_goal(th1, th2, dth1, dth2):
-        u = -(gain[0] * (th1 - 0.5 * math.pi) + gain[1] * th2 + gain[2] * dth1 + gain[3] * dth2)
-        return min(max(u, -ACRO_MAX_TORQUE), ACRO_MAX_TORQUE)
+        return acrobot_lqr_torque(th1, th2, dth1, dth2, gain[0], gain[1], gain[2], gain[3])
     n2 = m2.shape[0]
     n3 = m3.shape[0]
     n4 = m4.shape[0]
     for k in range(n2):
-        s = math.sin(th2 - m2[k])
-        scratch[k] = math.exp(-s * s * inv_two_s_sq[1])
+        scratch[k] = acrobot_angle_factor(th2, m2[k], inv_two_s_sq[1], vector)
     for k in range(n3):
-        d = dth1 - m3[k]
-        scratch[n2 + k] = math.exp(-d * d * inv_two_s_sq[2])
+        scratch[n2 + k] = rbf_factor(dth1, m3[k], inv_two_s_sq[2], vector)
     for k in range(n4):
-        d = dth2 - m4[k]
-        scratch[n2 + n3 + k] = math.exp(-d * d * inv_two_s_sq[3])
+        scratch[n2 + n3 + k] = rbf_factor(dth2, m4[k], inv_two_s_sq[3], vector)
     acc = params[0]
     j = 1
     for a in range(m1.shape[0]):
-        s = math.sin(th1 - m1[a])
-        e1 = math.exp(-s * s * inv_two_s_sq[0])
+        e1 = acrobot_angle_factor(th1, m1[a], inv_two_s_sq[0], vector)
         for b in range(n2):
             e12 = e1 * scratch[b]
             for c in range(n3):
@@ -243,7 +271,7 @@ def acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, g
                     inner += params[j + d] * scratch[n2 + n3 + d]
                 acc += e123 * inner
                 j += n4
-    return ACRO_MAX_TORQUE * math.tanh(acc)
+    return acrobot_squash(acc, vector)
 
 
 def acrobot_linearisation():
@@ -304,7 +332,8 @@ class AcrobotRBFLQRPolicy:
     dt = 0.01 s) unless ``gain`` is given.
     """
 
-    def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0), gain=None):
+    def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0), gain=None,
+                 vector=False):
         if centres is None:
             angles = np.linspace(-math.pi / 4, 3 * math.pi / 4, 4)
             speeds = np.linspace(-9.0, 9.0, 4)
@@ -323,12 +352,14 @@ class AcrobotRBFLQRPolicy:
         self.gain = check_parameters(np.ravel(gain), 4, "LQR gain")
         self.n_parameters = 1 + int(np.prod([c.size for c in self.centres]))
         self._scratch = np.empty(sum(c.size for c in self.centres[1:]))
+        self.vector = bool(vector)  # sin/exp/tanh from mcsps_ros.vmath (the kernels' "vector" maths)
 
     def torque(self, params, state):
         """Torque in N m for the 4-component ``state``."""
         c = self.centres
         return float(acrobot_torque(params, float(state[0]), float(state[1]), float(state[2]), float(state[3]),
-                                    c[0], c[1], c[2], c[3], self.inv_two_s_sq, self.gain, self._scratch))
+                                    c[0], c[1], c[2], c[3], self.inv_two_s_sq, self.gain, self._scratch,
+                                    self.vector))
 
 
 def _check_bounds(bounds):

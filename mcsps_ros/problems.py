@@ -18,11 +18,12 @@ import numpy as np
 from . import plants, policies
 from .rng import PURPOSE_ACTION, PURPOSE_NOISE, uniform01
 from .rollout import LANES, MOUNTAIN_CAR_ID, PENDULUM_ID, acrobot_batch, gibbs_batch, gibbs_lanes_batch
+from .rollout import acrobot_lanes_batch
 
 PENDULUM_FITNESS_MODES = ("per_step", "sum")
 # "libm": exp/sin/cos from the C library (the results of every release so far, bit for bit);
 # "vector": mcsps_ros.vmath's branch-free versions, which let the lane kernels run in SIMD
-# (pendulum and mountain car). Within one mode an episode has the same bits on every path.
+# (all three plants). Within one mode an episode has the same bits on every path.
 MATHS = ("libm", "vector")
 # Batches of at least this many episodes (not recorded, 3 x 3 RBF grid) run in the lane kernel;
 # smaller ones in the one-episode-at-a-time kernel. Both give the same bits.
@@ -263,11 +264,14 @@ class AcrobotProblem(Problem):
     selection_tolerance = 0.0  # deterministic: a stored estimate is exact, only ties are close
 
     def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0), maths="libm"):
-        if _check_maths(maths) != "libm":
-            raise ValueError("the acrobot has no vector kernel yet: use maths='libm'")
-        self.maths = maths
-        super().__init__(plants.Acrobot(), policies.AcrobotRBFLQRPolicy(centres=centres, widths=widths,
-                                                                         bounds=bounds))
+        self.maths = _check_maths(maths)
+        vector = self.maths == "vector"
+        super().__init__(plants.Acrobot(vector=vector),
+                         policies.AcrobotRBFLQRPolicy(centres=centres, widths=widths, bounds=bounds, vector=vector))
+
+    @property
+    def vector(self):
+        return self.maths == "vector"
 
     def rollout(self, params, episodes, key=0, record=False, starts=None):
         if starts is not None:
@@ -278,9 +282,16 @@ class AcrobotProblem(Problem):
         totals = np.zeros(n_pol)
         steps = np.zeros(n_pol, dtype=np.int64)
         states, commands, applied, rewards = self._buffers(n_pol, record)
-        c = self.policy.centres
-        acrobot_batch(params, c[0], c[1], c[2], c[3], self.policy.inv_two_s_sq, self.policy.gain, self.max_steps,
-                      record, totals, steps, states, commands, applied, rewards)
+        pol = self.policy
+        c = pol.centres
+        if not record and n_pol >= LANE_MIN_EPISODES and c[2].size == 4 and c[3].size == 4:
+            # One episode per policy (deterministic): the lanes run over policies. The same bits.
+            chunks = max(1, min(numba.get_num_threads(), n_pol // LANE_MIN_EPISODES))
+            acrobot_lanes_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, chunks,
+                                totals, steps, self.vector)
+        else:
+            acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, record, totals,
+                          steps, states, commands, applied, rewards, self.vector)
         # Deterministic: all M trajectories of a policy are the same one; recorded arrays keep M = 1.
         m = episodes.shape[1]
         result = _result(totals[:, None], steps[:, None], record, states, commands, applied, rewards)
@@ -305,8 +316,8 @@ class AcrobotProblem(Problem):
         scratch = np.empty(sum(a.size for a in c[1:]))
         for _ in range(self.max_steps):
             tau = policies.acrobot_torque.py_func(params, *s, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain,
-                                                  scratch)
-            *s, r, _done = plants.acrobot_step.py_func(*s, tau)
+                                                  scratch, self.vector)
+            *s, r, _done = plants.acrobot_step.py_func(*s, tau, self.vector)
             states.append(tuple(s))
             applied.append(tau)
             rewards.append(r)

@@ -14,14 +14,19 @@ or torque, rewards per step) is optional and costs memory of
 ``episodes x (max_steps + 1) x state_dim`` floats.
 """
 
+import math
+
 import llvmlite.binding as llvm
 import numpy as np
 from numba import literally, njit, prange
 
 from .plants import (ACRO_INITIAL_STATE, CAR_THRUST, acrobot_step, mountain_car_initial_state, mountain_car_step,
                      pendulum_force, pendulum_initial_state, pendulum_step)
+from .plants import acrobot_in_goal
 from .policies import acrobot_torque, gibbs_choice, gibbs_rbf_action, rbf_factor, rbf_scale, softmax_weights
+from .policies import acrobot_angle_exponent, acrobot_lqr_torque, acrobot_squash
 from .rng import PURPOSE_ACTION, PURPOSE_NOISE, stream_base, stream_uniform
+from .vmath import vexp
 
 PENDULUM_ID = 0
 MOUNTAIN_CAR_ID = 1
@@ -76,8 +81,12 @@ def gibbs_episode(plant_id, params, s0, s1, centres0, centres1, inv_two_sigma_sq
 
 @njit(cache=True)
 def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, states, commands, applied,
-                    rewards, scratch):
-    """One acrobot episode from (3pi/2, 0, 0, 0); deterministic. Returns ``(total_reward, steps)``."""
+                    rewards, scratch, vector=False):
+    """One acrobot episode from (3pi/2, 0, 0, 0); deterministic. Returns ``(total_reward, steps)``.
+
+    ``vector``: sin, cos, exp and tanh from :mod:`mcsps_ros.vmath` in the policy and the step.
+    """
+    literally(vector)  # one compilation per maths: the libm code has no maths branch left in its loops
     th1, th2, dth1, dth2 = ACRO_INITIAL_STATE
     if record:
         states[0, 0] = th1
@@ -87,8 +96,8 @@ def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, recor
     total = 0.0
     steps = 0
     while steps < max_steps:
-        torque = acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch)
-        th1, th2, dth1, dth2, reward, done = acrobot_step(th1, th2, dth1, dth2, torque)
+        torque = acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch, vector)
+        th1, th2, dth1, dth2, reward, done = acrobot_step(th1, th2, dth1, dth2, torque, vector)
         total += reward
         if record:
             states[steps + 1, 0] = th1
@@ -136,14 +145,18 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
 
 @njit(cache=True, parallel=True)
 def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states, commands,
-                  applied, rewards):
+                  applied, rewards, vector=False):
     """One (deterministic) acrobot episode per row of ``params``, in parallel (recording as in gibbs_batch)."""
     for i in prange(params.shape[0]):
         p = np.int64(i)
         r = p if record else 0
         scratch = np.empty(m2.shape[0] + m3.shape[0] + m4.shape[0])
-        totals[p], steps[p] = acrobot_episode(params[p], m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
-                                              states[r], commands[r], applied[r], rewards[r], scratch)
+        if vector:
+            totals[p], steps[p] = acrobot_episode(params[p], m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
+                                                  states[r], commands[r], applied[r], rewards[r], scratch, True)
+        else:
+            totals[p], steps[p] = acrobot_episode(params[p], m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
+                                                  states[r], commands[r], applied[r], rewards[r], scratch, False)
 
 
 # --------------------------------------------------------------------------
@@ -350,3 +363,165 @@ def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, in
         else:
             gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
                         max_steps, first, last, lanes, totals, steps, False)
+
+
+# --------------------------------------------------------------------------
+# The acrobot in lanes
+# --------------------------------------------------------------------------
+ACRO_LANES = 64  # acrobot episodes per block; a compile-time constant (see acrobot_lanes)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _exp(x, vector):
+    """e**x from libm or :func:`~mcsps_ros.vmath.vexp`, as :func:`~mcsps_ros.policies.acrobot_angle_factor` takes it."""
+    return vexp(x) if vector else math.exp(x)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _inner4(lane_params, j, i, f4):
+    """acrobot_torque's ``inner`` for lane ``i``: (((0 + p_j f4_0) + p_j+1 f4_1) + ...) over 4 centres."""
+    inner = 0.0
+    inner += lane_params[j, i] * f4[0, i]
+    inner += lane_params[j + 1, i] * f4[1, i]
+    inner += lane_params[j + 2, i] * f4[2, i]
+    inner += lane_params[j + 3, i] * f4[3, i]
+    return inner
+
+
+@njit(cache=True, error_model="numpy")
+def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, vector):
+    """Acrobot episodes of policies ``first..last-1``, ``ACRO_LANES`` at a time, side by side in lanes.
+
+    The same IEEE operations in the same order as :func:`acrobot_episode`
+    (:func:`~mcsps_ros.policies.acrobot_torque` then
+    :func:`~mcsps_ros.plants.acrobot_step`, whose scalar ``@njit`` pieces are
+    inlined here), written as loops whose innermost loop runs over the lanes
+    so that LLVM vectorises them: per-axis RBF factors (``f1..f4``, axis by
+    axis), then ``acc`` from the bias over the grid in the scalar order
+    (``inner`` from 0.0 over the last axis, its 4 centres written out; the
+    third axis's 4 too), then the torque (LQR and 2 tanh both computed, the
+    goal box selects: the branch of the scalar policy) and the step. Needs 4
+    centres on axes 3 and 4 (the paper's grid); fills ``totals[p]`` and
+    ``steps[p]``. Acrobot episodes all run ``max_steps`` steps (the plant
+    never terminates), so a block of lanes starts and ends together; a lane
+    whose step reported ``done`` would stop counting, as the scalar kernel does.
+
+    The lane arrays have rows of the constant length ``ACRO_LANES``, so that
+    the 16 parameter rows a lane loop reads are fixed offsets from one
+    pointer, not 16 pointers that spill from the registers.
+    """
+    literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
+    if m3.shape[0] != 4 or m4.shape[0] != 4:
+        raise ValueError("acrobot_lanes needs 4 centres on axes 3 and 4")
+    W = ACRO_LANES
+    n1 = m1.shape[0]
+    n2 = m2.shape[0]
+    n_par = params.shape[1]
+    th1 = np.empty(W)
+    th2 = np.empty(W)
+    dth1 = np.empty(W)
+    dth2 = np.empty(W)
+    total = np.empty(W)
+    count = np.empty(W, dtype=np.int64)
+    live = np.empty(W, dtype=np.bool_)
+    acc = np.empty(W)
+    f1 = np.empty((n1, W))
+    f2 = np.empty((n2, W))
+    f3 = np.empty((4, W))
+    f4 = np.empty((4, W))
+    lane_params = np.empty((n_par, W))  # lane-major: the innermost loops read it contiguously
+    g0, g1, g2, g3 = gain[0], gain[1], gain[2], gain[3]
+    inv0, inv1, inv2, inv3 = inv_two_s_sq[0], inv_two_s_sq[1], inv_two_s_sq[2], inv_two_s_sq[3]
+    for start in range(first, last, W):
+        b = min(W, last - start)
+        # Every lane loop runs over all W lanes (a constant trip count, no remainder loop); lanes past
+        # the block's b episodes run a zero policy from the start state and are not reported.
+        for k in range(n_par):
+            for i in range(b):
+                lane_params[k, i] = params[start + i, k]
+            for i in range(b, W):
+                lane_params[k, i] = 0.0
+        for i in range(W):
+            th1[i], th2[i], dth1[i], dth2[i] = ACRO_INITIAL_STATE
+            total[i] = 0.0
+            count[i] = 0
+            live[i] = i < b
+        active = b
+        t = 0
+        while t < max_steps and active > 0:
+            # RBF factors of the pre-step state, one axis at a time (acrobot_torque's scratch and e1).
+            # The angle factors in two passes (exponent, then exp): the same operations, and two short
+            # loops that keep their constants in registers run faster than one long one.
+            for a in range(n1):
+                c = m1[a]
+                for i in range(W):
+                    f1[a, i] = acrobot_angle_exponent(th1[i], c, inv0, vector)
+                for i in range(W):
+                    f1[a, i] = _exp(f1[a, i], vector)
+            for a in range(n2):
+                c = m2[a]
+                for i in range(W):
+                    f2[a, i] = acrobot_angle_exponent(th2[i], c, inv1, vector)
+                for i in range(W):
+                    f2[a, i] = _exp(f2[a, i], vector)
+            for a in range(4):
+                c = m3[a]
+                for i in range(W):
+                    f3[a, i] = rbf_factor(dth1[i], c, inv2, vector)
+            for a in range(4):
+                c = m4[a]
+                for i in range(W):
+                    f4[a, i] = rbf_factor(dth2[i], c, inv3, vector)
+            # acc = p0 + sum over (a, bb, c) of ((e1 e2) e3) inner, in acrobot_torque's order.
+            for i in range(W):
+                acc[i] = lane_params[0, i]
+            j = 1
+            for a in range(n1):
+                for bb in range(n2):
+                    for i in range(W):
+                        e12 = f1[a, i] * f2[bb, i]
+                        s = acc[i]
+                        s += e12 * f3[0, i] * _inner4(lane_params, j, i, f4)
+                        s += e12 * f3[1, i] * _inner4(lane_params, j + 4, i, f4)
+                        s += e12 * f3[2, i] * _inner4(lane_params, j + 8, i, f4)
+                        s += e12 * f3[3, i] * _inner4(lane_params, j + 12, i, f4)
+                        acc[i] = s
+                    j += 16
+            # Torque (the goal box picks LQR or 2 tanh: a select, not a branch) and the plant step.
+            for i in range(W):
+                a1, a2, v1, v2 = th1[i], th2[i], dth1[i], dth2[i]
+                lqr = acrobot_lqr_torque(a1, a2, v1, v2, g0, g1, g2, g3)
+                swing = acrobot_squash(acc[i], vector)
+                torque = lqr if acrobot_in_goal(a1, a2, v1, v2) else swing
+                n_a1, n_a2, n_v1, n_v2, reward, done = acrobot_step(a1, a2, v1, v2, torque, vector)
+                th1[i] = n_a1
+                th2[i] = n_a2
+                dth1[i] = n_v1
+                dth2[i] = n_v2
+                on = live[i]
+                total[i] = total[i] + reward if on else total[i]
+                count[i] = count[i] + 1 if on else count[i]
+                live[i] = on and not done
+            t += 1
+            if t < max_steps:
+                active = 0
+                for i in range(b):
+                    active += live[i]
+        for i in range(b):
+            totals[start + i] = total[i]
+            steps[start + i] = count[i]
+
+
+@njit(cache=True, parallel=True)
+def acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, vector):
+    """:func:`acrobot_batch` without recording, in lanes: ``chunks`` ranges of policies in parallel."""
+    n = params.shape[0]
+    for c in prange(chunks):
+        first = np.int64(c) * n // chunks
+        last = (np.int64(c) + 1) * n // chunks
+        if last <= first:
+            continue
+        if vector:
+            acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, True)
+        else:
+            acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, False)

@@ -129,3 +129,49 @@ def vcos(x):
     c = _cos_kernel(r)
     v = s if (q & 1) == 1 else c
     return -v if (q == 1 or q == 2) else v
+
+
+_TANH_MAX = 22.0                             # tanh(22) is 1.0 in float64; clamping keeps e**(2x) finite
+_TANH_TINY = 1e-9                            # below: tanh x = x to within 1e-18 relative (and keeps -0.0)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _expm1_nonneg(x):
+    """e**x - 1 for 0 <= x <= 44, without the cancellation of vexp(x) - 1 near 0.
+
+    The range reduction of :func:`vexp` (x = k ln 2 + r), e**r - 1 = r + r**2 (1/2 + r/6 + ...)
+    to degree 13, then 2**k (e**r - 1) + (2**k - 1): both terms exact but the last sum, so
+    one rounding; for x <= ln 2 / 2 (k = 0) the result is the polynomial itself.
+    """
+    kf = (x * _INV_LN2 + _SHIFT) - _SHIFT
+    r = (x - kf * _LN2_HI) - kf * _LN2_LO
+    p = 1.0 / 6227020800.0
+    p = p * r + 1.0 / 479001600.0
+    p = p * r + 1.0 / 39916800.0
+    p = p * r + 1.0 / 3628800.0
+    p = p * r + 1.0 / 362880.0
+    p = p * r + 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    q = r + r * r * p
+    scale = pow2(np.int64(kf))
+    return scale * q + (scale - 1.0)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def vtanh(x):
+    """tanh x within a few ulp of libm (measured: see the module docstring); branch-free.
+
+    tanh |x| = m / (m + 2) with m = e**(2|x|) - 1 from :func:`_expm1_nonneg`: no cancellation
+    near 0 (m ~ 2|x|) and an error that the quotient does not amplify. |x| is clamped to 22
+    (tanh is 1.0 there); below 1e-9, tanh x = x (which also keeps the sign of -0.0).
+    """
+    ax = min(abs(x), _TANH_MAX)
+    m = _expm1_nonneg(2.0 * ax)
+    t = m / (m + 2.0)
+    t = -t if x < 0.0 else t
+    return x if ax < _TANH_TINY else t
