@@ -18,7 +18,7 @@ import numpy as np
 from . import plants, policies
 from .rng import PURPOSE_ACTION, PURPOSE_NOISE, uniform01
 from .rollout import LANES, MOUNTAIN_CAR_ID, PENDULUM_ID, acrobot_batch, gibbs_batch, gibbs_lanes_batch
-from .rollout import acrobot_lanes_batch
+from .rollout import acrobot_rollout_lanes
 
 PENDULUM_FITNESS_MODES = ("per_step", "sum")
 # "libm": exp/sin/cos from the C library (the results of every release so far, bit for bit);
@@ -284,11 +284,11 @@ class AcrobotProblem(Problem):
         states, commands, applied, rewards = self._buffers(n_pol, record)
         pol = self.policy
         c = pol.centres
-        if not record and n_pol >= LANE_MIN_EPISODES and c[2].size == 4 and c[3].size == 4:
+        if not record and n_pol >= LANE_MIN_EPISODES and c[1].size == c[2].size == c[3].size == 4:
             # One episode per policy (deterministic): the lanes run over policies. The same bits.
             chunks = max(1, min(numba.get_num_threads(), n_pol // LANE_MIN_EPISODES))
-            acrobot_lanes_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, chunks,
-                                totals, steps, self.vector)
+            acrobot_rollout_lanes(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, chunks,
+                                  totals, steps, self.vector)
         else:
             acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, record, totals,
                           steps, states, commands, applied, rewards, self.vector)

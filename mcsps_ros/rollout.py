@@ -368,7 +368,13 @@ def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, in
 # --------------------------------------------------------------------------
 # The acrobot in lanes
 # --------------------------------------------------------------------------
-ACRO_LANES = 64  # acrobot episodes per block; a compile-time constant (see acrobot_lanes)
+# Acrobot episodes per block, a compile-time constant (see acrobot_lanes): their 257 x 32 lane-major
+# parameters (66 kB) stay near L1, and 32 is LANE_MIN_EPISODES. Measured faster than 16, 64 or 128.
+ACRO_LANES = 32
+# LLVM's interleave count for the acrobot lane loops (see acrobot_rollout_lanes): each loop body is a
+# long dependent chain (sin, then exp; the polynomial steps), and 4 vectors in flight per iteration
+# hide its latency. Measured 10.7-11.9 M steps/s without, 12.7-12.8 M with, on one core.
+ACRO_INTERLEAVE = 4
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -406,13 +412,14 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
     never terminates), so a block of lanes starts and ends together; a lane
     whose step reported ``done`` would stop counting, as the scalar kernel does.
 
-    The lane arrays have rows of the constant length ``ACRO_LANES``, so that
-    the 16 parameter rows a lane loop reads are fixed offsets from one
-    pointer, not 16 pointers that spill from the registers.
+    The lane arrays have rows of the constant length ``ACRO_LANES`` and every
+    lane loop runs over all of them (a constant trip count: no remainder
+    loop; lanes past the block's episodes run a zero policy and are not
+    reported). Call it through :func:`acrobot_rollout_lanes`.
     """
     literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
-    if m3.shape[0] != 4 or m4.shape[0] != 4:
-        raise ValueError("acrobot_lanes needs 4 centres on axes 3 and 4")
+    if m2.shape[0] != 4 or m3.shape[0] != 4 or m4.shape[0] != 4:
+        raise ValueError("acrobot_lanes needs 4 centres on axes 2, 3 and 4")
     W = ACRO_LANES
     n1 = m1.shape[0]
     n2 = m2.shape[0]
@@ -477,16 +484,17 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
                 acc[i] = lane_params[0, i]
             j = 1
             for a in range(n1):
-                for bb in range(n2):
-                    for i in range(W):
-                        e12 = f1[a, i] * f2[bb, i]
-                        s = acc[i]
-                        s += e12 * f3[0, i] * _inner4(lane_params, j, i, f4)
-                        s += e12 * f3[1, i] * _inner4(lane_params, j + 4, i, f4)
-                        s += e12 * f3[2, i] * _inner4(lane_params, j + 8, i, f4)
-                        s += e12 * f3[3, i] * _inner4(lane_params, j + 12, i, f4)
-                        acc[i] = s
-                    j += 16
+                for i in range(W):
+                    e1 = f1[a, i]
+                    s = acc[i]
+                    for bb in range(4):
+                        e12 = e1 * f2[bb, i]
+                        s += e12 * f3[0, i] * _inner4(lane_params, j + 16 * bb, i, f4)
+                        s += e12 * f3[1, i] * _inner4(lane_params, j + 16 * bb + 4, i, f4)
+                        s += e12 * f3[2, i] * _inner4(lane_params, j + 16 * bb + 8, i, f4)
+                        s += e12 * f3[3, i] * _inner4(lane_params, j + 16 * bb + 12, i, f4)
+                    acc[i] = s
+                j += 64
             # Torque (the goal box picks LQR or 2 tanh: a select, not a branch) and the plant step.
             for i in range(W):
                 a1, a2, v1, v2 = th1[i], th2[i], dth1[i], dth2[i]
@@ -525,3 +533,21 @@ def acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, c
             acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, True)
         else:
             acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, False)
+
+
+def acrobot_rollout_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, vector):
+    """:func:`acrobot_lanes_batch`, compiled (on its first call, unless cached) with LLVM's loop
+    interleave count forced to ``ACRO_INTERLEAVE``.
+
+    ``-force-vector-interleave`` is a process-wide LLVM option read while
+    LLVM optimises; it is set for this call only and then reset to 0 (LLVM's
+    default: its cost model decides), so the other kernels compile as
+    before. Interleaving changes the code's shape, not its operations: the
+    results are the same bits either way. (A kernel that another thread
+    happens to compile meanwhile is interleaved too: speed only.)
+    """
+    llvm.set_option("", f"-force-vector-interleave={ACRO_INTERLEAVE}")
+    try:
+        acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, vector)
+    finally:
+        llvm.set_option("", "-force-vector-interleave=0")
