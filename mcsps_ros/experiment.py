@@ -78,7 +78,7 @@ def build_parser():
                    help="pendulum fitness: per_step (authors' code, default) or sum (paper's eq. 4)")
     p.add_argument("--maths", choices=MATHS,
                    help="exp/sin/cos of the rollouts: libm (default; the results of every release) or vector "
-                        "(SIMD lane kernels, pendulum and mountain car; a different, equally reproducible history: "
+                        "(SIMD lane kernels, all three benchmarks; a different, equally reproducible history: "
                         "docs/kernels.md)")
     p.add_argument("--final-selection", action="store_true",
                    help="swarm: after each trial, re-test the personal bests tied with (or close to) the best on "

@@ -12,7 +12,7 @@ from mcsps_ros.plants import mountain_car_step, pendulum_step
 from mcsps_ros.policies import gibbs_rbf_action
 from mcsps_ros.problems import make_problem
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
-from mcsps_ros.vmath import vcos, vexp, vsin
+from mcsps_ros.vmath import vcos, vexp, vsin, vtanh
 
 KEY = 0x5EED_1234_ABCD
 GIBBS = ["pendulum", "mountain_car"]
@@ -30,13 +30,20 @@ def _loop(f):
 @njit
 def _libm(kind, x, out):
     for i in range(x.size):
-        out[i] = math.exp(x[i]) if kind == 0 else (math.sin(x[i]) if kind == 1 else math.cos(x[i]))
+        if kind == 3:
+            out[i] = math.tanh(x[i])
+        else:
+            out[i] = math.exp(x[i]) if kind == 0 else (math.sin(x[i]) if kind == 1 else math.cos(x[i]))
 
 
 @pytest.mark.parametrize("f, kind, low, high, max_ulp", [
     (vexp, 0, -745.0, 709.7, 1), (vexp, 0, -40.0, 0.0, 1),
     (vsin, 1, -10.0, 10.0, 1), (vcos, 2, -10.0, 10.0, 1),
-    (vsin, 1, -8e5, 8e5, 2), (vcos, 2, -8e5, 8e5, 2)])
+    (vsin, 1, -8e5, 8e5, 2), (vcos, 2, -8e5, 8e5, 2),
+    # tanh: near 0 (no cancellation: relative accuracy holds down to the subnormals), where the acrobot's
+    # 2 tanh(acc) is not saturated, and far out (1.0 from about 19.1 on).
+    (vtanh, 3, -1e-300, 1e-300, 4), (vtanh, 3, -1e-6, 1e-6, 4), (vtanh, 3, -1.0, 1.0, 4),
+    (vtanh, 3, -25.0, 25.0, 4), (vtanh, 3, -800.0, 800.0, 4)])
 def test_vector_maths_is_within_a_few_ulp_of_libm(f, kind, low, high, max_ulp):
     x = np.random.default_rng(kind).uniform(low, high, 2_000_000)
     ours, libm = np.empty_like(x), np.empty_like(x)
@@ -53,6 +60,9 @@ def test_vector_exp_edges():
     assert vexp(0.0) == 1.0 and vexp(-0.0) == 1.0  # the softmax's top weight stays exactly 1
     assert vexp(-800.0) == 0.0 and vexp(-745.0) == math.exp(-745.0)  # subnormal, rounded once
     assert vsin(0.0) == 0.0 and vcos(0.0) == 1.0
+    assert vtanh(0.0) == 0.0 and math.copysign(1.0, vtanh(-0.0)) == -1.0  # the sign of zero, as libm
+    assert vtanh(5e-324) == 5e-324 and vtanh(1e-10) == 1e-10
+    assert vtanh(19.5) == 1.0 == math.tanh(19.5) and vtanh(-1e308) == -1.0 and vtanh(math.inf) == 1.0
 
 
 def _mixed_params(problem, balancing_policy, n, seed):
@@ -156,11 +166,12 @@ def test_libm_history_is_unchanged_by_the_lane_kernels(monkeypatch):
     assert [r.as_dict() | {"seconds": 0} for r in history] == [r.as_dict() | {"seconds": 0} for r in again]
 
 
-def test_unknown_or_unsupported_maths():
+def test_unknown_maths():
     with pytest.raises(ValueError, match="unknown maths"):
         make_problem("pendulum", maths="fast")
-    with pytest.raises(ValueError, match="acrobot has no vector kernel"):
-        make_problem("acrobot", maths="vector")
+    with pytest.raises(ValueError, match="unknown maths"):
+        make_problem("acrobot", maths="fast")
+    assert make_problem("acrobot", maths="vector").plant.vector  # the acrobot has vector maths too
 
 
 def test_experiment_runs_with_vector_maths(tmp_path):
@@ -176,8 +187,7 @@ def test_experiment_runs_with_vector_maths(tmp_path):
                                         trajectories=2, retest_trajectories=40)
     assert [r.best_metric for r in again.run(2)] == res.trials[0]["metric"]
     args = experiment.build_parser().parse_args(["--benchmark", "acrobot", "--maths", "vector", "--out", "x"])
-    with pytest.raises(ValueError, match="acrobot has no vector kernel"):
-        experiment.make_config(args)
+    assert experiment.make_config(args)["problem"] == {"maths": "vector"}
 
 
 @njit
