@@ -8,14 +8,15 @@ steps/s of each kernel measured in this run:
   before the lane kernels; still the path of batches below 32 episodes and
   of recorded rollouts), libm maths;
 * ``lanes``: episodes side by side in structure-of-arrays lanes
-  (:func:`mcsps_ros.rollout.gibbs_lanes`), with ``libm`` maths (the
-  default: the same bits as ``scalar``) and with ``vector`` maths
-  (:mod:`mcsps_ros.vmath`, SIMD);
+  (:func:`mcsps_ros.rollout.gibbs_lanes`, :func:`mcsps_ros.rollout.acrobot_lanes`),
+  with ``libm`` maths (the default: the same bits as ``scalar``) and with
+  ``vector`` maths (:mod:`mcsps_ros.vmath`, SIMD);
 
 with the ratio to ``scalar`` measured in the same run, the ratio to the
 issue's targets (issue 10, one core, batch >= 256: pendulum and mountain car
 30 M/s, acrobot 12 M/s) and the peak resident memory of the process so far.
-The acrobot has only the scalar kernel. Every figure is measured in this
+Below 32 episodes per call the lanes are not used (``lanes`` then measures
+the default path, the scalar kernel). Every figure is measured in this
 run; there is no comparison with the authors' C++ code, which is not
 available here.
 
@@ -37,12 +38,11 @@ import numba
 import numpy as np
 
 from mcsps_ros.problems import make_problem
-from mcsps_ros.rollout import gibbs_batch
+from mcsps_ros.rollout import acrobot_batch, gibbs_batch
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
 
 TARGET = {"pendulum": 30e6, "mountain_car": 30e6, "acrobot": 12e6}
-KERNELS = {"pendulum": ("scalar", "lanes", "lanes-vector"), "mountain_car": ("scalar", "lanes", "lanes-vector"),
-           "acrobot": ("scalar",)}
+KERNELS = {name: ("scalar", "lanes", "lanes-vector") for name in ("pendulum", "mountain_car", "acrobot")}
 
 
 def benchmark_policy(problem, seed=0):
@@ -60,11 +60,22 @@ def peak_rss_mb():
 
 
 def scalar_rollout(problem):
-    """The one-episode-at-a-time kernel whatever the batch size (for Gibbs problems)."""
-    if problem.name == "acrobot":
-        return problem.rollout
+    """The one-episode-at-a-time kernel whatever the batch size; returns the steps of each episode."""
     pol = problem.policy
     placeholder = (np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
+    if problem.name == "acrobot":
+        c = pol.centres
+        acro_placeholder = (np.zeros((1, 1, 4)),) + placeholder[1:]
+
+        def acrobot_rollout(params, episodes, key):
+            # Deterministic: one episode per policy (M = 1 here).
+            totals = np.zeros(params.shape[0])
+            steps = np.zeros(params.shape[0], dtype=np.int64)
+            acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, problem.max_steps, False,
+                          totals, steps, *acro_placeholder, False)
+            return steps
+
+        return acrobot_rollout
 
     def rollout(params, episodes, key):
         totals = np.zeros(episodes.shape)
@@ -80,10 +91,7 @@ def scalar_rollout(problem):
 def make_rollout(name, kernel):
     if kernel == "scalar":
         problem = make_problem(name)
-        run = scalar_rollout(problem)
-        if name == "acrobot":
-            return problem, lambda p, e, k: run(p, e, k).steps
-        return problem, run
+        return problem, scalar_rollout(problem)
     problem = make_problem(name, maths="vector" if kernel == "lanes-vector" else "libm")
     return problem, lambda p, e, k: problem.rollout(p, e, k).steps
 

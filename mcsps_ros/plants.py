@@ -295,6 +295,7 @@ class Acrobot:
     Transition: explicit Euler, dt = 0.01 s (:func:`acrobot_step`).
     Reward: +1 per post-step state in the goal box, else 0; no termination.
     Cap: 2000 steps (20 s). Metric: steps in the goal box. Deterministic.
+    ``vector``: sin and cos of the step from :mod:`mcsps_ros.vmath`.
     """
 
     name = "acrobot"

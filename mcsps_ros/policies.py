@@ -329,7 +329,8 @@ class AcrobotRBFLQRPolicy:
     257 parameters (bias first), parameters in [-300, 300]. The paper's text
     (centres up to 5pi/4, velocity widths 4.5) is available through the
     arguments. The LQR gain is computed with :func:`lqrd_gain` (Q = I, R = 1,
-    dt = 0.01 s) unless ``gain`` is given.
+    dt = 0.01 s) unless ``gain`` is given. ``vector``: sin, exp and tanh from
+    :mod:`mcsps_ros.vmath` (``maths="vector"``; the lane kernels' SIMD maths).
     """
 
     def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0), gain=None,
