@@ -1,4 +1,4 @@
-"""Branch-free exp, sin and cos that LLVM vectorises (the ``vector`` maths of the kernels).
+"""Branch-free exp, sin, cos and tanh that LLVM vectorises (the ``vector`` maths of the kernels).
 
 The pip llvmlite has no SVML, so ``math.exp`` in a numba loop is a scalar libm
 call and the loop stays scalar. These functions use only IEEE +, -, *, min,
@@ -15,7 +15,8 @@ over millions of arguments in the ranges the plants and policies use:
 -745.13), :func:`vsin` and :func:`vcos` within 2 ulp for |x| <= 2**19 pi/2
 (Cody-Waite reduction by pi/2 in three parts, fdlibm's kernel polynomials
 on [-pi/4, pi/4]); larger arguments lose accuracy (the plants never use
-them). They are a different, equally valid definition of the maths from
+them); :func:`vtanh` within 4 ulp from 1e-300 to 800 in magnitude (x
+itself below 1e-9, +-1 beyond about 19.1). They are a different, equally valid definition of the maths from
 libm: results of the ``vector`` kernels are not the bits of the ``libm``
 ones (see ``docs/kernels.md``).
 """
@@ -164,7 +165,7 @@ def _expm1_nonneg(x):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def vtanh(x):
-    """tanh x within a few ulp of libm (measured: see the module docstring); branch-free.
+    """tanh x within 4 ulp of libm (measured: see the module docstring); branch-free.
 
     tanh |x| = m / (m + 2) with m = e**(2|x|) - 1 from :func:`_expm1_nonneg`: no cancellation
     near 0 (m ~ 2|x|) and an error that the quotient does not amplify. |x| is clamped to 22
