@@ -26,6 +26,12 @@ and acrobot use random parameters (episodes run 1500 and 2000 steps).
 
     python benchmarks/rollout.py            # table
     python benchmarks/rollout.py --json     # one JSON object per line
+    python benchmarks/rollout.py --clock cpu --cores 1   # steps per CPU-second (a loaded machine)
+
+``--clock cpu`` divides by the process's CPU time instead of the wall-clock
+time: on a machine shared with other jobs, a one-thread figure then
+approximates what the thread does while it runs (caches and memory are
+still shared); with more threads it is steps per CPU-second, not per second.
 """
 
 import argparse
@@ -96,19 +102,19 @@ def make_rollout(name, kernel):
     return problem, lambda p, e, k: problem.rollout(p, e, k).steps
 
 
-def measure(rollout, params, batch, min_seconds):
-    """Steps/s over repeated calls of ``batch`` episodes until ``min_seconds`` have passed."""
+def measure(rollout, params, batch, min_seconds, clock=time.perf_counter):
+    """Steps/s over repeated calls of ``batch`` episodes until ``min_seconds`` of ``clock`` have passed."""
     rows = np.repeat(params[None, :], batch, axis=0)
     next_episode = 0
     rollout(rows[:1], np.zeros((1, 1), dtype=np.int64), 1)  # compile / load from cache outside the timing
     rollout(rows, np.arange(batch).reshape(batch, 1), 1)
     steps = 0
-    start = time.perf_counter()
+    start = clock()
     while True:
         episodes = np.arange(next_episode, next_episode + batch).reshape(batch, 1)
         next_episode += batch
         steps += int(rollout(rows, episodes, 12345).sum())
-        elapsed = time.perf_counter() - start
+        elapsed = clock() - start
         if elapsed >= min_seconds:
             return steps / elapsed
 
@@ -121,13 +127,16 @@ def main(argv=None):
                         help="scalar, lanes (libm maths), lanes-vector (vector maths)")
     parser.add_argument("--cores", nargs="+", type=int, help="numba threads to measure (default: 1 and all)")
     parser.add_argument("--min-seconds", type=float, default=1.0, help="time per measurement")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall: steps per second (default); cpu: steps per CPU-second of this process")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
 
     all_cores = numba.config.NUMBA_NUM_THREADS
     cores_list = args.cores or sorted({1, all_cores})
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     if not args.json:
-        print(f"numba {numba.__version__}, {all_cores} threads available, float64")
+        print(f"numba {numba.__version__}, {all_cores} threads available, float64, {args.clock} clock")
         print(f"{'plant':13s} {'kernel':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs scalar':>9s} "
               f"{'vs target':>9s} {'peak MB':>8s}")
     for name in args.plants:
@@ -139,10 +148,12 @@ def main(argv=None):
                 numba.set_num_threads(cores)
                 scalar = None
                 for kernel in kernels:
-                    rate = measure(runs[kernel], params, batch, args.min_seconds)
+                    rate = measure(runs[kernel], params, batch, args.min_seconds, clock)
                     scalar = rate if kernel == "scalar" else scalar
                     row = {"plant": name, "kernel": kernel, "batch": batch, "cores": cores,
                            "steps_per_s": round(rate), "peak_rss_mb": round(peak_rss_mb(), 1)}
+                    if args.clock == "cpu":
+                        row["clock"] = "cpu"
                     if scalar is not None:
                         row["vs_scalar"] = round(rate / scalar, 3)
                     if args.json:
