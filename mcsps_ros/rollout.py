@@ -373,7 +373,8 @@ def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, in
 ACRO_LANES = 32
 # LLVM's interleave count for the acrobot lane loops (see acrobot_rollout_lanes): each loop body is a
 # long dependent chain (sin, then exp; the polynomial steps), and 4 vectors in flight per iteration
-# hide its latency. Measured 10.7-11.9 M steps/s without, 12.7-12.8 M with, on one core.
+# hide its latency. Measured 10.7-11.9 M steps/s without, 12.7-12.8 M with (64-lane blocks, one core,
+# CPU time on a loaded machine).
 ACRO_INTERLEAVE = 4
 
 
