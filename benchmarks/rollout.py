@@ -8,14 +8,15 @@ steps/s of each kernel measured in this run:
   before the lane kernels; still the path of batches below 32 episodes and
   of recorded rollouts), libm maths;
 * ``lanes``: episodes side by side in structure-of-arrays lanes
-  (:func:`mcsps_ros.rollout.gibbs_lanes`), with ``libm`` maths (the
-  default: the same bits as ``scalar``) and with ``vector`` maths
-  (:mod:`mcsps_ros.vmath`, SIMD);
+  (:func:`mcsps_ros.rollout.gibbs_lanes`, :func:`mcsps_ros.rollout.acrobot_lanes`),
+  with ``libm`` maths (the default: the same bits as ``scalar``) and with
+  ``vector`` maths (:mod:`mcsps_ros.vmath`, SIMD);
 
 with the ratio to ``scalar`` measured in the same run, the ratio to the
 issue's targets (issue 10, one core, batch >= 256: pendulum and mountain car
 30 M/s, acrobot 12 M/s) and the peak resident memory of the process so far.
-The acrobot has only the scalar kernel. Every figure is measured in this
+Below 32 episodes per call the lanes are not used (``lanes`` then measures
+the default path, the scalar kernel). Every figure is measured in this
 run; there is no comparison with the authors' C++ code, which is not
 available here.
 
@@ -25,6 +26,12 @@ and acrobot use random parameters (episodes run 1500 and 2000 steps).
 
     python benchmarks/rollout.py            # table
     python benchmarks/rollout.py --json     # one JSON object per line
+    python benchmarks/rollout.py --clock cpu --cores 1   # steps per CPU-second (a loaded machine)
+
+``--clock cpu`` divides by the process's CPU time instead of the wall-clock
+time: on a machine shared with other jobs, a one-thread figure then
+approximates what the thread does while it runs (caches and memory are
+still shared); with more threads it is steps per CPU-second, not per second.
 """
 
 import argparse
@@ -37,12 +44,11 @@ import numba
 import numpy as np
 
 from mcsps_ros.problems import make_problem
-from mcsps_ros.rollout import gibbs_batch
+from mcsps_ros.rollout import acrobot_batch, gibbs_batch
 from mcsps_ros.search import MonteCarloSwarmPolicySearch
 
 TARGET = {"pendulum": 30e6, "mountain_car": 30e6, "acrobot": 12e6}
-KERNELS = {"pendulum": ("scalar", "lanes", "lanes-vector"), "mountain_car": ("scalar", "lanes", "lanes-vector"),
-           "acrobot": ("scalar",)}
+KERNELS = {name: ("scalar", "lanes", "lanes-vector") for name in ("pendulum", "mountain_car", "acrobot")}
 
 
 def benchmark_policy(problem, seed=0):
@@ -60,11 +66,22 @@ def peak_rss_mb():
 
 
 def scalar_rollout(problem):
-    """The one-episode-at-a-time kernel whatever the batch size (for Gibbs problems)."""
-    if problem.name == "acrobot":
-        return problem.rollout
+    """The one-episode-at-a-time kernel whatever the batch size; returns the steps of each episode."""
     pol = problem.policy
     placeholder = (np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
+    if problem.name == "acrobot":
+        c = pol.centres
+        acro_placeholder = (np.zeros((1, 1, 4)),) + placeholder[1:]
+
+        def acrobot_rollout(params, episodes, key):
+            # Deterministic: one episode per policy (M = 1 here).
+            totals = np.zeros(params.shape[0])
+            steps = np.zeros(params.shape[0], dtype=np.int64)
+            acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, problem.max_steps, False,
+                          totals, steps, *acro_placeholder, False)
+            return steps
+
+        return acrobot_rollout
 
     def rollout(params, episodes, key):
         totals = np.zeros(episodes.shape)
@@ -80,27 +97,24 @@ def scalar_rollout(problem):
 def make_rollout(name, kernel):
     if kernel == "scalar":
         problem = make_problem(name)
-        run = scalar_rollout(problem)
-        if name == "acrobot":
-            return problem, lambda p, e, k: run(p, e, k).steps
-        return problem, run
+        return problem, scalar_rollout(problem)
     problem = make_problem(name, maths="vector" if kernel == "lanes-vector" else "libm")
     return problem, lambda p, e, k: problem.rollout(p, e, k).steps
 
 
-def measure(rollout, params, batch, min_seconds):
-    """Steps/s over repeated calls of ``batch`` episodes until ``min_seconds`` have passed."""
+def measure(rollout, params, batch, min_seconds, clock=time.perf_counter):
+    """Steps/s over repeated calls of ``batch`` episodes until ``min_seconds`` of ``clock`` have passed."""
     rows = np.repeat(params[None, :], batch, axis=0)
     next_episode = 0
     rollout(rows[:1], np.zeros((1, 1), dtype=np.int64), 1)  # compile / load from cache outside the timing
     rollout(rows, np.arange(batch).reshape(batch, 1), 1)
     steps = 0
-    start = time.perf_counter()
+    start = clock()
     while True:
         episodes = np.arange(next_episode, next_episode + batch).reshape(batch, 1)
         next_episode += batch
         steps += int(rollout(rows, episodes, 12345).sum())
-        elapsed = time.perf_counter() - start
+        elapsed = clock() - start
         if elapsed >= min_seconds:
             return steps / elapsed
 
@@ -113,13 +127,16 @@ def main(argv=None):
                         help="scalar, lanes (libm maths), lanes-vector (vector maths)")
     parser.add_argument("--cores", nargs="+", type=int, help="numba threads to measure (default: 1 and all)")
     parser.add_argument("--min-seconds", type=float, default=1.0, help="time per measurement")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall: steps per second (default); cpu: steps per CPU-second of this process")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
 
     all_cores = numba.config.NUMBA_NUM_THREADS
     cores_list = args.cores or sorted({1, all_cores})
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     if not args.json:
-        print(f"numba {numba.__version__}, {all_cores} threads available, float64")
+        print(f"numba {numba.__version__}, {all_cores} threads available, float64, {args.clock} clock")
         print(f"{'plant':13s} {'kernel':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs scalar':>9s} "
               f"{'vs target':>9s} {'peak MB':>8s}")
     for name in args.plants:
@@ -131,10 +148,12 @@ def main(argv=None):
                 numba.set_num_threads(cores)
                 scalar = None
                 for kernel in kernels:
-                    rate = measure(runs[kernel], params, batch, args.min_seconds)
+                    rate = measure(runs[kernel], params, batch, args.min_seconds, clock)
                     scalar = rate if kernel == "scalar" else scalar
                     row = {"plant": name, "kernel": kernel, "batch": batch, "cores": cores,
                            "steps_per_s": round(rate), "peak_rss_mb": round(peak_rss_mb(), 1)}
+                    if args.clock == "cpu":
+                        row["clock"] = "cpu"
                     if scalar is not None:
                         row["vs_scalar"] = round(rate / scalar, 3)
                     if args.json:
