@@ -40,6 +40,7 @@ import uuid
 import numpy as np
 
 from .gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
+from .lockstep import run_lockstep
 from .problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
 from .results import FILENAME, ResultsWriter, format_headline, headline, load_results, read_for_resume
 from .search import MonteCarloSwarmPolicySearch
@@ -48,6 +49,7 @@ from .swarm import PERSONAL_BEST_MODES, UPDATES
 TRIALS = {"pendulum": 1000, "mountain_car": 1000, "acrobot": 300}
 GRADIENT_ITERATIONS = 20000
 METHODS = ("swarm", "gradient")
+LOCKSTEP_MAX = 64  # default cap on the trials of one lockstep group (see default_lockstep)
 
 
 def build_parser():
@@ -69,6 +71,10 @@ def build_parser():
                         "(--trials may grow); its finished trials are kept, the missing ones run")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="parallel trials (default: all cores; 1 runs in this process; ignored with --scheduler)")
+    p.add_argument("--lockstep", type=int, metavar="K",
+                   help="advance up to K trials of a worker together, their rollouts in one kernel call per "
+                        "round (same results as alone; 1: each trial alone; default: at least 4 groups per "
+                        f"worker, at most {LOCKSTEP_MAX} trials each)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786",
                    help="run the trials on the workers of this Dask scheduler instead of local processes "
                         "(needs the cluster extra: pip install 'mcsps_ros[cluster]', on every machine)")
@@ -132,6 +138,8 @@ def make_config(args):
         raise ValueError(f"--iterations must be >= 0, got {config['iterations']}")
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.lockstep is not None and args.lockstep < 1:
+        raise ValueError(f"--lockstep must be >= 1, got {args.lockstep}")
     # Build everything once here so that bad options fail before any worker starts.
     build_method(config, trial_seeds(args.seed, 1)[0])
     return config
@@ -165,8 +173,12 @@ def build_method(config, seed):
                                        retest_trajectories=config["retest"], **config["swarm"])
 
 
-def run_trial(config, index, seed):
-    """Run one trial; return its results-file record (see :mod:`mcsps_ros.results`)."""
+def trial_requests(config, index, seed):
+    """Trial ``index`` from ``seed`` as a request generator (:mod:`mcsps_ros.lockstep`); returns its record.
+
+    The one definition of a trial: :func:`run_trial` drives it alone, :func:`run_trials` with others in
+    lockstep, to the same record (wall times aside). See :mod:`mcsps_ros.results` for the record.
+    """
     start = time.perf_counter()
     method = build_method(config, seed)
     initial = []
@@ -177,10 +189,11 @@ def run_trial(config, index, seed):
             initial.append(method.best()[0])
         return not (stop_at is not None and record.best_metric >= stop_at)
 
-    history = method.run(config["iterations"], callback)
+    history = yield from method.requests(config["iterations"], callback)
     extra = {}
     if config.get("final_selection"):
-        # After the search and its re-tests: the history is the paper's pick, unchanged.
+        # After the search and its re-tests: the history is the paper's pick, unchanged. (Its batches are
+        # large already: it runs alone, in this trial's last round.)
         extra["final_selection"] = method.final_selection().as_dict()
     return {"trial": index, "seed": seed,
             "iteration": [r.iteration for r in history], "estimate": [r.best_estimate for r in history],
@@ -188,6 +201,22 @@ def run_trial(config, index, seed):
             "seconds": [r.seconds for r in history], "stopped_early": history[-1].iteration < config["iterations"],
             "initial_best": initial[0].tolist(), "final_best": method.best()[0].tolist(),
             **extra, "wall_seconds": time.perf_counter() - start}
+
+
+def run_trials(config, trials):
+    """Records of ``trials`` (a list of ``(index, seed)``) run in lockstep, in that order.
+
+    One kernel call per round serves every live trial's next rollouts (:func:`mcsps_ros.lockstep.run_lockstep`);
+    each record is the one the trial gives alone. A record's ``seconds`` and ``wall_seconds`` are the group's
+    wall time over that trial's iterations.
+    """
+    problem = make_problem(config["benchmark"], **config["problem"])
+    return run_lockstep([trial_requests(config, index, seed) for index, seed in trials], problem)
+
+
+def run_trial(config, index, seed):
+    """Run one trial alone; return its results-file record (see :mod:`mcsps_ros.results`)."""
+    return run_trials(config, [(index, seed)])[0]
 
 
 class RequestError(ValueError):
@@ -209,27 +238,52 @@ def _worker_init():
 def run_trial_at(config, seed, index):
     """Trial ``index`` of the run of ``config`` from ``seed``: the one function every route calls.
 
-    Local pool, this process and Dask workers all run this, so a trial's
-    result cannot depend on the route.
+    Local pool, this process and Dask workers all run this (through :func:`run_trials_at`), so a
+    trial's result cannot depend on the route.
+    """
+    return run_trials_at(config, seed, [index])[0]
+
+
+def run_trials_at(config, seed, indices):
+    """Records of the trials ``indices`` of the run of ``config`` from ``seed``, in lockstep, in that order.
+
+    Each record is :func:`run_trial_at`'s for its index (the group changes only the batching).
     """
     _one_thread()  # a Dask worker runs no initializer of ours
-    return run_trial(config, index, trial_seed(seed, index))
+    return run_trials(config, [(index, trial_seed(seed, index)) for index in indices])
 
 
-def _run_job(job):
-    return run_trial_at(*job)
+def lockstep_groups(indices, size):
+    """``indices`` in consecutive groups of at most ``size`` trials (the last may be smaller)."""
+    indices = list(indices)
+    return [indices[k:k + size] for k in range(0, len(indices), size)]
 
 
-def _local_results(config, seed, indices, workers):
-    """Results of the trials ``indices`` as they finish, from local processes (or this one)."""
-    jobs = [(config, seed, k) for k in indices]
+def default_lockstep(trials, workers):
+    """K of ``--lockstep`` when not given: at least 4 groups per worker, at most :data:`LOCKSTEP_MAX` trials.
+
+    Several groups per worker keep the workers busy to the end of a run (a group ends with its slowest
+    trial) and an interrupt loses little; small runs (the tests' 4-8 trials) run one trial per group,
+    as before lockstep.
+    """
+    return max(1, min(LOCKSTEP_MAX, -(-trials // (4 * max(1, workers)))))
+
+
+def _run_group(job):
+    return run_trials_at(*job)
+
+
+def _local_results(config, seed, indices, workers, lockstep=1):
+    """Results of the trials ``indices`` as their groups of ``lockstep`` finish, from local processes (or this one)."""
+    jobs = [(config, seed, group) for group in lockstep_groups(indices, lockstep)]
     if workers == 1:
         for job in jobs:
-            yield _run_job(job)
+            yield from _run_group(job)
         return
     # spawn, not fork: a forked child of a process that has started numba's threads can hang.
     with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-        yield from pool.imap_unordered(_run_job, jobs)
+        for group in pool.imap_unordered(_run_group, jobs):
+            yield from group
 
 
 def connect(address):
@@ -269,22 +323,24 @@ def connect(address):
     return client
 
 
-def _dask_results(client, config, seed, indices):
-    """Results of the trials ``indices`` as they finish, from the Dask cluster of ``client``.
+def _dask_results(client, config, seed, indices, lockstep=1):
+    """Results of the trials ``indices`` as their groups of ``lockstep`` finish, from the Dask cluster of ``client``.
 
-    Dask re-runs a task whose worker is lost (``distributed.scheduler.allowed-failures`` times); closing
-    this generator cancels every trial not yet received (one already running finishes on its worker and
-    is dropped).
+    One task per group. Dask re-runs a task whose worker is lost (``distributed.scheduler.allowed-failures``
+    times); closing this generator cancels every group not yet received (one already running finishes on its
+    worker and is dropped).
     """
     from distributed import as_completed
 
     run = uuid.uuid4().hex[:12]  # keys of this run only: two runs on one cluster never share a task
-    futures = {client.submit(run_trial_at, config, seed, k, key=f"mcsps-trial-{k}-{run}", pure=False): k
-               for k in indices}
+    # Key: the group's trial indices joined by "_" (one index: mcsps-trial-K-RUN, as before lockstep).
+    futures = {client.submit(run_trials_at, config, seed, group,
+                             key=f"mcsps-trial-{'_'.join(map(str, group))}-{run}", pure=False): group
+               for group in lockstep_groups(indices, lockstep)}
     try:
-        for future, trial in as_completed(list(futures), loop=client.loop, with_results=True):
+        for future, trials in as_completed(list(futures), loop=client.loop, with_results=True):
             del futures[future]  # the worker may free it
-            yield trial
+            yield from trials
     finally:
         if futures:
             client.cancel(list(futures))
@@ -362,9 +418,11 @@ class _Interrupts:
 
 
 def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite=False, scheduler=None,
-                   resume=False):
+                   resume=False, lockstep=None):
     """Run all trials of ``config``; return ``(path, interrupted)``. The results file is valid at every moment.
 
+    ``lockstep``: trials per lockstep group (:func:`run_trials_at`; default :func:`default_lockstep` of the
+    trials to run and the workers, the Dask cluster's threads with ``scheduler``); it changes no result.
     ``scheduler``: address of a Dask scheduler to run the trials on (else local processes). ``resume``:
     continue the results file in ``out_dir`` (same configuration, ``trials`` may grow): its finished trials
     are kept, the others run; a complete file is left as it is. :class:`RequestError` (before anything is written) on a bad request.
@@ -397,9 +455,12 @@ def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite
             if not todo:
                 results = iter(())
             elif client is not None:
-                results = _dask_results(client, config, seed, todo)
+                k = lockstep or default_lockstep(len(todo), sum(client.nthreads().values()))
+                results = _dask_results(client, config, seed, todo, k)
             else:
-                results = _local_results(config, seed, todo, min(workers or os.cpu_count() or 1, len(todo)))
+                workers = min(workers or os.cpu_count() or 1, len(todo))
+                k = lockstep or default_lockstep(len(todo), workers)
+                results = _local_results(config, seed, todo, min(workers, -(-len(todo) // k)), k)
             # closing: an interrupt stops the pool, or cancels the cluster's pending trials, right here.
             with contextlib.closing(results):
                 for trial in results:
@@ -445,7 +506,7 @@ def main(argv=None):
     try:
         path, interrupted = run_experiment(config, args.seed, args.out, args.workers, not args.quiet,
                                            args.overwrite, scheduler=args.scheduler,
-                                           resume=args.resume is not None)
+                                           resume=args.resume is not None, lockstep=args.lockstep)
     except RequestError as exc:
         parser.error(str(exc))
     except KeyboardInterrupt:

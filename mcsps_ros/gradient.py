@@ -36,7 +36,7 @@ from scipy.signal import lfilter
 
 from .policies import gibbs_probabilities, gibbs_rbf_features
 from .problems import _GibbsProblem
-from .search import IterationRecord, MonteCarloEvaluator, _at_least_one, seed_streams
+from .search import IterationRecord, MonteCarloEvaluator, _at_least_one, drive, seed_streams
 
 # Settings used for the paper comparison unless overridden. The paper gives none; these were picked
 # by a small sweep (alpha in 0.5..100, gamma in 0.9..0.99, N = 10) on two seeds of 20,000
@@ -154,34 +154,43 @@ class PolicyGradient:
 
     def step(self):
         """One gradient step on a fresh batch; returns the batch's fitness estimate (before the step)."""
-        rollouts = self.trainer.rollouts(self.theta, record=True)
+        return drive(self.step_requests(), self.problem)
+
+    def step_requests(self):
+        """:meth:`step` as a request generator: yields the batch's recorded request, is sent its rollouts."""
+        rollouts = yield self.trainer.request(self.theta, record=True)
         self.estimate = float(self.problem.fitness(rollouts)[0])
         lower, upper = self.problem.bounds
         self.theta = np.clip(self.theta + self.learning_rate * self.gradient(rollouts), lower, upper)
         self.iteration += 1
         return self.estimate
 
-    def _record(self, seconds):
-        metric = float(self.problem.metric(self.retester.rollouts(self.theta))[0])
+    def _record_requests(self, seconds):
+        rollouts = yield self.retester.request(self.theta)
+        metric = float(self.problem.metric(rollouts)[0])
         record = IterationRecord(self.iteration, self.estimate, metric, self.trainer.trajectories_used, 0, seconds)
         self.history.append(record)
         return record
 
     def run(self, iterations, callback=None):
         """Make ``iterations`` gradient steps; ``callback(record)`` after each re-test (stop by returning False)."""
+        return drive(self.requests(iterations, callback), self.problem)
+
+    def requests(self, iterations, callback=None):
+        """:meth:`run` as a request generator (as :meth:`MonteCarloSwarmPolicySearch.requests`); returns the history."""
         target = int(iterations)
         if target < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         start = time.perf_counter()
         if not self.history:
-            record = self._record(0.0)
+            record = yield from self._record_requests(0.0)
             if callback is not None and callback(record) is False:
                 return self.history
         while self.iteration < target:
-            self.step()
+            yield from self.step_requests()
             if self.iteration % self.retest_every == 0 or self.iteration == target:
                 now = time.perf_counter()
-                record = self._record(now - start)
+                record = yield from self._record_requests(now - start)
                 start = now
                 if callback is not None and callback(record) is False:
                     break

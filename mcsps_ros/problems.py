@@ -81,8 +81,26 @@ class Problem:
         return np.ascontiguousarray(p)
 
     def rollout(self, params, episodes, key, record=False, starts=None):
-        """Run episode ``episodes[p, m]`` with policy ``params[p]`` under rollout ``key``."""
+        """Run episode ``episodes[p, m]`` with policy ``params[p]`` under rollout ``key``.
+
+        ``key`` is one rollout key for every row, or an array of shape (P,)
+        with the key of each row (one call for the requests of several runs,
+        :mod:`mcsps_ros.lockstep`); an episode's trajectory depends on its
+        row's key and index only, so both forms give the same bits.
+        """
         raise NotImplementedError
+
+    @staticmethod
+    def _keys(key, n_policies):
+        """``key`` as a (P,) uint64 array: a scalar repeated, or an array of one key per row checked."""
+        k = np.asarray(key)
+        if k.ndim == 0:
+            return np.full(n_policies, k, dtype=np.uint64)
+        if k.shape != (n_policies,):
+            raise ValueError(f"keys must be a scalar or have shape ({n_policies},), got {k.shape}")
+        if k.dtype.kind not in "iu" or (k.dtype.kind == "i" and np.any(k < 0)):
+            raise ValueError("rollout keys must be non-negative integers")
+        return np.ascontiguousarray(k, dtype=np.uint64)
 
     def command(self, params, state, key, episode, step):
         """The policy's command in ``state`` at ``step`` of ``episode``, as the kernels choose it."""
@@ -139,6 +157,7 @@ class _GibbsProblem(Problem):
     def rollout(self, params, episodes, key, record=False, starts=None):
         params = self.check_parameters(params)
         episodes = self._episodes(episodes, params.shape[0])
+        keys = self._keys(key, params.shape[0])
         n = episodes.size
         if starts is None:
             starts = np.zeros((0, 2))
@@ -153,11 +172,11 @@ class _GibbsProblem(Problem):
         if not record and n >= LANE_MIN_EPISODES and pol.centres[0].size == 3 and pol.centres[1].size == 3:
             chunks = max(1, min(numba.get_num_threads(), n // LANE_MIN_EPISODES))
             gibbs_lanes_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1],
-                              pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.uint64(key), self.max_steps,
+                              pol.inv_two_sigma_sq, pol.state_low, pol.state_span, keys, self.max_steps,
                               LANES, chunks, totals, steps, self.vector)
         else:
             gibbs_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1],
-                        pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.uint64(key), self.max_steps, record,
+                        pol.inv_two_sigma_sq, pol.state_low, pol.state_span, keys, self.max_steps, record,
                         totals, steps, states, commands, applied, rewards, self.vector)
         return _result(totals, steps, record, states, commands, applied, rewards)
 

@@ -105,9 +105,12 @@ def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, recor
 
 
 @njit(cache=True, parallel=True)
-def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
+def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                 max_steps, record, totals, steps, states, commands, applied, rewards, vector=False):
-    """Episodes ``episodes[p, m]`` of policy ``params[p]``, in parallel; fills ``totals`` and ``steps``.
+    """Episodes ``episodes[p, m]`` of policy ``params[p]`` under rollout key ``keys[p]``, in parallel.
+
+    Fills ``totals`` and ``steps``. A key per row lets one call serve
+    requests of several runs (trials in lockstep, :mod:`mcsps_ros.lockstep`).
 
     Start states are drawn from the counters unless ``starts`` has one row
     per episode (row p * M + m). With ``record``, episode p * M + m is
@@ -121,6 +124,7 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
         p = idx // n_traj
         m = idx - p * n_traj
         episode = episodes[p, m]
+        key = keys[p]
         if given_starts:
             s0, s1 = starts[idx, 0], starts[idx, 1]
         elif plant_id == PENDULUM_ID:
@@ -215,11 +219,12 @@ def _lane_action(q, s0, s1, low0, low1, span0, span1, c00, c01, c02, c10, c11, c
 
 
 @njit(cache=True, error_model="numpy")
-def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, key, s0, s1, pol, ep, base_a, base_n,
+def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep, base_a, base_n,
                 step, total):
-    """Load flat episode ``idx`` (row p * M + m) into lane ``i``."""
+    """Load flat episode ``idx`` (row p * M + m, rollout key ``keys[p]``) into lane ``i``."""
     p = idx // n_traj
     episode = episodes[p, idx - p * n_traj]
+    key = keys[p]
     if given_starts:
         a, b = starts[idx, 0], starts[idx, 1]
     elif plant_id == PENDULUM_ID:
@@ -237,7 +242,7 @@ def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, key, s
 
 
 @njit(cache=True, error_model="numpy")
-def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
+def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                 max_steps, first, last, lanes, totals, steps, vector):
     """Flat episodes ``first..last-1`` of a batch, ``lanes`` at a time in structure-of-arrays form.
 
@@ -268,7 +273,7 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     lane_params = np.zeros((params.shape[1], w))  # lane-major copy: the lane loops read it contiguously
     nxt = first
     for i in range(w):
-        _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, key, s0, s1, pol, ep, base_a,
+        _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep, base_a,
                     base_n, step, total)
         lane_params[:, i] = params[pol[i]]
         live[i] = True
@@ -323,7 +328,7 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 totals[p, idx - p * n_traj] = total[i]
                 steps[p, idx - p * n_traj] = step[i]
                 if nxt < last:
-                    _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, key, s0, s1, pol, ep,
+                    _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
                                 base_a, base_n, step, total)
                     lane_params[:, i] = params[pol[i]]
                     nxt += 1
@@ -335,9 +340,12 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
 
 
 @njit(cache=True, parallel=True)
-def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
+def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                       max_steps, lanes, chunks, totals, steps, vector):
-    """:func:`gibbs_batch` without recording, in structure-of-arrays form: ``chunks`` ranges of episodes in parallel."""
+    """:func:`gibbs_batch` without recording, in structure-of-arrays form: ``chunks`` ranges of episodes in parallel.
+
+    ``keys[p]`` is the rollout key of row p, as in :func:`gibbs_batch`.
+    """
     n = episodes.size
     for c in prange(chunks):
         first = np.int64(c) * n // chunks
@@ -345,8 +353,8 @@ def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, in
         if last <= first:
             continue
         if vector:
-            gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
+            gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                         max_steps, first, last, lanes, totals, steps, True)
         else:
-            gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
+            gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                         max_steps, first, last, lanes, totals, steps, False)

@@ -41,6 +41,40 @@ def _at_least_one(value, name):
     return int(value)
 
 
+@dataclass
+class RolloutRequest:
+    """Episodes a run needs next: ``episodes[p, m]`` with policy ``params[p]`` under rollout ``key``.
+
+    What :meth:`Problem.rollout` takes, as data, so that the run that asks
+    need not be the one that runs it: a lockstep driver
+    (:mod:`mcsps_ros.lockstep`) serves the requests of many runs in one call.
+    """
+
+    params: np.ndarray     # (P, D) float64, checked
+    episodes: np.ndarray   # (P, M) int64, global episode indices
+    key: int               # the asking run's rollout key
+    record: bool = False   # whether per-step arrays are wanted
+
+
+def serve(problem, request):
+    """The :class:`~mcsps_ros.problems.Rollouts` of ``request``, run in this process by ``problem``."""
+    return problem.rollout(request.params, request.episodes, request.key, record=request.record)
+
+
+def drive(requests, problem):
+    """Run a request generator to its end, serving each request alone; return the generator's value.
+
+    ``requests`` yields :class:`RolloutRequest` objects and is sent their
+    rollouts (the protocol of :meth:`MonteCarloSwarmPolicySearch.requests`).
+    """
+    try:
+        request = next(requests)
+        while True:
+            request = requests.send(serve(problem, request))
+    except StopIteration as stop:
+        return stop.value
+
+
 class MonteCarloEvaluator:
     """Fitness of parameter vectors as the mean over ``trajectories`` fresh episodes (equation 4).
 
@@ -62,15 +96,24 @@ class MonteCarloEvaluator:
         self.next_episode += count
         return episodes.reshape(n_policies, per_policy)
 
-    def rollouts(self, positions, per_policy=None, record=False):
-        """Rollouts of ``per_policy`` (default M) fresh episodes for each row of ``positions``."""
+    def request(self, positions, per_policy=None, record=False):
+        """The :class:`RolloutRequest` of ``per_policy`` (default M) fresh episodes per row of ``positions``.
+
+        Allocates the episodes and counts them in ``trajectories_used``, as
+        running them would: whoever serves the request, the numbering and
+        the count are this evaluator's.
+        """
         params = self.problem.check_parameters(positions)
         per_policy = self.trajectories if per_policy is None else per_policy
         # A deterministic problem needs one trajectory whatever M says.
         used = per_policy if self.problem.noisy else 1
-        result = self.problem.rollout(params, self._next_episodes(params.shape[0], used), self.key, record=record)
+        episodes = self._next_episodes(params.shape[0], used)
         self.trajectories_used += params.shape[0] * used
-        return result
+        return RolloutRequest(params, episodes, self.key, record)
+
+    def rollouts(self, positions, per_policy=None, record=False):
+        """Rollouts of ``per_policy`` (default M) fresh episodes for each row of ``positions``."""
+        return serve(self.problem, self.request(positions, per_policy, record))
 
     def __call__(self, positions):
         return self.problem.fitness(self.rollouts(positions))
@@ -163,21 +206,54 @@ class MonteCarloSwarmPolicySearch:
 
     def retest(self, position):
         """Mean metric of ``position`` over the re-test trajectories (a separate random stream)."""
+        return drive(self._retest_requests(position), self.problem)
+
+    def _retest_requests(self, position):
+        # Request generator of retest(): no request while the best is the one re-tested last.
         if self._retested is not None and np.array_equal(self._retested[0], position):
             return self._retested[1]
-        metric = float(self.problem.metric(self.retester.rollouts(position))[0])
+        rollouts = yield self.retester.request(position)
+        metric = float(self.problem.metric(rollouts)[0])
         self._retested = (position.copy(), metric)
         return metric
 
-    def step(self):
-        """Initialise (first call) or run one sweep; re-test the best; return its record."""
+    @property
+    def _in_process(self):
+        # Training rollouts can be handed out as requests only when this process's problem runs them
+        # (the ROS evaluator is a MonteCarloEvaluator over the nodes: it evaluates itself).
+        return isinstance(self.evaluator, MonteCarloEvaluator) and self.evaluator.problem is self.problem
+
+    def step_requests(self):
+        """:meth:`step` as a request generator: yields each :class:`RolloutRequest`, is sent its rollouts.
+
+        Yields the swarm's asks in order (asynchronous: one particle, with its
+        personal best when re-estimated, per request), then the re-test of
+        the best unless it is the one re-tested last; returns the record.
+        With an evaluator of its own (not the in-process one) the training
+        estimates come from it directly and only the re-test is yielded.
+        ``drive(search.step_requests(), search.problem)`` is :meth:`step`.
+        """
         start = time.perf_counter()
-        self.swarm.run_iteration(self.evaluator)
-        index, position, estimate = self.swarm.best()
-        record = IterationRecord(self.swarm.iteration, estimate, self.retest(position),
-                                 self.evaluator.trajectories_used, index, time.perf_counter() - start)
+        swarm = self.swarm
+        target = swarm.iteration + 1 if swarm.initialised else 0
+        in_process = self._in_process
+        while not swarm.initialised or swarm.iteration < target:  # ParticleSwarm.run_iteration's loop
+            positions = swarm.ask()
+            if in_process:
+                fitness = self.problem.fitness((yield self.evaluator.request(positions)))
+            else:
+                fitness = self.evaluator(positions)
+            swarm.tell(fitness)
+        index, position, estimate = swarm.best()
+        metric = yield from self._retest_requests(position)
+        record = IterationRecord(swarm.iteration, estimate, metric, self.evaluator.trajectories_used, index,
+                                 time.perf_counter() - start)
         self.history.append(record)
         return record
+
+    def step(self):
+        """Initialise (first call) or run one sweep; re-test the best; return its record."""
+        return drive(self.step_requests(), self.problem)
 
     def selection_candidates(self, tolerance=None, max_candidates=SELECTION_CANDIDATES):
         """Particles whose personal best is "close to" the swarm's best, best stored estimate first.
@@ -265,11 +341,19 @@ class MonteCarloSwarmPolicySearch:
 
     def run(self, iterations, callback=None):
         """Initialise and run ``iterations`` sweeps; ``callback(record)`` after each (stop by returning False)."""
+        return drive(self.requests(iterations, callback), self.problem)
+
+    def requests(self, iterations, callback=None):
+        """:meth:`run` as a request generator (see :meth:`step_requests`); returns the history.
+
+        ``drive(search.requests(n, cb), search.problem)`` is ``search.run(n, cb)``;
+        :func:`mcsps_ros.lockstep.run_lockstep` serves many such generators together.
+        """
         if int(iterations) < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
         target = int(iterations)
         while not self.swarm.initialised or self.swarm.iteration < target:
-            record = self.step()
+            record = yield from self.step_requests()
             if callback is not None and callback(record) is False:
                 break
         return self.history
