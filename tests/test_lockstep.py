@@ -1,0 +1,186 @@
+"""Trials in lockstep (issue 10, section 2): one kernel call for many runs, each run's bits as alone."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mcsps_ros import experiment
+from mcsps_ros.gradient import PolicyGradient
+from mcsps_ros.lockstep import run_lockstep, serve_together
+from mcsps_ros.problems import LANE_MIN_EPISODES, make_problem
+from mcsps_ros.results import FILENAME
+from mcsps_ros.search import MonteCarloEvaluator, MonteCarloSwarmPolicySearch, RolloutRequest, drive, serve
+
+KEYS = np.array([3, 2**62 + 5, 7, 2**63 - 1], dtype=np.uint64)
+
+
+def random_params(n, seed=0):
+    return np.random.default_rng(seed).uniform(-20, 20, (n, 30))
+
+
+@pytest.mark.parametrize("maths", ["libm", "vector"])
+@pytest.mark.parametrize("name", ["pendulum", "mountain_car"])
+@pytest.mark.parametrize("per_policy", [1, 40])  # 4 or 160 episodes: the scalar kernel, then the lane kernel
+def test_a_key_per_row_gives_the_episodes_of_separate_calls(name, maths, per_policy):
+    problem = make_problem(name, maths=maths)
+    params = random_params(KEYS.size)
+    episodes = np.arange(KEYS.size * per_policy).reshape(KEYS.size, per_policy) + 11
+    assert (episodes.size >= LANE_MIN_EPISODES) == (per_policy == 40)
+    together = problem.rollout(params, episodes, KEYS)
+    for p, key in enumerate(KEYS):
+        alone = problem.rollout(params[p], episodes[p:p + 1], int(key))
+        np.testing.assert_array_equal(together.totals[p], alone.totals[0])
+        np.testing.assert_array_equal(together.steps[p], alone.steps[0])
+    recorded = problem.rollout(params, episodes, KEYS, record=True)  # the scalar kernel, recording
+    np.testing.assert_array_equal(recorded.steps, together.steps)
+    alone = problem.rollout(params[1], episodes[1:2], int(KEYS[1]), record=True)
+    np.testing.assert_array_equal(recorded.states[1], alone.states[0])
+    # One key for all rows is the same as that key repeated.
+    same = problem.rollout(params, episodes, int(KEYS[0]))
+    np.testing.assert_array_equal(same.totals, problem.rollout(params, episodes, np.full(KEYS.size, KEYS[0])).totals)
+
+
+def test_bad_keys_are_refused():
+    problem = make_problem("pendulum")
+    with pytest.raises(ValueError, match="shape"):
+        problem.rollout(random_params(2), [[0], [1]], np.zeros(3, dtype=np.uint64))
+    with pytest.raises(ValueError, match="non-negative integers"):
+        problem.rollout(random_params(2), [[0], [1]], np.array([1, -1]))
+
+
+def test_serving_together_gives_each_request_its_own_rollouts():
+    """Different M, recorded and not, in one round: each request gets what it gets when served alone."""
+    problem = make_problem("pendulum")
+    requests = [RolloutRequest(random_params(2, 1), np.arange(6).reshape(2, 3), 5),
+                RolloutRequest(random_params(1, 2), np.arange(40).reshape(1, 40) + 100, 6),
+                RolloutRequest(random_params(1, 3), np.arange(2).reshape(1, 2), 5, record=True),
+                RolloutRequest(random_params(3, 4), np.arange(3).reshape(3, 1), 9)]
+    for request, got in zip(requests, serve_together(problem, requests)):
+        want = serve(problem, request)
+        for field in ("totals", "steps", "states", "commands", "applied", "rewards"):
+            a, b = getattr(want, field), getattr(got, field)
+            assert (a is None) == (b is None), field
+            if a is not None:
+                np.testing.assert_array_equal(a, b, err_msg=field)
+
+
+def history(records):
+    return [r.as_dict() | {"seconds": 0} for r in records]
+
+
+def test_searches_in_lockstep_give_their_histories_alone():
+    problem = make_problem("pendulum")
+    seeds = [1, 2, 3, 4]
+
+    def search(seed):
+        return MonteCarloSwarmPolicySearch(problem, seed=seed, retest_trajectories=40)
+
+    alone = [search(s).run(4) for s in seeds]
+    searches = [search(s) for s in seeds]
+    together = run_lockstep([s.requests(4) for s in searches], problem)
+    assert [history(h) for h in together] == [history(h) for h in alone]
+    # drive() of the generators is run(): step() and requests() are one definition.
+    s = search(1)
+    assert history(drive(s.requests(4), problem)) == history(alone[0])
+
+
+def test_an_evaluator_of_its_own_is_used_as_before():
+    """A MonteCarloEvaluator over another problem object (as the ROS evaluator): it evaluates itself."""
+    problem = make_problem("pendulum")
+
+    class Counting:  # another object with the problem's interface: not this search's problem
+        calls = 0
+
+        def __getattr__(self, name):
+            return getattr(problem, name)
+
+        def rollout(self, *args, **kwargs):
+            Counting.calls += 1
+            return problem.rollout(*args, **kwargs)
+
+    plain = MonteCarloSwarmPolicySearch(problem, seed=8, retest_trajectories=20)
+    own = MonteCarloSwarmPolicySearch(problem, seed=8, retest_trajectories=20)
+    own.evaluator = MonteCarloEvaluator(Counting(), 1, own.evaluator.key)
+    assert history(own.run(2)) == history(plain.run(2))
+    assert Counting.calls == 1 + 2 * 25  # every training estimate through it: the swarm, then one particle a call
+
+
+def test_gradients_in_lockstep_give_their_histories_alone():
+    problem = make_problem("pendulum")
+
+    def method(seed):
+        return PolicyGradient(problem, seed=seed, retest_trajectories=40, retest_every=5)
+
+    alone = [method(s).run(23) for s in (1, 2, 3)]
+    stops = [3, 100, 100]  # the first stops at its first re-test reaching 3 steps: runs of different lengths
+    methods = [method(s) for s in (1, 2, 3)]
+    runs = [m.requests(23, callback=lambda r, s=s: r.best_metric < s) for m, s in zip(methods, stops)]
+    together = run_lockstep(runs, problem)
+    assert len(together[0]) < len(together[1]) == len(alone[1])
+    dumps = [json.dumps(history(h)) for h in together]  # json: the initial estimate is nan
+    assert dumps[1:] == [json.dumps(history(h)) for h in alone[1:]]
+    assert dumps[0] == json.dumps(history(alone[0][:len(together[0])]))
+
+
+def config(argv):
+    return experiment.make_config(experiment.build_parser().parse_args(argv + ["--out", "unused"]))
+
+
+def without_wall_times(record):
+    return json.dumps({k: v for k, v in record.items() if k not in ("seconds", "wall_seconds")})
+
+
+@pytest.mark.parametrize("argv", [
+    ["--benchmark", "pendulum", "--iterations", "3", "--retest", "30"],             # M = 1, re-estimate
+    ["--benchmark", "pendulum", "--iterations", "3", "--retest", "30", "--personal-best", "keep"],
+    ["--benchmark", "pendulum", "--iterations", "3", "--retest", "30", "--personal-best", "average"],
+    ["--benchmark", "pendulum", "--iterations", "3", "--retest", "30", "--update", "synchronous"],
+    ["--benchmark", "pendulum", "--iterations", "3", "--retest", "30", "--final-selection"],
+    ["--benchmark", "pendulum", "--iterations", "3", "--retest", "30", "--maths", "vector"],
+    ["--benchmark", "mountain_car", "--iterations", "1", "--retest", "40"],          # M = 30
+    ["--benchmark", "acrobot", "--iterations", "1", "--swarm-size", "4"],
+    ["--benchmark", "pendulum", "--method", "gradient", "--iterations", "12", "--retest", "30",
+     "--retest-every", "4"],
+], ids=["pendulum", "keep", "average", "synchronous", "final_selection", "vector", "mountain_car", "acrobot",
+        "gradient"])
+def test_a_lockstep_group_gives_the_trials_of_run_trial_at(argv):
+    c = config(argv)
+    indices = [4, 0, 2]
+    group = experiment.run_trials_at(c, 9, indices)
+    assert [r["trial"] for r in group] == indices
+    assert [without_wall_times(r) for r in group] == [without_wall_times(experiment.run_trial_at(c, 9, k))
+                                                      for k in indices]
+
+
+def test_trials_stopping_at_different_iterations_leave_the_group_as_alone():
+    c = config(["--benchmark", "pendulum", "--iterations", "12", "--retest", "30", "--stop-at", "60"])
+    alone = [experiment.run_trial_at(c, 1, k) for k in range(6)]
+    lengths = {len(r["iteration"]) for r in alone}
+    assert len(lengths) > 1 and any(r["stopped_early"] for r in alone), "seed 1 gives no early stop to test"
+    group = experiment.run_trials_at(c, 1, list(range(6)))
+    assert [without_wall_times(r) for r in group] == [without_wall_times(r) for r in alone]
+
+
+def trial_lines(path):
+    lines = [json.loads(line) for line in open(path, encoding="utf-8")]
+    trials = sorted((t for t in lines if t["kind"] == "trial"), key=lambda t: t["trial"])
+    return [without_wall_times(t) for t in trials]
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_the_results_file_is_the_same_in_lockstep(tmp_path, workers):
+    argv = ["--trials", "7", "--iterations", "3", "--retest", "20", "--seed", "5", "--workers", workers, "--quiet"]
+    assert experiment.main(argv + ["--lockstep", "1", "--out", str(tmp_path / "alone")]) == 0
+    assert experiment.main(argv + ["--lockstep", "4", "--out", str(tmp_path / "four")]) == 0
+    assert trial_lines(tmp_path / "four" / FILENAME) == trial_lines(tmp_path / "alone" / FILENAME)
+    assert len(trial_lines(tmp_path / "four" / FILENAME)) == 7
+
+
+def test_groups_and_the_default_size():
+    assert experiment.lockstep_groups([5, 1, 2, 8, 9], 2) == [[5, 1], [2, 8], [9]]
+    assert experiment.default_lockstep(8, 2) == 1        # small runs: one trial per group, as before
+    assert experiment.default_lockstep(60, 2) == 8       # at least 4 groups per worker
+    assert experiment.default_lockstep(1000, 2) == experiment.LOCKSTEP_MAX
+    with pytest.raises(SystemExit):
+        experiment.main(["--lockstep", "0", "--out", "unused"])
