@@ -51,19 +51,21 @@ FULL = [
 ]
 
 
-def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False):
+def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None):
     """One experiment; returns the results path and its wall time in s."""
     target = os.path.join(out_dir, name)
     resume = resume and os.path.exists(os.path.join(target, FILENAME))
     argv = argv + ["--seed", str(seed), "--resume" if resume else "--out", target]
     if scheduler:
         argv += ["--scheduler", scheduler]
+    if lockstep:
+        argv += ["--lockstep", str(lockstep)]
     print(f"\n== {name}: experiment {' '.join(argv)}", flush=True)
     args = experiment.build_parser().parse_args(argv)
     config = experiment.make_config(args)
     start = time.perf_counter()
     path, interrupted = experiment.run_experiment(config, seed, target, workers, progress, overwrite=not resume,
-                                                  scheduler=scheduler, resume=resume)
+                                                  scheduler=scheduler, resume=resume, lockstep=args.lockstep)
     if interrupted:
         raise KeyboardInterrupt
     return path, time.perf_counter() - start
@@ -80,6 +82,8 @@ def main(argv=None):
     p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the trials on this Dask cluster")
     p.add_argument("--resume", action="store_true",
                    help="continue the results files already in OUT (complete ones are kept as they are)")
+    p.add_argument("--lockstep", type=int, metavar="K",
+                   help="trials advanced together per worker (experiment --lockstep; default: experiment's)")
     p.add_argument("--report-only", action="store_true", help="do not run; redraw from OUT")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
@@ -97,7 +101,7 @@ def main(argv=None):
                 paths.append(os.path.join(args.out, name, FILENAME))
                 continue
             path, seconds = run(name, run_argv, args.out, args.seed, args.workers, not args.quiet, args.scheduler,
-                                args.resume)
+                                args.resume, args.lockstep)
             paths.append(path)
             print(format_headline(headline(load_results(path))), flush=True)
     except experiment.RequestError as exc:  # e.g. --resume on files of another configuration

@@ -19,11 +19,26 @@ paper's 200,000-trajectory budget), re-tested every 10 steps.
 
 Seeds: trial k uses the k-th child of ``SeedSequence(seed)``, so a trial's
 result does not depend on how many trials run, in which order, or where.
+
+Lockstep (``--lockstep K``): a worker advances a group of up to K trials
+together (:mod:`mcsps_ros.lockstep`). Each round, the rollouts every live
+trial waits on (a swarm particle and its personal best, a gradient batch, a
+re-test) go to the kernels in one call, each row with its own trial's
+rollout key; each trial gets its own rows back. Alone, the asynchronous
+swarm's calls hold 1-2 episodes; in a group of K they hold K-2K and run in
+the lane kernels (``docs/kernels.md``). A trial gives the same record in any
+group (wall times aside): :func:`trial_requests` is the one definition of a
+trial, which :func:`run_trial_at` runs alone. Trials leave their group when
+they end (``--stop-at``); the group's records are written when its last
+trial ends. ``--lockstep 1`` runs every trial alone; the default gives every
+worker at least 4 groups (so the end of a run stays balanced and an
+interrupt loses little) of at most 64 trials.
+
 Trials run in worker processes (one numba thread each), or with
 ``--scheduler tcp://HOST:8786`` on the workers of a running Dask cluster
-(``pip install 'mcsps_ros[cluster]'`` on every machine); Ctrl-C stops the
-run, keeps every finished trial in the results file and exits with status
-130. ``--resume OUT`` continues an interrupted results file: same options as
+(``pip install 'mcsps_ros[cluster]'`` on every machine; one task per lockstep
+group); Ctrl-C stops the run, keeps every finished trial (every finished
+group's trials) in the results file and exits with status 130. ``--resume OUT`` continues an interrupted results file: same options as
 the run that made it (``--trials`` may grow), finished trials kept, missing
 ones run.
 """

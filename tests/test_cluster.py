@@ -153,6 +153,18 @@ def test_cluster_gives_the_local_trials(cluster, tmp_path, capsys):
     assert len({w[0] for w in ran.values()}) == 2  # both workers took trials
 
 
+def test_lockstep_groups_on_the_cluster_give_the_local_trials(cluster, tmp_path):
+    """--lockstep 4: one task per group of trials (keys name the group's trials), the same trial lines."""
+    argv = ["--trials", "7", "--iterations", "3", "--retest", "5", "--seed", "12", "--quiet"]
+    assert experiment.main(argv + ["--workers", "1", "--lockstep", "1", "--out", str(tmp_path / "local")]) == 0
+    since = time.time()
+    assert experiment.main(argv + ["--scheduler", cluster.address, "--lockstep", "4",
+                                   "--out", str(tmp_path / "dask")]) == 0
+    assert trial_lines(tmp_path / "dask" / FILENAME) == trial_lines(tmp_path / "local" / FILENAME)
+    groups = sorted(k.split("-")[2] for k in trial_workers(cluster.client, since))
+    assert groups == ["0_1_2_3", "4_5_6"]
+
+
 def test_a_lost_worker_costs_its_trial_a_rerun(cluster, slow_reference, tmp_path):
     """A third worker is killed (SIGKILL, nanny and all) while a trial runs on it; the file is the same."""
     client = cluster.client
