@@ -144,7 +144,9 @@ class PolicyGradient:
         steps = rollouts.steps[0]
         n, t_max = steps.size, rollouts.commands.shape[2]
         states = rollouts.states[0]
-        rewards = rollouts.rewards[0].reshape(n, t_max)
+        # Steps past the batch's longest episode have zero reward, return and weight in every row: leaving
+        # them out changes no bit and spares work on the (N, max_steps) arrays.
+        rewards = rollouts.rewards[0].reshape(n, t_max)[:, :max(1, int(steps.max()))]
         returns = rewards_to_go(rewards, steps, self.discount)
         weights = np.ascontiguousarray(returns - leave_one_out_baseline(returns, steps))
         grad = np.zeros(self.problem.n_parameters)
