@@ -51,9 +51,11 @@ FULL = [
 ]
 
 
-def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None):
+def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None, maths=None):
     """One experiment; returns the results path and its wall time in s."""
     target = os.path.join(out_dir, name)
+    if maths and "acrobot" not in argv:  # the acrobot has no vector kernel: it keeps libm
+        argv = argv + ["--maths", maths]
     resume = resume and os.path.exists(os.path.join(target, FILENAME))
     argv = argv + ["--seed", str(seed), "--resume" if resume else "--out", target]
     if scheduler:
@@ -84,6 +86,9 @@ def main(argv=None):
                    help="continue the results files already in OUT (complete ones are kept as they are)")
     p.add_argument("--lockstep", type=int, metavar="K",
                    help="trials advanced together per worker (experiment --lockstep; default: experiment's)")
+    p.add_argument("--maths", choices=("libm", "vector"),
+                   help="experiment --maths of the pendulum and mountain-car runs (default libm: the README's "
+                        "figures; vector: SIMD lane kernels, other, equally reproducible histories)")
     p.add_argument("--report-only", action="store_true", help="do not run; redraw from OUT")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
@@ -101,7 +106,7 @@ def main(argv=None):
                 paths.append(os.path.join(args.out, name, FILENAME))
                 continue
             path, seconds = run(name, run_argv, args.out, args.seed, args.workers, not args.quiet, args.scheduler,
-                                args.resume, args.lockstep)
+                                args.resume, args.lockstep, args.maths)
             paths.append(path)
             print(format_headline(headline(load_results(path))), flush=True)
     except experiment.RequestError as exc:  # e.g. --resume on files of another configuration

@@ -24,7 +24,7 @@ PENDULUM_FITNESS_MODES = ("per_step", "sum")
 # "vector": mcsps_ros.vmath's branch-free versions, which let the lane kernels run in SIMD
 # (pendulum and mountain car). Within one mode an episode has the same bits on every path.
 MATHS = ("libm", "vector")
-# Batches of at least this many episodes (not recorded, 3 x 3 RBF grid) run in the lane kernel;
+# Batches of at least this many episodes (3 x 3 RBF grid, recorded or not) run in the lane kernel;
 # smaller ones in the one-episode-at-a-time kernel. Both give the same bits.
 LANE_MIN_EPISODES = 32
 
@@ -169,11 +169,12 @@ class _GibbsProblem(Problem):
         steps = np.zeros(episodes.shape, dtype=np.int64)
         states, commands, applied, rewards = self._buffers(n, record)
         pol = self.policy
-        if not record and n >= LANE_MIN_EPISODES and pol.centres[0].size == 3 and pol.centres[1].size == 3:
+        if n >= LANE_MIN_EPISODES and pol.centres[0].size == 3 and pol.centres[1].size == 3:
             chunks = max(1, min(numba.get_num_threads(), n // LANE_MIN_EPISODES))
             gibbs_lanes_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1],
                               pol.inv_two_sigma_sq, pol.state_low, pol.state_span, keys, self.max_steps,
-                              LANES, chunks, totals, steps, self.vector)
+                              LANES, chunks, totals, steps, self.vector, record, states, commands, applied,
+                              rewards)
         else:
             gibbs_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1],
                         pol.inv_two_sigma_sq, pol.state_low, pol.state_span, keys, self.max_steps, record,

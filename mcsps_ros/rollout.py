@@ -243,7 +243,7 @@ def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, keys, 
 
 @njit(cache=True, error_model="numpy")
 def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
-                max_steps, first, last, lanes, totals, steps, vector):
+                max_steps, first, last, lanes, totals, steps, vector, record, states, commands, applied, rewards):
     """Flat episodes ``first..last-1`` of a batch, ``lanes`` at a time in structure-of-arrays form.
 
     Each step runs the lanes through the same scalar functions as
@@ -252,8 +252,12 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     so that LLVM vectorises them; a lane whose episode has ended takes the
     next episode of the range. Every lane's arithmetic is that of the scalar
     kernel, so each episode's total and steps are the scalar kernel's bits.
+    With ``record``, a scalar pass after each step copies every live lane's
+    state, action, applied force and reward into row p * M + m of the
+    per-step arrays, laid out as :func:`gibbs_batch` records them.
     """
     literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
+    literally(record)  # likewise: without recording, the lane loops are those of the unrecorded kernel
     n_traj = episodes.shape[1]
     given_starts = starts.shape[0] == episodes.size
     n0 = centres0.shape[0]
@@ -270,11 +274,17 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     base_a = np.zeros(w, dtype=np.uint64)
     base_n = np.zeros(w, dtype=np.uint64)
     live = np.zeros(w, dtype=np.bool_)
+    act = np.zeros(w)  # this step's action, applied force and reward per lane (kept when recording)
+    frc = np.zeros(w)
+    rew = np.zeros(w)
     lane_params = np.zeros((params.shape[1], w))  # lane-major copy: the lane loops read it contiguously
     nxt = first
     for i in range(w):
         _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep, base_a,
                     base_n, step, total)
+        if record:
+            states[nxt, 0, 0] = s0[i]
+            states[nxt, 0, 1] = s1[i]
         lane_params[:, i] = params[pol[i]]
         live[i] = True
         nxt += 1
@@ -303,6 +313,10 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 total[i] += r
                 done[i] = d
                 step[i] += 1
+                if record:
+                    act[i] = action
+                    frc[i] = force
+                    rew[i] = r
         else:
             for i in range(w):
                 q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
@@ -320,6 +334,20 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 total[i] += r
                 done[i] = d
                 step[i] += 1
+                if record:
+                    act[i] = action
+                    frc[i] = CAR_THRUST * action
+                    rew[i] = r
+        if record:  # scalar pass: the step just made, into each live lane's episode row
+            for i in range(w):
+                if live[i]:
+                    row = ep[i]
+                    t = step[i]
+                    states[row, t, 0] = s0[i]
+                    states[row, t, 1] = s1[i]
+                    commands[row, t - 1] = act[i]
+                    applied[row, t - 1] = frc[i]
+                    rewards[row, t - 1] = rew[i]
         # Scalar pass: finished lanes report and take the next episode (or go idle).
         for i in range(w):
             if live[i] and (done[i] or step[i] == max_steps):
@@ -330,6 +358,9 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 if nxt < last:
                     _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
                                 base_a, base_n, step, total)
+                    if record:
+                        states[nxt, 0, 0] = s0[i]
+                        states[nxt, 0, 1] = s1[i]
                     lane_params[:, i] = params[pol[i]]
                     nxt += 1
                 else:
@@ -341,10 +372,10 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
 
 @njit(cache=True, parallel=True)
 def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
-                      max_steps, lanes, chunks, totals, steps, vector):
-    """:func:`gibbs_batch` without recording, in structure-of-arrays form: ``chunks`` ranges of episodes in parallel.
+                      max_steps, lanes, chunks, totals, steps, vector, record, states, commands, applied, rewards):
+    """:func:`gibbs_batch` in structure-of-arrays form: ``chunks`` ranges of episodes in parallel.
 
-    ``keys[p]`` is the rollout key of row p, as in :func:`gibbs_batch`.
+    ``keys[p]`` is the rollout key of row p and recording is laid out as in :func:`gibbs_batch`.
     """
     n = episodes.size
     for c in prange(chunks):
@@ -352,9 +383,22 @@ def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, in
         last = (np.int64(c) + 1) * n // chunks
         if last <= first:
             continue
+        # Constant flags per call of gibbs_lanes: each combination is compiled on its own (literally).
         if vector:
-            gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
-                        max_steps, first, last, lanes, totals, steps, True)
+            if record:
+                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
+                            keys, max_steps, first, last, lanes, totals, steps, True, True, states, commands,
+                            applied, rewards)
+            else:
+                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
+                            keys, max_steps, first, last, lanes, totals, steps, True, False, states, commands,
+                            applied, rewards)
         else:
-            gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
-                        max_steps, first, last, lanes, totals, steps, False)
+            if record:
+                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
+                            keys, max_steps, first, last, lanes, totals, steps, False, True, states, commands,
+                            applied, rewards)
+            else:
+                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
+                            keys, max_steps, first, last, lanes, totals, steps, False, False, states, commands,
+                            applied, rewards)

@@ -184,3 +184,20 @@ def test_groups_and_the_default_size():
     assert experiment.default_lockstep(1000, 2) == experiment.LOCKSTEP_MAX
     with pytest.raises(SystemExit):
         experiment.main(["--lockstep", "0", "--out", "unused"])
+
+
+@pytest.mark.parametrize("maths", ["libm", "vector"])
+@pytest.mark.parametrize("name", ["pendulum", "mountain_car"])
+def test_recorded_lane_batches_are_the_scalar_kernels_recordings(name, maths, monkeypatch):
+    """Recorded batches of >= 32 episodes (a lockstep round of gradient batches) run in the lane kernel."""
+    from mcsps_ros import problems
+
+    problem = make_problem(name, maths=maths)
+    params = random_params(KEYS.size, seed=7)
+    episodes = np.arange(KEYS.size * 80).reshape(KEYS.size, 80)  # 320 > LANES: lanes take new episodes
+    lanes = problem.rollout(params, episodes, KEYS, record=True)
+    monkeypatch.setattr(problems, "LANE_MIN_EPISODES", 10 ** 9)  # every batch through the scalar kernel
+    scalar = problem.rollout(params, episodes, KEYS, record=True)
+    for field in ("totals", "steps", "states", "commands", "applied", "rewards"):
+        np.testing.assert_array_equal(getattr(lanes, field), getattr(scalar, field), err_msg=field)
+    assert lanes.steps.min() < lanes.steps.max()  # episodes of different lengths
