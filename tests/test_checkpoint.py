@@ -363,14 +363,24 @@ def test_the_optimizer_stopped_by_sigint_continues_from_its_checkpoint(tmp_path)
     resumed_at = checkpoint.read(path)["iteration"]
     assert 5 <= resumed_at < 40 and f"wrote checkpoint {path} at iteration {resumed_at}" in log_of(first)
     assert not os.path.exists(bag)
+    # A watcher of the continued run gets the whole history on `progress`, the restored iterations first.
+    monitor = subprocess.Popen([sys.executable, "-m", "mcsps_ros.nodes.monitor", "--count", "41", "--ros-args", "-r",
+                                f"__ns:={ns}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
     second = node_run(ns, tmp_path, "second", values)
     try:
         assert second.wait(timeout=180) == 0, log_of(second)
+        watched, err = monitor.communicate(timeout=60)
     finally:
         second.kill()
+        monitor.kill()
+    assert monitor.returncode == 0, err
     search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=9, trajectories=3, retest_trajectories=20)
     search.run(40)
     assert_continued_like_the_batch_run(log_of(first), log_of(second), path, resumed_at, search, bag)
+    rows = [line.split() for line in watched.splitlines() if line.strip()[:1].isdigit()]
+    assert [int(r[0]) for r in rows] == list(range(41)), watched
+    assert [r[2] for r in rows] == [f"{r.best_metric:.1f}" for r in search.history], watched  # as printed
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, None])
@@ -434,7 +444,8 @@ def test_the_optimizer_refuses_a_checkpoint_of_another_configuration(tmp_path):
     assert open(path).read() == before  # refused, not overwritten
 
 
-def test_train_stopped_by_ctrl_c_writes_the_last_whole_iteration_and_continues(tmp_path, capsys):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_train_stopped_by_a_signal_writes_the_last_whole_iteration_and_continues(tmp_path, capsys, sig):
     _, ref = reference_run(tmp_path, capsys)
     path = str(tmp_path / "run.json")
     # Every 1000: the only checkpoint before the end is the one written on Ctrl-C.
@@ -444,13 +455,14 @@ def test_train_stopped_by_ctrl_c_writes_the_last_whole_iteration_and_continues(t
     try:
         while not proc.stdout.readline().startswith("iteration     5 "):  # a line per iteration (--every 1)
             assert proc.poll() is None, proc.stderr.read()
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
     assert proc.returncode == 130, err
     at = checkpoint.read(path)["iteration"]
     assert 5 <= at < 30 and f"{path} holds iteration {at} (written now)" in err and "Traceback" not in err, err
+    assert f"train: interrupted by {signal.Signals(sig).name} after iteration " in err, err
     res = subprocess.run(train_cmd("--checkpoint", path), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and f"resuming from {path} at iteration {at}" in res.stdout, res.stderr
     assert without_seconds(checkpoint.read(path)["state"]["history"]) == without_seconds(ref["state"]["history"])
