@@ -38,7 +38,8 @@ Trials run in worker processes (one numba thread each), or with
 ``--scheduler tcp://HOST:8786`` on the workers of a running Dask cluster
 (``pip install 'mcsps_ros[cluster]'`` on every machine; one task per lockstep
 group); Ctrl-C stops the run, keeps every finished trial (every finished
-group's trials) in the results file and exits with status 130. ``--resume OUT`` continues an interrupted results file: same options as
+group's trials) in the results file and exits with status 130.
+``--resume OUT`` continues an interrupted results file: same options as
 the run that made it (``--trials`` may grow), finished trials kept, missing
 ones run.
 """
