@@ -114,9 +114,12 @@ def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, recor
 
 
 @njit(cache=True, parallel=True)
-def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
+def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                 max_steps, record, totals, steps, states, commands, applied, rewards, vector=False):
-    """Episodes ``episodes[p, m]`` of policy ``params[p]``, in parallel; fills ``totals`` and ``steps``.
+    """Episodes ``episodes[p, m]`` of policy ``params[p]`` under rollout key ``keys[p]``, in parallel.
+
+    Fills ``totals`` and ``steps``. A key per row lets one call serve
+    requests of several runs (trials in lockstep, :mod:`mcsps_ros.lockstep`).
 
     Start states are drawn from the counters unless ``starts`` has one row
     per episode (row p * M + m). With ``record``, episode p * M + m is
@@ -130,6 +133,7 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
         p = idx // n_traj
         m = idx - p * n_traj
         episode = episodes[p, m]
+        key = keys[p]
         if given_starts:
             s0, s1 = starts[idx, 0], starts[idx, 1]
         elif plant_id == PENDULUM_ID:
@@ -228,11 +232,12 @@ def _lane_action(q, s0, s1, low0, low1, span0, span1, c00, c01, c02, c10, c11, c
 
 
 @njit(cache=True, error_model="numpy")
-def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, key, s0, s1, pol, ep, base_a, base_n,
+def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep, base_a, base_n,
                 step, total):
-    """Load flat episode ``idx`` (row p * M + m) into lane ``i``."""
+    """Load flat episode ``idx`` (row p * M + m, rollout key ``keys[p]``) into lane ``i``."""
     p = idx // n_traj
     episode = episodes[p, idx - p * n_traj]
+    key = keys[p]
     if given_starts:
         a, b = starts[idx, 0], starts[idx, 1]
     elif plant_id == PENDULUM_ID:
@@ -250,8 +255,8 @@ def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, key, s
 
 
 @njit(cache=True, error_model="numpy")
-def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
-                max_steps, first, last, lanes, totals, steps, vector):
+def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
+                max_steps, first, last, lanes, totals, steps, vector, record, states, commands, applied, rewards):
     """Flat episodes ``first..last-1`` of a batch, ``lanes`` at a time in structure-of-arrays form.
 
     Each step runs the lanes through the same scalar functions as
@@ -260,8 +265,12 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     so that LLVM vectorises them; a lane whose episode has ended takes the
     next episode of the range. Every lane's arithmetic is that of the scalar
     kernel, so each episode's total and steps are the scalar kernel's bits.
+    With ``record``, a scalar pass after each step copies every live lane's
+    state, action, applied force and reward into row p * M + m of the
+    per-step arrays, laid out as :func:`gibbs_batch` records them.
     """
     literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
+    literally(record)  # likewise: without recording, the lane loops are those of the unrecorded kernel
     n_traj = episodes.shape[1]
     given_starts = starts.shape[0] == episodes.size
     n0 = centres0.shape[0]
@@ -278,11 +287,17 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     base_a = np.zeros(w, dtype=np.uint64)
     base_n = np.zeros(w, dtype=np.uint64)
     live = np.zeros(w, dtype=np.bool_)
+    act = np.zeros(w)  # this step's action, applied force and reward per lane (kept when recording)
+    frc = np.zeros(w)
+    rew = np.zeros(w)
     lane_params = np.zeros((params.shape[1], w))  # lane-major copy: the lane loops read it contiguously
     nxt = first
     for i in range(w):
-        _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, key, s0, s1, pol, ep, base_a,
+        _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep, base_a,
                     base_n, step, total)
+        if record:
+            states[nxt, 0, 0] = s0[i]
+            states[nxt, 0, 1] = s1[i]
         lane_params[:, i] = params[pol[i]]
         live[i] = True
         nxt += 1
@@ -311,6 +326,10 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 total[i] += r
                 done[i] = d
                 step[i] += 1
+                if record:
+                    act[i] = action
+                    frc[i] = force
+                    rew[i] = r
         else:
             for i in range(w):
                 q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
@@ -328,6 +347,20 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 total[i] += r
                 done[i] = d
                 step[i] += 1
+                if record:
+                    act[i] = action
+                    frc[i] = CAR_THRUST * action
+                    rew[i] = r
+        if record:  # scalar pass: the step just made, into each live lane's episode row
+            for i in range(w):
+                if live[i]:
+                    row = ep[i]
+                    t = step[i]
+                    states[row, t, 0] = s0[i]
+                    states[row, t, 1] = s1[i]
+                    commands[row, t - 1] = act[i]
+                    applied[row, t - 1] = frc[i]
+                    rewards[row, t - 1] = rew[i]
         # Scalar pass: finished lanes report and take the next episode (or go idle).
         for i in range(w):
             if live[i] and (done[i] or step[i] == max_steps):
@@ -336,8 +369,11 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 totals[p, idx - p * n_traj] = total[i]
                 steps[p, idx - p * n_traj] = step[i]
                 if nxt < last:
-                    _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, key, s0, s1, pol, ep,
+                    _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
                                 base_a, base_n, step, total)
+                    if record:
+                        states[nxt, 0, 0] = s0[i]
+                        states[nxt, 0, 1] = s1[i]
                     lane_params[:, i] = params[pol[i]]
                     nxt += 1
                 else:
@@ -348,21 +384,37 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
 
 
 @njit(cache=True, parallel=True)
-def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
-                      max_steps, lanes, chunks, totals, steps, vector):
-    """:func:`gibbs_batch` without recording, in structure-of-arrays form: ``chunks`` ranges of episodes in parallel."""
+def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
+                      max_steps, lanes, chunks, totals, steps, vector, record, states, commands, applied, rewards):
+    """:func:`gibbs_batch` in structure-of-arrays form: ``chunks`` ranges of episodes in parallel.
+
+    ``keys[p]`` is the rollout key of row p and recording is laid out as in :func:`gibbs_batch`.
+    """
     n = episodes.size
     for c in prange(chunks):
         first = np.int64(c) * n // chunks
         last = (np.int64(c) + 1) * n // chunks
         if last <= first:
             continue
+        # Constant flags per call of gibbs_lanes: each combination is compiled on its own (literally).
         if vector:
-            gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
-                        max_steps, first, last, lanes, totals, steps, True)
+            if record:
+                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
+                            keys, max_steps, first, last, lanes, totals, steps, True, True, states, commands,
+                            applied, rewards)
+            else:
+                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
+                            keys, max_steps, first, last, lanes, totals, steps, True, False, states, commands,
+                            applied, rewards)
         else:
-            gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, key,
-                        max_steps, first, last, lanes, totals, steps, False)
+            if record:
+                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
+                            keys, max_steps, first, last, lanes, totals, steps, False, True, states, commands,
+                            applied, rewards)
+            else:
+                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
+                            keys, max_steps, first, last, lanes, totals, steps, False, False, states, commands,
+                            applied, rewards)
 
 
 # --------------------------------------------------------------------------
