@@ -60,17 +60,15 @@ def pow2(k):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def vexp(x):
-    """e**x within 1 ulp of libm; branch-free.
-
-    x = k ln 2 + r, |r| <= ln 2 / 2 (Cody-Waite), e**r by its Taylor
-    polynomial of degree 13 (truncation below 1e-17 relative), scaled by
-    2**k as two exact powers of two so that results down to the subnormals
-    round once.
-    """
-    x = min(max(x, _EXP_MIN), _EXP_MAX)
+def _reduce_ln2(x):
+    """Cody-Waite: ``(k, r)`` with x = k ln 2 + r, |r| <= ln 2 / 2, k a whole float."""
     kf = (x * _INV_LN2 + _SHIFT) - _SHIFT
-    r = (x - kf * _LN2_HI) - kf * _LN2_LO
+    return kf, (x - kf * _LN2_HI) - kf * _LN2_LO
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _taylor_tail(r):
+    """1/2 + r/6 + ... + r**11/13!, by Horner: e**r = 1 + r (1 + r tail(r)) to degree 13."""
     p = 1.0 / 6227020800.0
     p = p * r + 1.0 / 479001600.0
     p = p * r + 1.0 / 39916800.0
@@ -83,6 +81,21 @@ def vexp(x):
     p = p * r + 1.0 / 24.0
     p = p * r + 1.0 / 6.0
     p = p * r + 0.5
+    return p
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def vexp(x):
+    """e**x within 1 ulp of libm; branch-free.
+
+    x = k ln 2 + r, |r| <= ln 2 / 2 (Cody-Waite), e**r by its Taylor
+    polynomial of degree 13 (truncation below 1e-17 relative), scaled by
+    2**k as two exact powers of two so that results down to the subnormals
+    round once.
+    """
+    x = min(max(x, _EXP_MIN), _EXP_MAX)
+    kf, r = _reduce_ln2(x)
+    p = _taylor_tail(r)
     p = p * r + 1.0
     p = p * r + 1.0
     k = np.int64(kf)
@@ -144,21 +157,8 @@ def _expm1_nonneg(x):
     to degree 13, then 2**k (e**r - 1) + (2**k - 1): both terms exact but the last sum, so
     one rounding; for x <= ln 2 / 2 (k = 0) the result is the polynomial itself.
     """
-    kf = (x * _INV_LN2 + _SHIFT) - _SHIFT
-    r = (x - kf * _LN2_HI) - kf * _LN2_LO
-    p = 1.0 / 6227020800.0
-    p = p * r + 1.0 / 479001600.0
-    p = p * r + 1.0 / 39916800.0
-    p = p * r + 1.0 / 3628800.0
-    p = p * r + 1.0 / 362880.0
-    p = p * r + 1.0 / 40320.0
-    p = p * r + 1.0 / 5040.0
-    p = p * r + 1.0 / 720.0
-    p = p * r + 1.0 / 120.0
-    p = p * r + 1.0 / 24.0
-    p = p * r + 1.0 / 6.0
-    p = p * r + 0.5
-    q = r + r * r * p
+    kf, r = _reduce_ln2(x)
+    q = r + r * r * _taylor_tail(r)
     scale = pow2(np.int64(kf))
     return scale * q + (scale - 1.0)
 
