@@ -1,6 +1,6 @@
 """Reproduce the paper's experiments: reduced by default (minutes on 2 cores), paper scale with ``--full``.
 
-    python benchmarks/reproduce.py                      # reduced: 784 s on 2 loaded cores (README)
+    python benchmarks/reproduce.py                      # reduced: 349 s on 2 quiet cores (README)
     python benchmarks/reproduce.py --full               # paper scale: estimated at most of a day on 2 cores
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
