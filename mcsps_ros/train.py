@@ -53,19 +53,9 @@ def build_parser():
                    help="write the run's state to PATH (JSON, atomically) every --checkpoint-every iterations, at "
                         "the end and on Ctrl-C; if PATH exists, continue the run it holds (same configuration "
                         "required) instead of starting over")
-    p.add_argument("--checkpoint-every", type=_positive, default=10, metavar="N",
+    p.add_argument("--checkpoint-every", type=at_least(1), default=10, metavar="N",
                    help="iterations between checkpoints (default 10)")
     return p
-
-
-def _positive(text):
-    try:
-        value = int(text)
-    except ValueError:
-        value = None
-    if value is None or value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return value
 
 
 def main(argv=None):
