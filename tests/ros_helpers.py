@@ -52,18 +52,10 @@ def call_service(env, client, request, timeout=120.0):
     every request the tests send is idempotent). The timeout only bounds a hang."""
     assert spin_until(env.executor, client.service_is_ready, timeout), f"no service {client.srv_name}"
     call = ResentCall(client, request, time.monotonic())
-    reply = []
-
-    def answered():
-        response = call.poll(time.monotonic())
-        if response is not None:
-            reply.append(response)
-        return bool(reply)
-
-    if not spin_until(env.executor, answered, timeout):
+    if not spin_until(env.executor, lambda: call.poll(time.monotonic()) is not None, timeout):
         call.cancel()
         raise AssertionError(f"no answer from {client.srv_name} in {timeout:.0f} s")
-    return reply[0]
+    return call.response
 
 
 def node_command(name, namespace=None, *ros_args):

@@ -31,6 +31,7 @@ def test_a_request_is_resent_until_a_copy_is_answered():
     client.sent[1][1].set_result("pendulum")  # the copy is answered, the first reply was lost
     assert call.poll(10.0 + 1.6 * RESEND_AFTER) == "pendulum"
     assert client.removed == [client.sent[0][1]]  # the unanswered copy is withdrawn
+    assert call.poll(10.0 + 5 * RESEND_AFTER) == "pendulum" and len(client.sent) == 2  # answered: no more copies
     assert call.sent == 10.0  # the first send: what the caller's timeout counts from
 
 

@@ -48,13 +48,17 @@ class ResentCall:
         self.client, self.request = client, request
         self.futures = [client.call_async(request)]
         self.sent = self.last_sent = now
+        self.response = None
 
     def poll(self, now):
         """The response once a copy is answered, else ``None`` (after resending if it is time)."""
+        if self.response is not None:
+            return self.response
         for future in self.futures:
             if future.done():
                 self.cancel()
-                return future.result()
+                self.response = future.result()
+                return self.response
         if now - self.last_sent >= RESEND_AFTER:
             self.futures.append(self.client.call_async(self.request))
             self.last_sent = now
@@ -259,20 +263,11 @@ class Pair:
             if not spin_until(executor, getter.service_is_ready, timeout):
                 raise RosEvaluationError(f"controller {self.controller} offers no GetParameters service")
             call = ResentCall(getter, GetParameters.Request(names=["benchmark"]), time.monotonic())
-            reply = []
-
-            def answered():
-                if not reply:
-                    response = call.poll(time.monotonic())
-                    if response is not None:
-                        reply.append(response)
-                return bool(reply)
-
-            if not spin_until(executor, answered, timeout):
+            if not spin_until(executor, lambda: call.poll(time.monotonic()) is not None, timeout):
                 call.cancel()
                 raise RosEvaluationError(f"controller {self.controller} did not answer GetParameters within "
                                          f"{timeout:.1f} s")
-            benchmark = reply[0].values[0].string_value
+            benchmark = call.response.values[0].string_value
         finally:
             self.node.destroy_client(getter)
         if benchmark != self.problem.name:
