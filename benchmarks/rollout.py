@@ -87,7 +87,8 @@ def scalar_rollout(problem):
         totals = np.zeros(episodes.shape)
         steps = np.zeros(episodes.shape, dtype=np.int64)
         gibbs_batch(problem.plant_id, params, episodes, np.zeros((0, 2)), pol.centres[0], pol.centres[1],
-                    pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.uint64(key), problem.max_steps, False,
+                    pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.full(params.shape[0], key, dtype=np.uint64),
+                    problem.max_steps, False,
                     totals, steps, *placeholder, False)
         return steps
 

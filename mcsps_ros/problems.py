@@ -17,7 +17,8 @@ import numpy as np
 
 from . import plants, policies
 from .rng import PURPOSE_ACTION, PURPOSE_NOISE, uniform01
-from .rollout import LANES, MOUNTAIN_CAR_ID, PENDULUM_ID, acrobot_batch, gibbs_batch, gibbs_lanes_batch
+from .rollout import ACRO_LANES, LANE_BLOCK, LANES, MOUNTAIN_CAR_ID, PENDULUM_ID, acrobot_batch, gibbs_batch
+from .rollout import gibbs_lanes_batch
 from .rollout import acrobot_rollout_lanes
 
 PENDULUM_FITNESS_MODES = ("per_step", "sum")
@@ -26,8 +27,11 @@ PENDULUM_FITNESS_MODES = ("per_step", "sum")
 # (all three plants). Within one mode an episode has the same bits on every path.
 MATHS = ("libm", "vector")
 # Batches of at least this many episodes (3 x 3 RBF grid, recorded or not) run in the lane kernel;
-# smaller ones in the one-episode-at-a-time kernel. Both give the same bits.
-LANE_MIN_EPISODES = 32
+# smaller ones in the one-episode-at-a-time kernel. Both give the same bits. One block of lanes: below it
+# the padded lanes cost more than they gain (benchmarks/rollout.py, docs/kernels.md).
+LANE_MIN_EPISODES = LANE_BLOCK
+# Acrobot batches of at least this many unrecorded policies run in its lane kernel (one block of ACRO_LANES).
+ACRO_LANE_MIN_POLICIES = ACRO_LANES
 
 
 @dataclass
@@ -304,9 +308,9 @@ class AcrobotProblem(Problem):
         states, commands, applied, rewards = self._buffers(n_pol, record)
         pol = self.policy
         c = pol.centres
-        if not record and n_pol >= LANE_MIN_EPISODES and c[1].size == c[2].size == c[3].size == 4:
+        if not record and n_pol >= ACRO_LANE_MIN_POLICIES and c[1].size == c[2].size == c[3].size == 4:
             # One episode per policy (deterministic): the lanes run over policies. The same bits.
-            chunks = max(1, min(numba.get_num_threads(), n_pol // LANE_MIN_EPISODES))
+            chunks = max(1, min(numba.get_num_threads(), n_pol // ACRO_LANE_MIN_POLICIES))
             acrobot_rollout_lanes(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, chunks,
                                   totals, steps, self.vector)
         else:

@@ -167,6 +167,10 @@ def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
 # Structure of arrays: many episodes side by side in SIMD lanes
 # --------------------------------------------------------------------------
 LANES = 256  # episodes advanced together per thread (the lane arrays stay in L1/L2)
+# The Gibbs lane loops run over whole blocks of this many lanes: LLVM vectorises them 8 doubles at a time
+# here (4 per 256-bit vector, 2 interleaved), and a partial block would run as a scalar remainder loop,
+# slower than an idle lane. It changes no result.
+LANE_BLOCK = 8
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -255,6 +259,21 @@ def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, keys, 
 
 
 @njit(cache=True, error_model="numpy")
+def _move_lane(j, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_params):
+    """Copy lane ``j`` of the Gibbs lane arrays into slot ``i``."""
+    s0[i] = s0[j]
+    s1[i] = s1[j]
+    done[i] = done[j]
+    total[i] = total[j]
+    pol[i] = pol[j]
+    ep[i] = ep[j]
+    step[i] = step[j]
+    base_a[i] = base_a[j]
+    base_n[i] = base_n[j]
+    lane_params[:, i] = lane_params[:, j]
+
+
+@njit(cache=True, error_model="numpy")
 def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                 max_steps, first, last, lanes, totals, steps, vector, record, states, commands, applied, rewards):
     """Flat episodes ``first..last-1`` of a batch, ``lanes`` at a time in structure-of-arrays form.
@@ -277,20 +296,20 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     n1 = centres1.shape[0]
     stride = 1 + n0 * n1
     w = min(lanes, last - first)
-    s0 = np.zeros(w)
-    s1 = np.zeros(w)
-    done = np.zeros(w, dtype=np.bool_)
-    total = np.zeros(w)
-    pol = np.zeros(w, dtype=np.int64)
-    ep = np.zeros(w, dtype=np.int64)
-    step = np.zeros(w, dtype=np.int64)
-    base_a = np.zeros(w, dtype=np.uint64)
-    base_n = np.zeros(w, dtype=np.uint64)
-    live = np.zeros(w, dtype=np.bool_)
-    act = np.zeros(w)  # this step's action, applied force and reward per lane (kept when recording)
-    frc = np.zeros(w)
-    rew = np.zeros(w)
-    lane_params = np.zeros((params.shape[1], w))  # lane-major copy: the lane loops read it contiguously
+    width = -(-w // LANE_BLOCK) * LANE_BLOCK  # idle lanes pad the loops to whole vectors
+    s0 = np.zeros(width)
+    s1 = np.zeros(width)
+    done = np.zeros(width, dtype=np.bool_)
+    total = np.zeros(width)
+    pol = np.zeros(width, dtype=np.int64)
+    ep = np.zeros(width, dtype=np.int64)
+    step = np.zeros(width, dtype=np.int64)
+    base_a = np.zeros(width, dtype=np.uint64)
+    base_n = np.zeros(width, dtype=np.uint64)
+    act = np.zeros(width)  # this step's action, applied force and reward per lane (kept when recording)
+    frc = np.zeros(width)
+    rew = np.zeros(width)
+    lane_params = np.zeros((params.shape[1], width))  # lane-major copy: the lane loops read it contiguously
     nxt = first
     for i in range(w):
         _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep, base_a,
@@ -299,17 +318,18 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
             states[nxt, 0, 0] = s0[i]
             states[nxt, 0, 1] = s1[i]
         lane_params[:, i] = params[pol[i]]
-        live[i] = True
         nxt += 1
-    active = w
+    active = w  # lanes 0..active-1 hold live episodes; the rest are idle
     low0, low1, span0, span1 = low[0], low[1], span[0], span[1]
     c00, c01, c02 = centres0[0], centres0[1], centres0[2]
     c10, c11, c12 = centres1[0], centres1[1], centres1[2]
     pendulum = plant_id == PENDULUM_ID
     while active > 0:
-        # Lane loops (one per plant, so that no branch is left inside): vectorised by LLVM.
+        # Lane loops (one per plant, so that no branch is left inside): vectorised by LLVM. They run over
+        # the live lanes rounded up to whole blocks of LANE_BLOCK lanes.
+        looped = -(-active // LANE_BLOCK) * LANE_BLOCK
         if pendulum:
-            for i in range(w):
+            for i in range(looped):
                 q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
                      lane_params[5, i], lane_params[6, i], lane_params[7, i], lane_params[8, i], lane_params[9, i],
                      lane_params[10, i], lane_params[11, i], lane_params[12, i], lane_params[13, i],
@@ -331,7 +351,7 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                     frc[i] = force
                     rew[i] = r
         else:
-            for i in range(w):
+            for i in range(looped):
                 q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
                      lane_params[5, i], lane_params[6, i], lane_params[7, i], lane_params[8, i], lane_params[9, i],
                      lane_params[10, i], lane_params[11, i], lane_params[12, i], lane_params[13, i],
@@ -352,35 +372,43 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                     frc[i] = CAR_THRUST * action
                     rew[i] = r
         if record:  # scalar pass: the step just made, into each live lane's episode row
-            for i in range(w):
-                if live[i]:
-                    row = ep[i]
-                    t = step[i]
-                    states[row, t, 0] = s0[i]
-                    states[row, t, 1] = s1[i]
-                    commands[row, t - 1] = act[i]
-                    applied[row, t - 1] = frc[i]
-                    rewards[row, t - 1] = rew[i]
-        # Scalar pass: finished lanes report and take the next episode (or go idle).
-        for i in range(w):
-            if live[i] and (done[i] or step[i] == max_steps):
-                idx = ep[i]
-                p = idx // n_traj
-                totals[p, idx - p * n_traj] = total[i]
-                steps[p, idx - p * n_traj] = step[i]
-                if nxt < last:
-                    _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
-                                base_a, base_n, step, total)
-                    if record:
-                        states[nxt, 0, 0] = s0[i]
-                        states[nxt, 0, 1] = s1[i]
-                    lane_params[:, i] = params[pol[i]]
-                    nxt += 1
-                else:
-                    live[i] = False
-                    active -= 1
-                    s0[i] = 0.0  # an idle lane keeps stepping harmlessly from rest
-                    s1[i] = 0.0
+            for i in range(active):
+                row = ep[i]
+                t = step[i]
+                states[row, t, 0] = s0[i]
+                states[row, t, 1] = s1[i]
+                commands[row, t - 1] = act[i]
+                applied[row, t - 1] = frc[i]
+                rewards[row, t - 1] = rew[i]
+        # Scalar pass: finished lanes report and take the next episode; when none is left, the last live
+        # lane moves into the finished one's slot, so the live lanes stay in front and the lane loops
+        # shrink with them (a lane's arithmetic does not depend on its slot).
+        i = 0
+        while i < active:
+            if not (done[i] or step[i] == max_steps):
+                i += 1
+                continue
+            idx = ep[i]
+            p = idx // n_traj
+            totals[p, idx - p * n_traj] = total[i]
+            steps[p, idx - p * n_traj] = step[i]
+            if nxt < last:
+                _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
+                            base_a, base_n, step, total)
+                if record:
+                    states[nxt, 0, 0] = s0[i]
+                    states[nxt, 0, 1] = s1[i]
+                lane_params[:, i] = params[pol[i]]
+                nxt += 1
+                i += 1
+                continue
+            active -= 1
+            if i < active:  # slot i takes lane `active`, which this pass has still to check
+                _move_lane(active, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_params)
+        for i in range(active, looped):  # idle lanes step harmlessly from rest
+            s0[i] = 0.0
+            s1[i] = 0.0
+            step[i] = 0
 
 
 @njit(cache=True, parallel=True)
@@ -421,7 +449,7 @@ def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, in
 # The acrobot in lanes
 # --------------------------------------------------------------------------
 # Acrobot episodes per block, a compile-time constant (see acrobot_lanes): their 257 x 32 lane-major
-# parameters (66 kB) stay near L1, and 32 is LANE_MIN_EPISODES. Measured faster than 16, 64 or 128.
+# parameters (66 kB) stay near L1. Measured faster than 16, 64 or 128.
 ACRO_LANES = 32
 # LLVM's interleave count for the acrobot lane loops (see acrobot_rollout_lanes): each loop body is a
 # long dependent chain (sin, then exp; the polynomial steps), and 4 vectors in flight per iteration

@@ -38,7 +38,7 @@ def _episodes(n):
 
 def _scalar(problem, params, monkeypatch):
     with monkeypatch.context() as m:
-        m.setattr(problems, "LANE_MIN_EPISODES", 10 ** 9)  # every batch through the scalar kernel
+        m.setattr(problems, "ACRO_LANE_MIN_POLICIES", 10 ** 9)  # every batch through the scalar kernel
         return problem.rollout(params, _episodes(params.shape[0]))
 
 

@@ -87,6 +87,44 @@ def test_lane_kernel_gives_the_scalar_kernels_bits(name, maths, balancing_policy
     assert lanes.steps.max() > 1000 and lanes.steps.min() < 100  # lanes refilled at different times
 
 
+def _pumping_policy():
+    # Mountain car: push the way the car moves (features of the low / high velocity centre favour -1 / +1).
+    q = np.zeros(30)
+    for i0 in range(3):
+        q[1 + 3 * i0] = 50.0
+        q[21 + 3 * i0 + 2] = 50.0
+    return q
+
+
+@pytest.mark.parametrize("maths", ["libm", "vector"])
+@pytest.mark.parametrize("name", GIBBS)
+@pytest.mark.parametrize("n, per_policy, record", [(3, 3, False), (13, 1, True), (7, 3, True), (150, 2, False)])
+def test_lanes_that_end_early_hand_their_slot_on(name, maths, n, per_policy, record, balancing_policy, monkeypatch):
+    # Episodes of very different lengths in one lane block: finished lanes are replaced by the last live
+    # one (and, past 256 lanes per thread, by the next episode first); odd sizes pad the last block.
+    problem = make_problem(name, maths=maths)
+    params = _mixed_params(problem, balancing_policy, n, seed=n)
+    if name == "mountain_car":
+        params[::3] = _pumping_policy()  # 80-170 steps to the goal, beside 1500-step random policies
+    episodes = np.arange(n * per_policy).reshape(n, per_policy) + 5
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)  # one range: 300 episodes refill lanes, then drain them
+        monkeypatch.setattr(problems, "LANE_MIN_EPISODES", 1)
+        lanes = problem.rollout(params, episodes, KEY, record=record)
+        monkeypatch.setattr(problems, "LANE_MIN_EPISODES", 10 ** 9)
+        scalar = problem.rollout(params, episodes, KEY, record=record)
+    finally:
+        numba.set_num_threads(before)
+    assert lanes.steps.max() == problem.max_steps and lanes.steps.min() < 200
+    assert len(np.unique(lanes.steps)) >= 3  # lanes end at different times
+    np.testing.assert_array_equal(lanes.totals, scalar.totals)
+    np.testing.assert_array_equal(lanes.steps, scalar.steps)
+    if record:
+        for field in ("states", "commands", "applied", "rewards"):
+            np.testing.assert_array_equal(getattr(lanes, field), getattr(scalar, field))
+
+
 @pytest.mark.parametrize("name", GIBBS)
 def test_vector_episode_is_the_same_alone_in_any_batch_and_thread_count(name, balancing_policy):
     problem = make_problem(name, maths="vector")
