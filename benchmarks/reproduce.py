@@ -54,7 +54,7 @@ FULL = [
 def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None, maths=None):
     """One experiment; returns the results path and its wall time in s."""
     target = os.path.join(out_dir, name)
-    if maths and "acrobot" not in argv:  # the acrobot has no vector kernel: it keeps libm
+    if maths:
         argv = argv + ["--maths", maths]
     resume = resume and os.path.exists(os.path.join(target, FILENAME))
     argv = argv + ["--seed", str(seed), "--resume" if resume else "--out", target]

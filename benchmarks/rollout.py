@@ -36,16 +36,32 @@ still shared); with more threads it is steps per CPU-second, not per second.
 
 import argparse
 import json
+import os
 import resource
 import sys
 import time
 
-import numba
-import numpy as np
+from mcsps_ros.cpu import wide_vector_environ
 
-from mcsps_ros.problems import make_problem
-from mcsps_ros.rollout import acrobot_batch, gibbs_batch
-from mcsps_ros.search import MonteCarloSwarmPolicySearch
+
+def _vector_width_parser():
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--vector-width", choices=("default", "512"), default="default",
+                   help="default: numba's CPU settings (LLVM prefers 256-bit vectors on AVX-512 CPUs); 512: the "
+                        "setting experiment --maths vector gives its workers (mcsps_ros.cpu)")
+    return p
+
+
+# numba reads the CPU settings when it starts, so --vector-width acts before numba is imported.
+if _vector_width_parser().parse_known_args()[0].vector_width == "512":
+    os.environ.update(wide_vector_environ())
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mcsps_ros.problems import make_problem  # noqa: E402
+from mcsps_ros.rollout import acrobot_batch, gibbs_batch  # noqa: E402
+from mcsps_ros.search import MonteCarloSwarmPolicySearch  # noqa: E402
 
 TARGET = {"pendulum": 30e6, "mountain_car": 30e6, "acrobot": 12e6}
 KERNELS = {name: ("scalar", "lanes", "lanes-vector") for name in ("pendulum", "mountain_car", "acrobot")}
@@ -121,7 +137,8 @@ def measure(rollout, params, batch, min_seconds, clock=time.perf_counter):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     parents=[_vector_width_parser()])
     parser.add_argument("--plants", nargs="+", default=["pendulum", "mountain_car", "acrobot"])
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 25, 256, 10000])
     parser.add_argument("--kernels", nargs="+", default=["scalar", "lanes", "lanes-vector"],
@@ -137,7 +154,9 @@ def main(argv=None):
     cores_list = args.cores or sorted({1, all_cores})
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     if not args.json:
-        print(f"numba {numba.__version__}, {all_cores} threads available, float64, {args.clock} clock")
+        features = os.environ.get("NUMBA_CPU_FEATURES", "")
+        width = "512-bit vectors preferred" if "-prefer-256-bit" in features.split(",") else "numba's CPU defaults"
+        print(f"numba {numba.__version__}, {all_cores} threads available, float64, {args.clock} clock, {width}")
         print(f"{'plant':13s} {'kernel':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs scalar':>9s} "
               f"{'vs target':>9s} {'peak MB':>8s}")
     for name in args.plants:
@@ -155,6 +174,8 @@ def main(argv=None):
                            "steps_per_s": round(rate), "peak_rss_mb": round(peak_rss_mb(), 1)}
                     if args.clock == "cpu":
                         row["clock"] = "cpu"
+                    if args.vector_width != "default":
+                        row["vector_width"] = args.vector_width
                     if scalar is not None:
                         row["vs_scalar"] = round(rate / scalar, 3)
                     if args.json:

@@ -31,7 +31,7 @@ group (wall times aside): :func:`trial_requests` is the one definition of a
 trial, which :func:`run_trial_at` runs alone. Trials leave their group when
 they end (``--stop-at``); the group's records are written when its last
 trial ends. ``--lockstep 1`` runs every trial alone; the default gives every
-worker at least 4 groups (so the end of a run stays balanced and an
+worker at least 2 groups (so the end of a run stays balanced and an
 interrupt loses little) of at most 64 trials.
 
 Trials run in worker processes (one numba thread each), or with
@@ -55,6 +55,7 @@ import uuid
 
 import numpy as np
 
+from .cpu import wide_vector_environ
 from .gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
 from .lockstep import run_lockstep
 from .problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
@@ -66,6 +67,7 @@ TRIALS = {"pendulum": 1000, "mountain_car": 1000, "acrobot": 300}
 GRADIENT_ITERATIONS = 20000
 METHODS = ("swarm", "gradient")
 LOCKSTEP_MAX = 64  # default cap on the trials of one lockstep group (see default_lockstep)
+LOCKSTEP_GROUPS_PER_WORKER = 2  # default least number of lockstep groups per worker (see default_lockstep)
 
 
 def build_parser():
@@ -89,7 +91,7 @@ def build_parser():
                    help="parallel trials (default: all cores; 1 runs in this process; ignored with --scheduler)")
     p.add_argument("--lockstep", type=int, metavar="K",
                    help="advance up to K trials of a worker together, their rollouts in one kernel call per "
-                        "round (same results as alone; 1: each trial alone; default: at least 4 groups per "
+                        "round (same results as alone; 1: each trial alone; default: at least 2 groups per "
                         f"worker, at most {LOCKSTEP_MAX} trials each)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786",
                    help="run the trials on the workers of this Dask scheduler instead of local processes "
@@ -276,13 +278,17 @@ def lockstep_groups(indices, size):
 
 
 def default_lockstep(trials, workers):
-    """K of ``--lockstep`` when not given: at least 4 groups per worker, at most :data:`LOCKSTEP_MAX` trials.
+    """K of ``--lockstep`` when not given: at least 2 groups per worker, at most :data:`LOCKSTEP_MAX` trials.
 
-    Several groups per worker keep the workers busy to the end of a run (a group ends with its slowest
-    trial) and an interrupt loses little; small runs (the tests' 4-8 trials) run one trial per group,
-    as before lockstep.
+    Larger groups fill the lane kernels (a round of the asynchronous swarm asks 1-2 episodes per trial);
+    more than one group per worker keeps the workers busy to the end of a run (a group ends with its
+    slowest trial) and an interrupt loses less. Measured on the reduced pendulum run
+    (``benchmarks/reproduce.py --only pendulum --maths vector --lockstep K``, 2 quiet cores, 2026-12-16):
+    50 s with groups of 3 (4 per worker; rounds of 3-6 episodes, under the lane kernel's 8), 32 s with
+    groups of 5 (this default), 28 s with one group of 10 per worker.
+    Runs of up to 2 trials per worker run one trial per group, as before lockstep.
     """
-    return max(1, min(LOCKSTEP_MAX, -(-trials // (4 * max(1, workers)))))
+    return max(1, min(LOCKSTEP_MAX, -(-trials // (LOCKSTEP_GROUPS_PER_WORKER * max(1, workers)))))
 
 
 def _run_group(job):
@@ -297,9 +303,26 @@ def _local_results(config, seed, indices, workers, lockstep=1):
             yield from _run_group(job)
         return
     # spawn, not fork: a forked child of a process that has started numba's threads can hang.
-    with multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+    with _environ(wide_vector_environ() if config["problem"].get("maths") == "vector" else {}):
+        pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init)  # workers start here
+    with pool:
         for group in pool.imap_unordered(_run_group, jobs):
             yield from group
+
+
+@contextlib.contextmanager
+def _environ(extra):
+    """``os.environ`` with ``extra`` added, for processes started inside; restored after."""
+    saved = {name: os.environ.get(name) for name in extra}
+    os.environ.update(extra)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def connect(address):

@@ -78,7 +78,11 @@ def gibbs_weighted_score(params, states, commands, steps, weights, centres0, cen
 
 
 def rewards_to_go(rewards, steps, discount):
-    """G_t = sum_{t' >= t} gamma^(t' - t) r_t' for each row of ``rewards`` (N, T); zero past the end."""
+    """G_t = sum_{t' >= t} gamma^(t' - t) r_t' for each row of ``rewards`` (N, T); zero past the end.
+
+    With :func:`leave_one_out_baseline`, the readable reference of :func:`gpomdp_weights` (which the
+    gradient uses; the tests check that both give the same bits).
+    """
     # lfilter runs the recursion G_t = r_t + gamma G_{t+1} along the reversed time axis.
     r = np.where(np.arange(rewards.shape[1])[None, :] < steps[:, None], rewards, 0.0)
     return lfilter([1.0], [1.0, -discount], r[:, ::-1], axis=1)[:, ::-1]
@@ -93,6 +97,37 @@ def leave_one_out_baseline(returns, steps):
     with np.errstate(invalid="ignore", divide="ignore"):
         b = np.where(others > 0, (total - returns * alive) / np.maximum(others, 1), 0.0)
     return b * alive
+
+
+@njit(cache=True)
+def gpomdp_weights(rewards, steps, discount):
+    """G_t^n - b_t^n for each row of ``rewards`` (N, T), zero past each row's end: the weights of the score.
+
+    :func:`rewards_to_go` minus :func:`leave_one_out_baseline` in one compiled pass, with their
+    operations in their order (G_t = r_t + gamma G_{t+1}; the batch total of G_t summed over rows in row
+    order; b = (total - G) / others), so the same bits; the gradient calls it once per step.
+    """
+    n, t_max = rewards.shape
+    returns = np.zeros((n, t_max))
+    for i in range(n):
+        g = 0.0
+        for t in range(min(steps[i], t_max) - 1, -1, -1):
+            g = rewards[i, t] + discount * g
+            returns[i, t] = g
+    weights = np.zeros((n, t_max))
+    for t in range(t_max):
+        total = 0.0
+        count = 0
+        for i in range(n):
+            if t < steps[i]:
+                total = returns[i, t] if count == 0 else total + returns[i, t]
+                count += 1
+        for i in range(n):
+            if t < steps[i]:
+                others = count - 1
+                b = (total - returns[i, t]) / others if others > 0 else 0.0
+                weights[i, t] = returns[i, t] - b
+    return weights
 
 
 class PolicyGradient:
@@ -147,8 +182,7 @@ class PolicyGradient:
         # Steps past the batch's longest episode have zero reward, return and weight in every row: leaving
         # them out changes no bit and spares work on the (N, max_steps) arrays.
         rewards = rollouts.rewards[0].reshape(n, t_max)[:, :max(1, int(steps.max()))]
-        returns = rewards_to_go(rewards, steps, self.discount)
-        weights = np.ascontiguousarray(returns - leave_one_out_baseline(returns, steps))
+        weights = gpomdp_weights(np.ascontiguousarray(rewards), steps, self.discount)
         grad = np.zeros(self.problem.n_parameters)
         gibbs_weighted_score(self.theta, states, rollouts.commands[0], steps, weights, pol.centres[0],
                              pol.centres[1], pol.inv_two_sigma_sq, pol.state_low, pol.state_span, grad)

@@ -167,9 +167,9 @@ def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
 # Structure of arrays: many episodes side by side in SIMD lanes
 # --------------------------------------------------------------------------
 LANES = 256  # episodes advanced together per thread (the lane arrays stay in L1/L2)
-# The Gibbs lane loops run over whole blocks of this many lanes: LLVM vectorises them 8 doubles at a time
-# here (4 per 256-bit vector, 2 interleaved), and a partial block would run as a scalar remainder loop,
-# slower than an idle lane. It changes no result.
+# With vector maths the Gibbs lane loops run over whole blocks of this many lanes: LLVM vectorises them
+# 8 doubles at a time, and a partial block would run as a scalar remainder loop, slower than an idle lane.
+# (With libm maths the loops stay scalar and are not padded.) It changes no result.
 LANE_BLOCK = 8
 
 
@@ -296,7 +296,8 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     n1 = centres1.shape[0]
     stride = 1 + n0 * n1
     w = min(lanes, last - first)
-    width = -(-w // LANE_BLOCK) * LANE_BLOCK  # idle lanes pad the loops to whole vectors
+    block = LANE_BLOCK if vector else 1
+    width = -(-w // block) * block  # idle lanes pad the loops to whole vectors
     s0 = np.zeros(width)
     s1 = np.zeros(width)
     done = np.zeros(width, dtype=np.bool_)
@@ -326,8 +327,8 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     pendulum = plant_id == PENDULUM_ID
     while active > 0:
         # Lane loops (one per plant, so that no branch is left inside): vectorised by LLVM. They run over
-        # the live lanes rounded up to whole blocks of LANE_BLOCK lanes.
-        looped = -(-active // LANE_BLOCK) * LANE_BLOCK
+        # the live lanes rounded up to whole blocks.
+        looped = -(-active // block) * block
         if pendulum:
             for i in range(looped):
                 q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],

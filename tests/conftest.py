@@ -94,6 +94,21 @@ def ros():
 
 
 @pytest.fixture(scope="session")
+def pumping_policy():
+    """Mountain-car parameters that push the way the car moves: the goal in 80-170 steps.
+
+    (The features of the low / high velocity centre favour the actions -1 / +1.)
+    """
+    import numpy as np
+
+    q = np.zeros(30)
+    for i0 in range(3):
+        q[1 + 3 * i0] = 50.0
+        q[21 + 3 * i0 + 2] = 50.0
+    return q
+
+
+@pytest.fixture(scope="session")
 def balancing_policy():
     """Pendulum parameters that balance for thousands of steps, from a short seeded search."""
     from mcsps_ros.problems import make_problem

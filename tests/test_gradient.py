@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mcsps_ros.gradient import PolicyGradient, gibbs_weighted_score, leave_one_out_baseline, rewards_to_go
+from mcsps_ros.gradient import PolicyGradient, gibbs_weighted_score, gpomdp_weights, leave_one_out_baseline, rewards_to_go
 from mcsps_ros.policies import gibbs_probabilities, gibbs_rbf_features
 from mcsps_ros.problems import make_problem
 
@@ -51,6 +51,28 @@ def test_rewards_to_go_and_leave_one_out_baseline():
     b = leave_one_out_baseline(g, steps)
     # each running trajectory's baseline is the other one's return while both run, 0 when alone
     np.testing.assert_allclose(b, [[-0.5, -1.0, 0.0, 0.0], [-0.25, -0.5, 0.0, 0.0]])
+
+
+@pytest.mark.parametrize("name, discount", [("pendulum", 0.9), ("mountain_car", 0.99), ("mountain_car", 1.0)])
+def test_compiled_weights_are_the_references_bits(name, discount, balancing_policy, pumping_policy):
+    # Recorded batches with episodes of many lengths (balancing, falling, random) and the hand example.
+    problem = make_problem(name)
+    rng = np.random.default_rng(5)
+    checked = 0
+    for k in range(6):
+        good = balancing_policy if name == "pendulum" else pumping_policy
+        theta = good if k % 2 else rng.uniform(-3, 3, problem.n_parameters)
+        r = problem.rollout(theta, np.arange(10 * k, 10 * k + 10)[None, :], 21, record=True)
+        steps = r.steps[0]
+        rewards = r.rewards[0][:, :steps.max()]
+        g = rewards_to_go(rewards, steps, discount)
+        reference = g - leave_one_out_baseline(g, steps)
+        np.testing.assert_array_equal(gpomdp_weights(np.ascontiguousarray(rewards), steps, discount), reference)
+        checked += np.count_nonzero(reference)
+    assert checked > 200
+    rewards = np.array([[0.0, 0.0, -1.0, 0.0], [0.0, -1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(gpomdp_weights(rewards, np.array([3, 2]), 0.5),
+                               [[0.25, 0.5, -1.0, 0.0], [-0.25, -0.5, 0.0, 0.0]])
 
 
 def test_budget_counts_every_trajectory():

@@ -179,8 +179,9 @@ def test_the_results_file_is_the_same_in_lockstep(tmp_path, workers):
 
 def test_groups_and_the_default_size():
     assert experiment.lockstep_groups([5, 1, 2, 8, 9], 2) == [[5, 1], [2, 8], [9]]
-    assert experiment.default_lockstep(8, 2) == 1        # small runs: one trial per group, as before
-    assert experiment.default_lockstep(60, 2) == 8       # at least 4 groups per worker
+    assert experiment.default_lockstep(4, 2) == 1        # small runs: one trial per group, as before
+    assert experiment.default_lockstep(8, 2) == 2
+    assert experiment.default_lockstep(60, 2) == 15      # at least 2 groups per worker
     assert experiment.default_lockstep(1000, 2) == experiment.LOCKSTEP_MAX
     with pytest.raises(SystemExit):
         experiment.main(["--lockstep", "0", "--out", "unused"])

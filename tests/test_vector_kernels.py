@@ -87,25 +87,17 @@ def test_lane_kernel_gives_the_scalar_kernels_bits(name, maths, balancing_policy
     assert lanes.steps.max() > 1000 and lanes.steps.min() < 100  # lanes refilled at different times
 
 
-def _pumping_policy():
-    # Mountain car: push the way the car moves (features of the low / high velocity centre favour -1 / +1).
-    q = np.zeros(30)
-    for i0 in range(3):
-        q[1 + 3 * i0] = 50.0
-        q[21 + 3 * i0 + 2] = 50.0
-    return q
-
-
 @pytest.mark.parametrize("maths", ["libm", "vector"])
 @pytest.mark.parametrize("name", GIBBS)
 @pytest.mark.parametrize("n, per_policy, record", [(3, 3, False), (13, 1, True), (7, 3, True), (150, 2, False)])
-def test_lanes_that_end_early_hand_their_slot_on(name, maths, n, per_policy, record, balancing_policy, monkeypatch):
+def test_lanes_that_end_early_hand_their_slot_on(name, maths, n, per_policy, record, balancing_policy, pumping_policy,
+                                                 monkeypatch):
     # Episodes of very different lengths in one lane block: finished lanes are replaced by the last live
     # one (and, past 256 lanes per thread, by the next episode first); odd sizes pad the last block.
     problem = make_problem(name, maths=maths)
     params = _mixed_params(problem, balancing_policy, n, seed=n)
     if name == "mountain_car":
-        params[::3] = _pumping_policy()  # 80-170 steps to the goal, beside 1500-step random policies
+        params[::3] = pumping_policy  # 80-170 steps to the goal, beside 1500-step random policies
     episodes = np.arange(n * per_policy).reshape(n, per_policy) + 5
     before = numba.get_num_threads()
     try:
