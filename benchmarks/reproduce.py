@@ -1,13 +1,13 @@
 """Reproduce the paper's experiments: reduced by default (minutes on 2 cores), paper scale with ``--full``.
 
-    python benchmarks/reproduce.py                      # reduced: 349 s on 2 quiet cores (README)
-    python benchmarks/reproduce.py --full               # paper scale: estimated at most of a day on 2 cores
+    python benchmarks/reproduce.py                      # reduced: 172 s on 2 quiet cores (README)
+    python benchmarks/reproduce.py --full               # paper scale: estimated 4 h on 2 cores (README)
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
     python benchmarks/reproduce.py --full --scheduler tcp://HOST:8786 --resume   # on a Dask cluster; continue
 
-Each run is one ``experiment`` invocation (the equivalent command is printed)
-writing ``OUT/<run>/results.jsonl``; then ``report`` draws every figure into
+Each run is one ``experiment`` invocation (the equivalent command is printed; ``--maths vector``
+unless ``--maths libm`` is given) writing ``OUT/<run>/results.jsonl``; then ``report`` draws every figure into
 ``OUT/figures`` (or ``--figures``) and this script prints the headline
 numbers: share of pendulum trials at 3000 balancing steps and the mean
 iteration at which they got there (and, for the pendulum run, the same shares
@@ -51,7 +51,7 @@ FULL = [
 ]
 
 
-def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None, maths=None):
+def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None, maths="vector"):
     """One experiment; returns the results path and its wall time in s."""
     target = os.path.join(out_dir, name)
     if maths:
@@ -86,9 +86,10 @@ def main(argv=None):
                    help="continue the results files already in OUT (complete ones are kept as they are)")
     p.add_argument("--lockstep", type=int, metavar="K",
                    help="trials advanced together per worker (experiment --lockstep; default: experiment's)")
-    p.add_argument("--maths", choices=("libm", "vector"),
-                   help="experiment --maths of the pendulum and mountain-car runs (default libm: the README's "
-                        "figures; vector: SIMD lane kernels, other, equally reproducible histories)")
+    p.add_argument("--maths", choices=("libm", "vector"), default="vector",
+                   help="experiment --maths of every run (default vector: the SIMD lane kernels, 2-3x faster; "
+                        "libm: experiment's own default, the histories of the releases before the lane kernels; "
+                        "the two are equally reproducible, and differ: docs/kernels.md)")
     p.add_argument("--report-only", action="store_true", help="do not run; redraw from OUT")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)

@@ -2,7 +2,7 @@
 
 On AVX-512 CPUs LLVM's tuning prefers 256-bit vectors. With ``maths="vector"`` the lane kernels run
 1.3x faster with 512-bit ones, while the ``libm`` lane kernels (scalar maths calls inside the lane
-loops) run 1.2x slower (``benchmarks/rollout.py --vector-width``; docs/kernels.md, Speed). numba reads
+loops) run 1.2x slower (``benchmarks/rollout.py --vector-width 512``; docs/kernels.md). numba reads
 the CPU features once, when its code generator starts, for the whole process; so the wide setting is
 given to processes that run vector maths only: the worker processes of ``experiment --maths vector``.
 A tuning choice only: it changes no result (no fast-math flag is set, so the operations and their

@@ -169,7 +169,7 @@ def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
 LANES = 256  # episodes advanced together per thread (the lane arrays stay in L1/L2)
 # With vector maths the Gibbs lane loops run over whole blocks of this many lanes: LLVM vectorises them
 # 8 doubles at a time, and a partial block would run as a scalar remainder loop, slower than an idle lane.
-# (With libm maths the loops stay scalar and are not padded.) It changes no result.
+# (With libm maths the maths calls stay scalar and the loops are not padded.) It changes no result.
 LANE_BLOCK = 8
 
 

@@ -126,6 +126,11 @@ def slow_reference(tmp_path_factory):
     return trial_lines(out / FILENAME)
 
 
+def key_trials(key):
+    """The trial indices of a task key ``mcsps-trial-I_J_..-RUN`` (one lockstep group)."""
+    return [int(k) for k in str(key).split("-")[2].split("_")]
+
+
 def trial_workers(client, since):
     """{trial key: [workers that finished it]} from the scheduler's task stream, for runs started after ``since``."""
     out = {}
@@ -149,7 +154,9 @@ def test_cluster_gives_the_local_trials(cluster, tmp_path, capsys):
     res = load_results(tmp_path / "dask")
     assert res.footer["interrupted"] is False and res.footer["trials_finished"] == 6
     ran = trial_workers(cluster.client, since)
-    assert len(ran) == 6 and all(len(w) == 1 for w in ran.values())
+    # Default groups: at least 2 per worker thread, so 3 tasks of 2 trials here.
+    assert sorted(t for key in ran for t in key_trials(key)) == list(range(6)) and len(ran) == 3
+    assert all(len(w) == 1 for w in ran.values())  # each group ran once
     assert len({w[0] for w in ran.values()}) == 2  # both workers took trials
 
 
@@ -224,8 +231,8 @@ def test_ctrl_c_on_a_cluster_keeps_finished_trials_and_resume_completes(cluster,
     since = time.time()
     assert experiment.main(argv[:-2] + ["--resume", str(out), "--quiet"]) == 0
     assert trial_lines(path) == slow_reference
-    ran = {int(k.split("-")[2]) for k in trial_workers(cluster.client, since)}
-    assert ran == set(range(8)) - kept  # only the missing trials ran
+    ran = [t for key in trial_workers(cluster.client, since) for t in key_trials(key)]
+    assert sorted(ran) == sorted(set(range(8)) - kept)  # only the missing trials ran, once each
 
 
 def test_a_worker_without_the_package_is_named_before_anything_runs(cluster, tmp_path, capsys):
