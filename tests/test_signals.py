@@ -13,6 +13,7 @@ import random
 import re
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
@@ -260,3 +261,41 @@ def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(tmp_pat
         if round_ > 0:
             assert episodes, sim_out  # training had run: the simulator recorded its episodes
         assert not best.exists()
+
+
+STUCK_NODE = r"""
+import sys, threading
+from rclpy.node import Node
+from mcsps_ros.nodes import common
+
+common.SHUTDOWN_LIMIT = 2.0
+
+
+class StuckOnDestroy(Node):
+    def __init__(self):
+        super().__init__("stuck")
+        self.get_logger().info("serving")
+
+    def destroy_node(self):
+        threading.Event().wait()  # as a middleware call that never returns
+
+
+sys.exit(common.run_node("stuck", StuckOnDestroy, argv=["stuck"]))
+"""
+
+
+def test_a_stop_that_hangs_in_clean_up_ends_with_the_stacks(tmp_path):
+    # After the node's files are written, clean-up is bounded: a hang there ends the process (status 1)
+    # with every thread's stack on stderr, instead of waiting for a SIGKILL.
+    script = tmp_path / "stuck.py"
+    script.write_text(STUCK_NODE)
+    out, err = open(tmp_path / "stuck.out", "w"), open(tmp_path / "stuck.err", "w")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=out, stderr=err, start_new_session=True,
+                            env=os.environ.copy())
+    proc.files = (out.name, err.name)
+    wait_for(lambda: "serving" in text(proc) and handlers_installed(proc), "the node serving", [proc])
+    proc.send_signal(signal.SIGINT)
+    assert wait_exit(proc) == 1, text(proc)
+    output = text(proc)
+    assert "SIGINT while running: stopping" in output
+    assert "destroy_node" in output and "wait" in output  # where it was stuck
