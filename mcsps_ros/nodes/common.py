@@ -252,23 +252,19 @@ def run_node(prog, make_node, argv=None, body=None, own_arguments=False):
     return status
 
 
-# Seconds the middleware may take to let go once a node's files are written (destroy, shutdown, exit).
+# Seconds each stage of letting go may take once a node's files are written (destroy; shutdown and exit).
 SHUTDOWN_LIMIT = 20.0
 
 
 def _bound_shutdown():
-    """In :data:`SHUTDOWN_LIMIT` s, print every thread's stack on stderr and exit with status 1 (armed once).
+    """In :data:`SHUTDOWN_LIMIT` s, print every thread's stack on stderr and exit with status 1.
 
     A controller was once seen stuck for good after its SIGINT line, in node or middleware clean-up
     (where is not known): a stop must not hang. faulthandler's watchdog is a C thread, so it fires even
-    if the stuck call holds the GIL, and the stacks say where it was. It ends with the process.
+    if the stuck call holds the GIL, and the stacks say where it was. A second call restarts the one
+    timer; it ends with the process.
     """
-    if not _bound_shutdown.armed:
-        _bound_shutdown.armed = True
-        faulthandler.dump_traceback_later(SHUTDOWN_LIMIT, exit=True)
-
-
-_bound_shutdown.armed = False
+    faulthandler.dump_traceback_later(SHUTDOWN_LIMIT, exit=True)
 
 
 __all__ = ["STREAM_QOS", "LATCHED_QOS", "PROGRESS_QOS", "UPDATE_QOS", "CLOCK_QOS", "declare_parameters", "pin_to_cpu", "policy_request",
