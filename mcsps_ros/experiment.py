@@ -68,6 +68,8 @@ GRADIENT_ITERATIONS = 20000
 METHODS = ("swarm", "gradient")
 LOCKSTEP_MAX = 64  # default cap on the trials of one lockstep group (see default_lockstep)
 LOCKSTEP_GROUPS_PER_WORKER = 2  # default least number of lockstep groups per worker (see default_lockstep)
+AHEAD_ROWS = 32      # rows a round of a noisy swarm's lockstep group should reach (see default_ahead)
+AHEAD_MAX_NOISY = 4  # most particles asked at once on a noisy problem (see default_ahead)
 
 
 def build_parser():
@@ -93,6 +95,11 @@ def build_parser():
                    help="advance up to K trials of a worker together, their rollouts in one kernel call per "
                         "round (same results as alone; 1: each trial alone; default: at least 2 groups per "
                         f"worker, at most {LOCKSTEP_MAX} trials each)")
+    p.add_argument("--ahead", type=int, metavar="D",
+                   help="swarm: ask for up to D particles of a sweep at once, each moved as if the ones before "
+                        "it change nothing it reads, and redo those that would have moved otherwise (same results "
+                        "for any D; larger rollout batches, fewer rounds; default: the whole sweep on "
+                        "deterministic problems, a few particles on noisy ones)")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786",
                    help="run the trials on the workers of this Dask scheduler instead of local processes "
                         "(needs the cluster extra: pip install 'mcsps_ros[cluster]', on every machine)")
@@ -158,6 +165,8 @@ def make_config(args):
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.lockstep is not None and args.lockstep < 1:
         raise ValueError(f"--lockstep must be >= 1, got {args.lockstep}")
+    if args.ahead is not None and args.ahead < 1:
+        raise ValueError(f"--ahead must be >= 1, got {args.ahead}")
     # Build everything once here so that bad options fail before any worker starts.
     build_method(config, trial_seeds(args.seed, 1)[0])
     return config
@@ -179,8 +188,8 @@ def trial_seeds(seed, n):
     return [trial_seed(seed, k) for k in range(n)]
 
 
-def build_method(config, seed):
-    """The search object of one trial: an MCSPS swarm or a :class:`PolicyGradient`."""
+def build_method(config, seed, ahead=1):
+    """The search object of one trial: an MCSPS swarm (asking ``ahead`` particles at once) or a :class:`PolicyGradient`."""
     problem = make_problem(config["benchmark"], **config["problem"])
     if config["method"] == "gradient":
         g = config["gradient"]
@@ -188,17 +197,17 @@ def build_method(config, seed):
                               retest_trajectories=config["retest"], learning_rate=g["learning_rate"],
                               discount=g["discount"], retest_every=g["retest_every"])
     return MonteCarloSwarmPolicySearch(problem, seed=seed, trajectories=config["trajectories"],
-                                       retest_trajectories=config["retest"], **config["swarm"])
+                                       retest_trajectories=config["retest"], ahead=ahead, **config["swarm"])
 
 
-def trial_requests(config, index, seed):
+def trial_requests(config, index, seed, ahead=1):
     """Trial ``index`` from ``seed`` as a request generator (:mod:`mcsps_ros.lockstep`); returns its record.
 
     The one definition of a trial: :func:`run_trial` drives it alone, :func:`run_trials` with others in
     lockstep, to the same record (wall times aside). See :mod:`mcsps_ros.results` for the record.
     """
     start = time.perf_counter()
-    method = build_method(config, seed)
+    method = build_method(config, seed, ahead)
     initial = []
     stop_at = config["stop_at"]
 
@@ -221,20 +230,23 @@ def trial_requests(config, index, seed):
             **extra, "wall_seconds": time.perf_counter() - start}
 
 
-def run_trials(config, trials):
+def run_trials(config, trials, ahead=None):
     """Records of ``trials`` (a list of ``(index, seed)``) run in lockstep, in that order.
 
     One kernel call per round serves every live trial's next rollouts (:func:`mcsps_ros.lockstep.run_lockstep`);
-    each record is the one the trial gives alone. A record's ``seconds`` and ``wall_seconds`` are the group's
-    wall time over that trial's iterations.
+    each record is the one the trial gives alone, for any ``ahead`` (swarm particles asked at once; default
+    :func:`default_ahead`). A record's ``seconds`` and ``wall_seconds`` are the group's wall time over that
+    trial's iterations.
     """
     problem = make_problem(config["benchmark"], **config["problem"])
-    return run_lockstep([trial_requests(config, index, seed) for index, seed in trials], problem)
+    if ahead is None:
+        ahead = default_ahead(config, problem, len(trials))
+    return run_lockstep([trial_requests(config, index, seed, ahead) for index, seed in trials], problem)
 
 
-def run_trial(config, index, seed):
+def run_trial(config, index, seed, ahead=None):
     """Run one trial alone; return its results-file record (see :mod:`mcsps_ros.results`)."""
-    return run_trials(config, [(index, seed)])[0]
+    return run_trials(config, [(index, seed)], ahead)[0]
 
 
 class RequestError(ValueError):
@@ -253,22 +265,22 @@ def _worker_init():
     _one_thread()
 
 
-def run_trial_at(config, seed, index):
+def run_trial_at(config, seed, index, ahead=None):
     """Trial ``index`` of the run of ``config`` from ``seed``: the one function every route calls.
 
     Local pool, this process and Dask workers all run this (through :func:`run_trials_at`), so a
     trial's result cannot depend on the route.
     """
-    return run_trials_at(config, seed, [index])[0]
+    return run_trials_at(config, seed, [index], ahead)[0]
 
 
-def run_trials_at(config, seed, indices):
+def run_trials_at(config, seed, indices, ahead=None):
     """Records of the trials ``indices`` of the run of ``config`` from ``seed``, in lockstep, in that order.
 
     Each record is :func:`run_trial_at`'s for its index (the group changes only the batching).
     """
     _one_thread()  # a Dask worker runs no initializer of ours
-    return run_trials(config, [(index, trial_seed(seed, index)) for index in indices])
+    return run_trials(config, [(index, trial_seed(seed, index)) for index in indices], ahead)
 
 
 def lockstep_groups(indices, size):
@@ -291,13 +303,29 @@ def default_lockstep(trials, workers):
     return max(1, min(LOCKSTEP_MAX, -(-trials // (LOCKSTEP_GROUPS_PER_WORKER * max(1, workers)))))
 
 
+def default_ahead(config, problem, group):
+    """D of ``--ahead`` when not given, for a lockstep group of ``group`` trials of ``config`` on ``problem``.
+
+    Deterministic problems (the acrobot): the whole sweep, since a chain breaks only when a particle's
+    neighbourhood gets a new best (1-6 % of rows wasted). Noisy ones: enough particles per trial to give the
+    round :data:`AHEAD_ROWS` rows, at most :data:`AHEAD_MAX_NOISY`, since each re-estimate can move the
+    neighbourhood's best (8 % of rows wasted at 4 on the pendulum). The gradient asks for no particles: 1.
+    """
+    if config["method"] != "swarm" or config["swarm"]["update"] != "asynchronous":
+        return 1
+    if not problem.noisy:
+        return config["swarm"]["size"]
+    rows = group * (1 if config["swarm"]["personal_best"] == "keep" else 2)
+    return max(1, min(AHEAD_MAX_NOISY, -(-AHEAD_ROWS // rows)))
+
+
 def _run_group(job):
     return run_trials_at(*job)
 
 
-def _local_results(config, seed, indices, workers, lockstep=1):
+def _local_results(config, seed, indices, workers, lockstep=1, ahead=None):
     """Results of the trials ``indices`` as their groups of ``lockstep`` finish, from local processes (or this one)."""
-    jobs = [(config, seed, group) for group in lockstep_groups(indices, lockstep)]
+    jobs = [(config, seed, group, ahead) for group in lockstep_groups(indices, lockstep)]
     if workers == 1:
         for job in jobs:
             yield from _run_group(job)
@@ -362,7 +390,7 @@ def connect(address):
     return client
 
 
-def _dask_results(client, config, seed, indices, lockstep=1):
+def _dask_results(client, config, seed, indices, lockstep=1, ahead=None):
     """Results of the trials ``indices`` as their groups of ``lockstep`` finish, from the Dask cluster of ``client``.
 
     One task per group. Dask re-runs a task whose worker is lost (``distributed.scheduler.allowed-failures``
@@ -373,7 +401,7 @@ def _dask_results(client, config, seed, indices, lockstep=1):
 
     run = uuid.uuid4().hex[:12]  # keys of this run only: two runs on one cluster never share a task
     # Key: the group's trial indices joined by "_" (one index: mcsps-trial-K-RUN, as before lockstep).
-    futures = {client.submit(run_trials_at, config, seed, group,
+    futures = {client.submit(run_trials_at, config, seed, group, ahead,
                              key=f"mcsps-trial-{'_'.join(map(str, group))}-{run}", pure=False): group
                for group in lockstep_groups(indices, lockstep)}
     try:
@@ -457,11 +485,12 @@ class _Interrupts:
 
 
 def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite=False, scheduler=None,
-                   resume=False, lockstep=None):
+                   resume=False, lockstep=None, ahead=None):
     """Run all trials of ``config``; return ``(path, interrupted)``. The results file is valid at every moment.
 
     ``lockstep``: trials per lockstep group (:func:`run_trials_at`; default :func:`default_lockstep` of the
-    trials to run and the workers, the Dask cluster's threads with ``scheduler``); it changes no result.
+    trials to run and the workers, the Dask cluster's threads with ``scheduler``); it changes no result, nor
+    does ``ahead`` (swarm particles asked at once, :func:`run_trials`).
     ``scheduler``: address of a Dask scheduler to run the trials on (else local processes). ``resume``:
     continue the results file in ``out_dir`` (same configuration, ``trials`` may grow): its finished trials
     are kept, the others run; a complete file is left as it is. :class:`RequestError` (before anything is written) on a bad request.
@@ -495,11 +524,11 @@ def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite
                 results = iter(())
             elif client is not None:
                 k = lockstep or default_lockstep(len(todo), sum(client.nthreads().values()))
-                results = _dask_results(client, config, seed, todo, k)
+                results = _dask_results(client, config, seed, todo, k, ahead)
             else:
                 workers = min(workers or os.cpu_count() or 1, len(todo))
                 k = lockstep or default_lockstep(len(todo), workers)
-                results = _local_results(config, seed, todo, min(workers, -(-len(todo) // k)), k)
+                results = _local_results(config, seed, todo, min(workers, -(-len(todo) // k)), k, ahead)
             # closing: an interrupt stops the pool, or cancels the cluster's pending trials, right here.
             with contextlib.closing(results):
                 for trial in results:
@@ -545,7 +574,7 @@ def main(argv=None):
     try:
         path, interrupted = run_experiment(config, args.seed, args.out, args.workers, not args.quiet,
                                            args.overwrite, scheduler=args.scheduler,
-                                           resume=args.resume is not None, lockstep=args.lockstep)
+                                           resume=args.resume is not None, lockstep=args.lockstep, ahead=args.ahead)
     except RequestError as exc:
         parser.error(str(exc))
     except KeyboardInterrupt:

@@ -30,8 +30,11 @@ MATHS = ("libm", "vector")
 # smaller ones in the one-episode-at-a-time kernel. Both give the same bits. One block of lanes: below it
 # the padded lanes cost more than they gain (benchmarks/rollout.py, docs/kernels.md).
 LANE_MIN_EPISODES = LANE_BLOCK
-# Acrobot batches of at least this many unrecorded policies run in its lane kernel (one block of ACRO_LANES).
-ACRO_LANE_MIN_POLICIES = ACRO_LANES
+# Acrobot batches of at least this many unrecorded policies run in its lane kernel, whose blocks of
+# ACRO_LANES pad the rest with zero policies. Measured with vector maths, 512-bit vectors, one core
+# (2026-12-16): 6 policies run at 2.5 M steps/s in lanes against 1.9 M/s one at a time, 4 at 1.6 against
+# 1.9, 25 (a swarm sweep asked at once) at 10.6 against 1.9.
+ACRO_LANE_MIN_POLICIES = 6
 
 
 @dataclass
@@ -310,7 +313,7 @@ class AcrobotProblem(Problem):
         c = pol.centres
         if not record and n_pol >= ACRO_LANE_MIN_POLICIES and c[1].size == c[2].size == c[3].size == 4:
             # One episode per policy (deterministic): the lanes run over policies. The same bits.
-            chunks = max(1, min(numba.get_num_threads(), n_pol // ACRO_LANE_MIN_POLICIES))
+            chunks = max(1, min(numba.get_num_threads(), n_pol // ACRO_LANES))
             acrobot_rollout_lanes(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, chunks,
                                   totals, steps, self.vector)
         else:

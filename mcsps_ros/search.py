@@ -89,6 +89,7 @@ class MonteCarloEvaluator:
         self.key = int(key)
         self.next_episode = int(first_episode)
         self.trajectories_used = 0
+        self._last_per_row = self.trajectories if problem.noisy else 1  # episodes per row of the latest request
 
     def _next_episodes(self, n_policies, per_policy):
         count = n_policies * per_policy
@@ -109,7 +110,17 @@ class MonteCarloEvaluator:
         used = per_policy if self.problem.noisy else 1
         episodes = self._next_episodes(params.shape[0], used)
         self.trajectories_used += params.shape[0] * used
+        self._last_per_row = used
         return RolloutRequest(params, episodes, self.key, record)
+
+    def release(self, rows):
+        """Hand back the episodes of the last ``rows`` rows of the latest request, unused (a swarm's look-ahead).
+
+        The next request gets them, and they leave ``trajectories_used``: as if they had never been asked for.
+        """
+        count = int(rows) * self._last_per_row if rows else 0
+        self.next_episode -= count
+        self.trajectories_used -= count
 
     def rollouts(self, positions, per_policy=None, record=False):
         """Rollouts of ``per_policy`` (default M) fresh episodes for each row of ``positions``."""
@@ -181,12 +192,16 @@ class MonteCarloSwarmPolicySearch:
 
     ``seed`` as for :func:`seed_streams`. ``swarm_options`` go to :class:`ParticleSwarm` (size, topology, update,
     personal_best, ...). ``evaluator`` replaces the in-process
-    :class:`MonteCarloEvaluator` (the ROS evaluator uses this).
+    :class:`MonteCarloEvaluator` (the ROS evaluator uses this). ``ahead``: particles asked for at once
+    (:meth:`ParticleSwarm.ask`; the in-process evaluator only): the same history for any value, larger
+    rollout batches and fewer of them for more (a round of :mod:`mcsps_ros.lockstep` then holds up to
+    ``ahead`` particles of each trial), at the price of the rows a broken chain wastes.
     """
 
-    def __init__(self, problem, seed=0, trajectories=1, retest_trajectories=500, evaluator=None,
+    def __init__(self, problem, seed=0, trajectories=1, retest_trajectories=500, evaluator=None, ahead=1,
                  **swarm_options):
         self.problem = problem
+        self.ahead = _at_least_one(ahead, "ahead (particles asked at once)")
         self.seed = seed
         self.retest_trajectories = _at_least_one(retest_trajectories, "retest trajectories")
         swarm_seq, train_key, retest_key = seed_streams(seed)
@@ -238,12 +253,12 @@ class MonteCarloSwarmPolicySearch:
         target = swarm.iteration + 1 if swarm.initialised else 0
         in_process = self._in_process
         while not swarm.initialised or swarm.iteration < target:  # ParticleSwarm.run_iteration's loop
-            positions = swarm.ask()
             if in_process:
+                positions = swarm.ask(self.ahead)
                 fitness = self.problem.fitness((yield self.evaluator.request(positions)))
+                self.evaluator.release(len(positions) - swarm.tell(fitness))
             else:
-                fitness = self.evaluator(positions)
-            swarm.tell(fitness)
+                swarm.tell(self.evaluator(swarm.ask()))
         index, position, estimate = swarm.best()
         metric = yield from self._retest_requests(position)
         record = IterationRecord(swarm.iteration, estimate, metric, self.evaluator.trajectories_used, index,

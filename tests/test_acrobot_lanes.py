@@ -47,10 +47,10 @@ def _threads(n):
 
 
 @pytest.mark.parametrize("maths", MATHS)
-@pytest.mark.parametrize("n, threads", [(32, 1), (45, 1), (77, 2), (130, 2), (130, 1)])
+@pytest.mark.parametrize("n, threads", [(6, 1), (13, 1), (32, 1), (45, 1), (77, 2), (130, 2), (130, 1)])
 def test_lane_kernel_gives_the_scalar_kernels_bits(maths, n, threads, monkeypatch):
-    # Batches that are not multiples of the 32-lane block, 1 and 2 numba threads (2 threads split the
-    # batch into chunks of their own: a block then starts mid-batch).
+    # Batches smaller than the 32-lane block or not multiples of it, 1 and 2 numba threads (2 threads
+    # split the batch into chunks of their own: a block then starts mid-batch).
     problem = make_problem("acrobot", maths=maths)
     params = _mixed_params(n, seed=n)
     before = numba.get_num_threads()

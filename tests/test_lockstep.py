@@ -149,7 +149,8 @@ def test_a_lockstep_group_gives_the_trials_of_run_trial_at(argv):
     indices = [4, 0, 2]
     group = experiment.run_trials_at(c, 9, indices)
     assert [r["trial"] for r in group] == indices
-    assert [without_wall_times(r) for r in group] == [without_wall_times(experiment.run_trial_at(c, 9, k))
+    # Alone and one particle at a time; the group asks ahead (default_ahead): the same records.
+    assert [without_wall_times(r) for r in group] == [without_wall_times(experiment.run_trial_at(c, 9, k, ahead=1))
                                                       for k in indices]
 
 
@@ -171,7 +172,7 @@ def trial_lines(path):
 @pytest.mark.parametrize("workers", ["1", "2"])
 def test_the_results_file_is_the_same_in_lockstep(tmp_path, workers):
     argv = ["--trials", "7", "--iterations", "3", "--retest", "20", "--seed", "5", "--workers", workers, "--quiet"]
-    assert experiment.main(argv + ["--lockstep", "1", "--out", str(tmp_path / "alone")]) == 0
+    assert experiment.main(argv + ["--lockstep", "1", "--ahead", "1", "--out", str(tmp_path / "alone")]) == 0
     assert experiment.main(argv + ["--lockstep", "4", "--out", str(tmp_path / "four")]) == 0
     assert trial_lines(tmp_path / "four" / FILENAME) == trial_lines(tmp_path / "alone" / FILENAME)
     assert len(trial_lines(tmp_path / "four" / FILENAME)) == 7
@@ -185,6 +186,23 @@ def test_groups_and_the_default_size():
     assert experiment.default_lockstep(1000, 2) == experiment.LOCKSTEP_MAX
     with pytest.raises(SystemExit):
         experiment.main(["--lockstep", "0", "--out", "unused"])
+
+
+def test_the_default_look_ahead():
+    def ahead(argv, group):
+        c = config(argv)
+        return experiment.default_ahead(c, make_problem(c["benchmark"], **c["problem"]), group)
+
+    assert ahead(["--benchmark", "acrobot"], 1) == 25                        # deterministic: the whole sweep
+    assert ahead(["--benchmark", "acrobot", "--swarm-size", "9"], 64) == 9
+    assert ahead(["--benchmark", "pendulum"], 5) == 4                        # 2 rows per particle: 40 >= 32
+    assert ahead(["--benchmark", "pendulum"], 8) == 2
+    assert ahead(["--benchmark", "pendulum"], 64) == 1                       # rounds are large already
+    assert ahead(["--benchmark", "pendulum", "--personal-best", "keep"], 16) == 2   # 1 row per particle
+    assert ahead(["--benchmark", "pendulum", "--update", "synchronous"], 1) == 1
+    assert ahead(["--benchmark", "pendulum", "--method", "gradient"], 1) == 1
+    with pytest.raises(SystemExit):
+        experiment.main(["--ahead", "0", "--out", "unused"])
 
 
 @pytest.mark.parametrize("maths", ["libm", "vector"])

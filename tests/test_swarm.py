@@ -195,3 +195,88 @@ def test_bad_tell():
         swarm.tell(np.zeros(24))
     with pytest.raises(ValueError, match="finite"):
         swarm.tell(np.full(25, np.nan))
+
+
+def twin_swarms(**kwargs):
+    """Two swarms of the same seed, initialised alike: one asked one particle at a time, one asked ahead."""
+    one, ahead = (ParticleSwarm(2, (-10, 10), seed=21, noisy=False, **kwargs) for _ in range(2))
+    fitness = np.zeros(25)
+    fitness[1] = 1.0  # particle 0 moves towards 1's best; 1's neighbourhood best is its own
+    for swarm in (one, ahead):
+        initialise(swarm, fitness)
+    return one, ahead
+
+
+def assert_same_swarm(a, b):
+    for name in ("positions", "velocities", "best_positions", "best_fitness", "best_samples"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert (a.iteration, a._cursor, a.evaluations) == (b.iteration, b._cursor, b.evaluations)
+    assert a.rng.bit_generator.state == b.rng.bit_generator.state
+
+
+def test_a_chain_whose_reads_did_not_change_is_kept_whole():
+    one, ahead = twin_swarms()
+    rows = ahead.ask(ahead=3)
+    assert rows.shape == (3, 2)                   # particles 0, 1, 2 moved at once
+    for k in range(3):
+        np.testing.assert_array_equal(one.ask(), rows[k:k + 1])
+        one.tell([-1.0])                          # no particle improves: nothing the chain read changes
+    assert ahead.tell([-1.0, -1.0, -1.0]) == 3
+    assert_same_swarm(one, ahead)
+
+
+def test_a_broken_chain_is_undone_and_asked_again():
+    one, ahead = twin_swarms()
+    rows = ahead.ask(ahead=3)
+    # Particle 0 improves past 1: particle 1 (east of 0) was moved towards its own best, now towards 0's.
+    # It and particle 2 after it are undone.
+    assert ahead.tell([5.0, 7.0, 7.0]) == 1
+    one.ask()
+    one.tell([5.0])
+    assert_same_swarm(one, ahead)                 # generator rewound to after particle 0's draws
+    again = ahead.ask(ahead=3)
+    assert not np.array_equal(again[0], rows[1])  # particle 1's move now reads 0's new best
+    np.testing.assert_array_equal(one.ask(), again[:1])
+
+
+def test_asking_ahead_keeps_what_the_one_at_a_time_swarm_refuses():
+    with pytest.raises(ValueError, match="ahead must be >= 1"):
+        twin_swarms()[1].ask(ahead=0)
+    _, swarm = twin_swarms()
+    swarm.ask(ahead=2)
+    with pytest.raises(RuntimeError, match="look-ahead ask is pending"):
+        swarm.state()
+    swarm.tell([0.0, 0.0])
+    swarm.state()  # once told, the state is the one-at-a-time swarm's
+
+
+@pytest.mark.parametrize("name, mode", [("pendulum", "reestimate"), ("pendulum", "average"), ("pendulum", "keep"),
+                                        ("mountain_car", "reestimate"), ("acrobot", "reestimate")])
+def test_a_search_asking_ahead_has_the_one_at_a_time_history(name, mode):
+    from mcsps_ros.search import MonteCarloSwarmPolicySearch
+
+    problem = make_problem(name)
+    iterations = {"pendulum": 12, "mountain_car": 2, "acrobot": 3}[name]
+    runs, wasted = {}, {}
+    for ahead in (1, 4, 25):
+        search = MonteCarloSwarmPolicySearch(problem, seed=5, trajectories=2 if name == "mountain_car" else 1,
+                                             retest_trajectories=10, ahead=ahead, personal_best=mode)
+        tell = search.swarm.tell
+        wasted[ahead] = 0
+
+        def counting_tell(fitness, tell=tell, ahead=ahead):
+            used = tell(fitness)
+            wasted[ahead] += len(fitness) - used
+            return used
+
+        search.swarm.tell = counting_tell
+        runs[ahead] = (search.run(iterations), search)
+    history, base = runs[1]
+    for ahead in (4, 25):
+        other_history, other = runs[ahead]
+        assert [dict(r.as_dict(), seconds=0) for r in other_history] == [dict(r.as_dict(), seconds=0)
+                                                                          for r in history]
+        assert_same_swarm(base.swarm, other.swarm)
+        assert (other.evaluator.next_episode, other.evaluator.trajectories_used) == (
+            base.evaluator.next_episode, base.evaluator.trajectories_used)
+    assert wasted[1] == 0 and wasted[25] > 0  # chains did break, and were undone
