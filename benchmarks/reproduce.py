@@ -18,6 +18,7 @@ personal-best ablation table.
 """
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -34,7 +35,7 @@ REDUCED = [
     ("pendulum_keep", ["--benchmark", "pendulum", "--trials", "20", "--personal-best", "keep"]),
     ("pendulum_average", ["--benchmark", "pendulum", "--trials", "20", "--personal-best", "average"]),
     ("pendulum_gradient", ["--benchmark", "pendulum", "--method", "gradient", "--trials", "20",
-                           "--iterations", "2000", "--retest-every", "20", "--stop-at", "3000"]),
+                           "--iterations", "2000", "--retest-every", "50", "--stop-at", "3000"]),
     ("mountain_car", ["--benchmark", "mountain_car", "--trials", "20"]),
     ("acrobot", ["--benchmark", "acrobot", "--trials", "4", "--iterations", "500"]),
 ]
@@ -51,8 +52,9 @@ FULL = [
 ]
 
 
-def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None, maths="vector"):
-    """One experiment; returns the results path and its wall time in s."""
+def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None, maths="vector",
+        pool=None):
+    """One experiment (on ``pool``, an ``experiment.worker_pool``, if given); returns the results path and its wall time in s."""
     target = os.path.join(out_dir, name)
     if maths:
         argv = argv + ["--maths", maths]
@@ -67,7 +69,8 @@ def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=Fal
     config = experiment.make_config(args)
     start = time.perf_counter()
     path, interrupted = experiment.run_experiment(config, seed, target, workers, progress, overwrite=not resume,
-                                                  scheduler=scheduler, resume=resume, lockstep=args.lockstep)
+                                                  scheduler=scheduler, resume=resume, lockstep=args.lockstep,
+                                                  pool=pool)
     if interrupted:
         raise KeyboardInterrupt
     return path, time.perf_counter() - start
@@ -101,15 +104,19 @@ def main(argv=None):
         runs = [(n, a) for n, a in runs if n in args.only]
     total = time.perf_counter()
     paths = []
+    # One pool of workers for every run (they import numba and load the kernels once), unless the trials
+    # run on a cluster or in this process.
+    local = not (args.report_only or args.scheduler) and args.workers > 1
     try:
-        for name, run_argv in runs:
-            if args.report_only:
-                paths.append(os.path.join(args.out, name, FILENAME))
-                continue
-            path, seconds = run(name, run_argv, args.out, args.seed, args.workers, not args.quiet, args.scheduler,
-                                args.resume, args.lockstep, args.maths)
-            paths.append(path)
-            print(format_headline(headline(load_results(path))), flush=True)
+        with experiment.worker_pool(args.workers, args.maths) if local else contextlib.nullcontext() as pool:
+            for name, run_argv in runs:
+                if args.report_only:
+                    paths.append(os.path.join(args.out, name, FILENAME))
+                    continue
+                path, seconds = run(name, run_argv, args.out, args.seed, args.workers, not args.quiet,
+                                    args.scheduler, args.resume, args.lockstep, args.maths, pool)
+                paths.append(path)
+                print(format_headline(headline(load_results(path))), flush=True)
     except experiment.RequestError as exc:  # e.g. --resume on files of another configuration
         p.error(str(exc))
     except KeyboardInterrupt:

@@ -68,7 +68,7 @@ GRADIENT_ITERATIONS = 20000
 METHODS = ("swarm", "gradient")
 LOCKSTEP_MAX = 64  # default cap on the trials of one lockstep group (see default_lockstep)
 LOCKSTEP_GROUPS_PER_WORKER = 2  # default least number of lockstep groups per worker (see default_lockstep)
-AHEAD_ROWS = 32      # rows a round of a noisy swarm's lockstep group should reach (see default_ahead)
+AHEAD_EPISODES = 32  # episodes a round of a noisy swarm's lockstep group should reach (see default_ahead)
 AHEAD_MAX_NOISY = 4  # most particles asked at once on a noisy problem (see default_ahead)
 
 
@@ -308,34 +308,55 @@ def default_ahead(config, problem, group):
 
     Deterministic problems (the acrobot): the whole sweep, since a chain breaks only when a particle's
     neighbourhood gets a new best (1-6 % of rows wasted). Noisy ones: enough particles per trial to give the
-    round :data:`AHEAD_ROWS` rows, at most :data:`AHEAD_MAX_NOISY`, since each re-estimate can move the
-    neighbourhood's best (8 % of rows wasted at 4 on the pendulum). The gradient asks for no particles: 1.
+    round :data:`AHEAD_EPISODES` episodes, at most :data:`AHEAD_MAX_NOISY`, since each re-estimate can move
+    the neighbourhood's best (8 % of rows wasted at 4 on the pendulum). The gradient asks for no particles: 1.
     """
     if config["method"] != "swarm" or config["swarm"]["update"] != "asynchronous":
         return 1
     if not problem.noisy:
         return config["swarm"]["size"]
-    rows = group * (1 if config["swarm"]["personal_best"] == "keep" else 2)
-    return max(1, min(AHEAD_MAX_NOISY, -(-AHEAD_ROWS // rows)))
+    episodes = group * config["trajectories"] * (1 if config["swarm"]["personal_best"] == "keep" else 2)
+    return max(1, min(AHEAD_MAX_NOISY, -(-AHEAD_EPISODES // episodes)))
 
 
 def _run_group(job):
     return run_trials_at(*job)
 
 
-def _local_results(config, seed, indices, workers, lockstep=1, ahead=None):
-    """Results of the trials ``indices`` as their groups of ``lockstep`` finish, from local processes (or this one)."""
+def worker_pool(workers, maths=None):
+    """A pool of ``workers`` trial processes for ``maths`` (a problem's ``maths``), for :func:`run_experiment`.
+
+    ``run_experiment(..., pool=...)`` runs its trials on it instead of starting a pool of its own, so that
+    several runs of the same maths (``benchmarks/reproduce.py``) start their workers, import numba and
+    load the compiled kernels once. Close it (it is a context manager) when done.
+    """
+    # spawn, not fork: a forked child of a process that has started numba's threads can hang.
+    with _environ(wide_vector_environ() if maths == "vector" else {}):
+        return multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init)  # workers start here
+
+
+def _local_results(config, seed, indices, workers, lockstep=1, ahead=None, pool=None):
+    """Results of the trials ``indices`` as their groups of ``lockstep`` finish, from local processes (or this one).
+
+    On ``pool`` (:func:`worker_pool`) if given, else on a pool of ``workers`` of its own (none for 1
+    worker). Closed before the end (an interrupt), it ends the pool: no group goes on running.
+    """
     jobs = [(config, seed, group, ahead) for group in lockstep_groups(indices, lockstep)]
-    if workers == 1:
+    if pool is None and workers == 1:
         for job in jobs:
             yield from _run_group(job)
         return
-    # spawn, not fork: a forked child of a process that has started numba's threads can hang.
-    with _environ(wide_vector_environ() if config["problem"].get("maths") == "vector" else {}):
-        pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_worker_init)  # workers start here
-    with pool:
+    own = pool is None
+    if own:
+        pool = worker_pool(workers, config["problem"].get("maths"))
+    finished = False
+    try:
         for group in pool.imap_unordered(_run_group, jobs):
             yield from group
+        finished = True
+    finally:
+        if own or not finished:
+            pool.terminate()
 
 
 @contextlib.contextmanager
@@ -485,12 +506,13 @@ class _Interrupts:
 
 
 def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite=False, scheduler=None,
-                   resume=False, lockstep=None, ahead=None):
+                   resume=False, lockstep=None, ahead=None, pool=None):
     """Run all trials of ``config``; return ``(path, interrupted)``. The results file is valid at every moment.
 
     ``lockstep``: trials per lockstep group (:func:`run_trials_at`; default :func:`default_lockstep` of the
     trials to run and the workers, the Dask cluster's threads with ``scheduler``); it changes no result, nor
-    does ``ahead`` (swarm particles asked at once, :func:`run_trials`).
+    does ``ahead`` (swarm particles asked at once, :func:`run_trials`). ``pool``: a :func:`worker_pool` to run
+    the trials on (of the configuration's maths; ``workers`` is then its size), else one is started.
     ``scheduler``: address of a Dask scheduler to run the trials on (else local processes). ``resume``:
     continue the results file in ``out_dir`` (same configuration, ``trials`` may grow): its finished trials
     are kept, the others run; a complete file is left as it is. :class:`RequestError` (before anything is written) on a bad request.
@@ -528,7 +550,7 @@ def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite
             else:
                 workers = min(workers or os.cpu_count() or 1, len(todo))
                 k = lockstep or default_lockstep(len(todo), workers)
-                results = _local_results(config, seed, todo, min(workers, -(-len(todo) // k)), k, ahead)
+                results = _local_results(config, seed, todo, min(workers, -(-len(todo) // k)), k, ahead, pool)
             # closing: an interrupt stops the pool, or cancels the cluster's pending trials, right here.
             with contextlib.closing(results):
                 for trial in results:

@@ -199,6 +199,8 @@ def test_the_default_look_ahead():
     assert ahead(["--benchmark", "pendulum"], 8) == 2
     assert ahead(["--benchmark", "pendulum"], 64) == 1                       # rounds are large already
     assert ahead(["--benchmark", "pendulum", "--personal-best", "keep"], 16) == 2   # 1 row per particle
+    assert ahead(["--benchmark", "mountain_car"], 1) == 1                    # M = 30: 60 episodes a particle
+    assert ahead(["--benchmark", "mountain_car", "--trajectories", "2"], 2) == 4
     assert ahead(["--benchmark", "pendulum", "--update", "synchronous"], 1) == 1
     assert ahead(["--benchmark", "pendulum", "--method", "gradient"], 1) == 1
     with pytest.raises(SystemExit):
@@ -220,3 +222,22 @@ def test_recorded_lane_batches_are_the_scalar_kernels_recordings(name, maths, mo
     for field in ("totals", "steps", "states", "commands", "applied", "rewards"):
         np.testing.assert_array_equal(getattr(lanes, field), getattr(scalar, field), err_msg=field)
     assert lanes.steps.min() < lanes.steps.max()  # episodes of different lengths
+
+
+def test_runs_on_one_shared_pool_give_the_files_of_their_own_pools(tmp_path):
+    c = config(["--trials", "5", "--iterations", "2", "--retest", "20", "--maths", "vector"])
+    with experiment.worker_pool(2, "vector") as pool:
+        for name in ("first", "second"):  # the second run finds the pool's workers as the first left them
+            _, interrupted = experiment.run_experiment(c, 3, str(tmp_path / name), workers=2, progress=False,
+                                                       pool=pool)
+            assert not interrupted
+        # Closed early (an interrupt), the results end the shared pool too: nothing goes on running.
+        results = experiment._local_results(c, 3, list(range(5)), 2, lockstep=1, pool=pool)
+        next(results)
+        results.close()
+        with pytest.raises(ValueError, match="not running"):
+            pool.apply(int)
+    experiment.run_experiment(c, 3, str(tmp_path / "own"), workers=2, progress=False)
+    own = trial_lines(tmp_path / "own" / FILENAME)
+    assert len(own) == 5
+    assert trial_lines(tmp_path / "first" / FILENAME) == own == trial_lines(tmp_path / "second" / FILENAME)
