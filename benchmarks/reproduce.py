@@ -1,7 +1,7 @@
 """Reproduce the paper's experiments: reduced by default (minutes on 2 cores), paper scale with ``--full``.
 
-    python benchmarks/reproduce.py                      # reduced: 172 s on 2 quiet cores (README)
-    python benchmarks/reproduce.py --full               # paper scale: estimated 4 h on 2 cores (README)
+    python benchmarks/reproduce.py                      # reduced: 115-124 s on 2 quiet cores (README)
+    python benchmarks/reproduce.py --full               # paper scale: estimated 3 h on 2 cores (README)
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
     python benchmarks/reproduce.py --full --scheduler tcp://HOST:8786 --resume   # on a Dask cluster; continue
@@ -27,7 +27,8 @@ from mcsps_ros import experiment, report
 from mcsps_ros.results import FILENAME, format_headline, headline, load_results
 
 # (run name, experiment arguments). Reduced sizes follow issue 4's suggestion; the
-# gradient gets a 20,000-trajectory budget (the swarm's 200 iterations use 10,025).
+# gradient gets a 20,000-trajectory budget (the swarm's 200 iterations use 10,025) and a re-test every
+# 50 steps (500 trajectories: its 500-trajectory re-tests would otherwise cost more than its training).
 # The pendulum run also records the final selection (issue 10): it runs after each trial's search, so the
 # history (the paper's pick) is the same as without it, and the headline and summary get an extra row.
 REDUCED = [
@@ -46,7 +47,7 @@ FULL = [
     ("pendulum_keep", ["--benchmark", "pendulum", "--personal-best", "keep"]),
     ("pendulum_average", ["--benchmark", "pendulum", "--personal-best", "average"]),
     ("pendulum_gradient", ["--benchmark", "pendulum", "--method", "gradient", "--iterations", "20000",
-                           "--retest-every", "20", "--stop-at", "3000"]),
+                           "--retest-every", "50", "--stop-at", "3000"]),
     ("mountain_car", ["--benchmark", "mountain_car"]),
     ("acrobot", ["--benchmark", "acrobot"]),
 ]

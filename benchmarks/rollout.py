@@ -5,8 +5,8 @@ episodes per call, on one core and on all cores (numba threads), prints
 steps/s of each kernel measured in this run:
 
 * ``scalar``: one episode at a time per thread (the kernel of every release
-  before the lane kernels; still the path of batches below 32 episodes and
-  of recorded rollouts), libm maths;
+  before the lane kernels; still the path of batches below 8 episodes (acrobot:
+  6 policies) and of recorded acrobot rollouts), libm maths;
 * ``lanes``: episodes side by side in structure-of-arrays lanes
   (:func:`mcsps_ros.rollout.gibbs_lanes`, :func:`mcsps_ros.rollout.acrobot_lanes`),
   with ``libm`` maths (the default: the same bits as ``scalar``) and with
@@ -15,8 +15,8 @@ steps/s of each kernel measured in this run:
 with the ratio to ``scalar`` measured in the same run, the ratio to the
 issue's targets (issue 10, one core, batch >= 256: pendulum and mountain car
 30 M/s, acrobot 12 M/s) and the peak resident memory of the process so far.
-Below 32 episodes per call the lanes are not used (``lanes`` then measures
-the default path, the scalar kernel). Every figure is measured in this
+Below those sizes the lanes are not used (``lanes`` then measures the
+default path, the scalar kernel). Every figure is measured in this
 run; there is no comparison with the authors' C++ code, which is not
 available here.
 

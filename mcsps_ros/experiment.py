@@ -34,6 +34,13 @@ trial ends. ``--lockstep 1`` runs every trial alone; the default gives every
 worker at least 2 groups (so the end of a run stays balanced and an
 interrupt loses little) of at most 64 trials.
 
+Looking ahead (``--ahead D``): each swarm asks for up to D particles of
+its sweep at once and keeps those whose move would have been the same one
+at a time (:meth:`mcsps_ros.swarm.ParticleSwarm.ask`); the history is the
+same for any D, the rounds hold up to D times more episodes. Default
+(:func:`default_ahead`): the whole sweep on the deterministic acrobot, up to
+4 particles on noisy problems when the round would be small.
+
 Trials run in worker processes (one numba thread each), or with
 ``--scheduler tcp://HOST:8786`` on the workers of a running Dask cluster
 (``pip install 'mcsps_ros[cluster]'`` on every machine; one task per lockstep

@@ -203,7 +203,7 @@ class ParticleSwarm:
             for i in particles:
                 l = self.local_best(i)
                 chain.append((i, l, self._best_version[l], self.positions[i].copy(), self.velocities[i].copy()))
-                self._move(i, self.rng.random(self.dimension), self.rng.random(self.dimension))
+                self._move(i, self.rng.random(self.dimension), self.rng.random(self.dimension), l)
             self._chain = (rng_state, chain) if particles.size > 1 else None
             rows = [self.positions[particles]]
             if self.reestimates:
@@ -294,8 +294,8 @@ class ParticleSwarm:
         informants = self.topology.informants[i]
         return int(informants[np.argmax(self.best_fitness[informants])])
 
-    def _move(self, i, r1, r2):
-        l = self.best_positions[self.local_best(i)]
+    def _move(self, i, r1, r2, local_best=None):
+        l = self.best_positions[self.local_best(i) if local_best is None else local_best]
         self.positions[i], self.velocities[i] = constricted_move(
             self.positions[i], self.velocities[i], self.best_positions[i], l, r1, r2, self.lower, self.upper,
             self.inertia, self.cognitive, self.social)
