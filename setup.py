@@ -45,9 +45,9 @@ setup(
             f"monitor = {PACKAGE}.nodes.monitor:main",
             f"fleet = {PACKAGE}.nodes.fleet:main",
             f"bridge = {PACKAGE}.nodes.bridge:main",
-            f"replay = {PACKAGE}.replay:main",
-            f"experiment = {PACKAGE}.experiment:main",
-            f"report = {PACKAGE}.report:main",
+            f"replay = {PACKAGE}.recording.replay:main",
+            f"experiment = {PACKAGE}.reproduction.experiment:main",
+            f"report = {PACKAGE}.reproduction.report:main",
         ],
     },
 )

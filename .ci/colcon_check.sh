@@ -84,7 +84,7 @@ YAML
         --params-file "$WORK/tiny.yaml" >"$WORK/optimizer.log" 2>&1 || status=$?
     [ "$status" -eq 0 ] || { tail -30 "$WORK/optimizer.log"; fail "installed optimizer exited $status"; }
     [ -s "$WORK/optimizer.mcap" ] || { tail -30 "$WORK/optimizer.log"; fail "the optimizer wrote no MCAP"; }
-    python -c "import sys; from mcsps_ros.recording import read_recording as r; m = r(sys.argv[1]).metadata
+    python -c "import sys; from mcsps_ros.recording.bag import read_recording as r; m = r(sys.argv[1]).metadata
 assert m['iterations'] == 2 and m['benchmark'] == 'pendulum', m" "$WORK/optimizer.mcap" \
         || fail "the optimizer's MCAP is not the tiny run's"
     timeout 120 "$LIB/replay" "$WORK/optimizer.mcap" --png "$WORK/optimizer.png" >/dev/null \

@@ -128,8 +128,8 @@ def check_rate(log):
 def check_replay(log):
     from sensor_msgs.msg import JointState
 
-    from mcsps_ros.problems import make_problem
-    from mcsps_ros.recording import read_recording, record_best_policy
+    from mcsps_ros.core.problems import make_problem
+    from mcsps_ros.recording.bag import read_recording, record_best_policy
 
     speed = 4.0
     # Three episodes of a random pendulum policy: it falls within seconds, so the replay is short.
@@ -140,7 +140,7 @@ def check_replay(log):
     times = np.concatenate([e.times_ns for e in read_recording(bag).episodes]) / 1e9
     ns = f"/replay_{uuid.uuid4().hex[:8]}"
     receiver = Receiver(f"{ns}/state", JointState)
-    child = start([sys.executable, "-m", "mcsps_ros.replay", bag, "--speed", str(speed), "--namespace", ns,
+    child = start([sys.executable, "-m", "mcsps_ros.recording.replay", bag, "--speed", str(speed), "--namespace", ns,
                    "--wait-for-subscribers", "20"], log)
     try:
         receiver.spin_until(lambda: child.poll() is not None and len(receiver.received) >= len(times), 600.0)

@@ -23,8 +23,8 @@ import os
 import sys
 import time
 
-from mcsps_ros import experiment, report
-from mcsps_ros.results import FILENAME, format_headline, headline, load_results
+from mcsps_ros.reproduction import experiment, report
+from mcsps_ros.reproduction.results import FILENAME, format_headline, headline, load_results
 
 # (run name, experiment arguments). Reduced sizes follow issue 4's suggestion; the
 # gradient gets a 20,000-trajectory budget (the swarm's 200 iterations use 10,025) and a re-test every
@@ -55,7 +55,7 @@ FULL = [
 
 def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None, maths="vector",
         pool=None):
-    """One experiment (on ``pool``, an ``experiment.worker_pool``, if given); returns the results path and its wall time in s."""
+    """One experiment (on ``pool``, an ``experiment.worker_pool``, if given); returns its results path, wall time (s)."""
     target = os.path.join(out_dir, name)
     if maths:
         argv = argv + ["--maths", maths]

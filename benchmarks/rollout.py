@@ -8,9 +8,9 @@ steps/s of each kernel measured in this run:
   before the lane kernels; still the path of batches below 8 episodes (acrobot:
   6 policies) and of recorded acrobot rollouts), libm maths;
 * ``lanes``: episodes side by side in structure-of-arrays lanes
-  (:func:`mcsps_ros.rollout.gibbs_lanes`, :func:`mcsps_ros.rollout.acrobot_lanes`),
+  (:func:`mcsps_ros.core.rollout.gibbs_lanes`, :func:`mcsps_ros.core.rollout.acrobot_lanes`),
   with ``libm`` maths (the default: the same bits as ``scalar``) and with
-  ``vector`` maths (:mod:`mcsps_ros.vmath`, SIMD);
+  ``vector`` maths (:mod:`mcsps_ros.core.vmath`, SIMD);
 
 with the ratio to ``scalar`` measured in the same run, the ratio to the
 issue's targets (issue 10, one core, batch >= 256: pendulum and mountain car
@@ -41,14 +41,14 @@ import resource
 import sys
 import time
 
-from mcsps_ros.cpu import wide_vector_environ
+from mcsps_ros.core.cpu import wide_vector_environ
 
 
 def _vector_width_parser():
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--vector-width", choices=("default", "512"), default="default",
                    help="default: numba's CPU settings (LLVM prefers 256-bit vectors on AVX-512 CPUs); 512: the "
-                        "setting experiment --maths vector gives its workers (mcsps_ros.cpu)")
+                        "setting experiment --maths vector gives its workers (mcsps_ros.core.cpu)")
     return p
 
 
@@ -59,9 +59,9 @@ if _vector_width_parser().parse_known_args()[0].vector_width == "512":
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mcsps_ros.problems import make_problem  # noqa: E402
-from mcsps_ros.rollout import acrobot_batch, gibbs_batch  # noqa: E402
-from mcsps_ros.search import MonteCarloSwarmPolicySearch  # noqa: E402
+from mcsps_ros.core.problems import make_problem  # noqa: E402
+from mcsps_ros.core.rollout import acrobot_batch, gibbs_batch  # noqa: E402
+from mcsps_ros.core.search import MonteCarloSwarmPolicySearch  # noqa: E402
 
 TARGET = {"pendulum": 30e6, "mountain_car": 30e6, "acrobot": 12e6}
 KERNELS = {name: ("scalar", "lanes", "lanes-vector") for name in ("pendulum", "mountain_car", "acrobot")}

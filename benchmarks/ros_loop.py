@@ -37,14 +37,14 @@ import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.rng import rollout_key
+from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes.common import pin_to_cpu
 from mcsps_ros.nodes.controller import ControllerNode
 from mcsps_ros.nodes.fleet import pair_commands
 from mcsps_ros.nodes.ros_evaluator import RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode
-from mcsps_ros.problems import make_problem
-from mcsps_ros.rng import rollout_key
-from mcsps_ros.search import MonteCarloSwarmPolicySearch
 
 
 def trained_policy(problem, seed=0, iterations=150):

@@ -28,8 +28,8 @@ from typing import Any, Optional
 
 import yaml
 
-from .problems import PROBLEMS, PROTOCOL
-from .swarm import PERSONAL_BEST_MODES, UPDATES
+from .core.problems import PROBLEMS, PROTOCOL
+from .core.swarm import PERSONAL_BEST_MODES, UPDATES
 
 TOPOLOGIES = ("von_neumann", "ring", "global")
 EVALUATORS = ("batch", "ros")

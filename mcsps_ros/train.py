@@ -3,7 +3,7 @@
 Defaults are the paper's pendulum protocol: 25 particles, 200 iterations,
 M = 1 trajectory per estimate, the best re-tested on 500 fresh trajectories.
 ``--checkpoint PATH`` saves the run as it goes and continues it when PATH
-exists (:mod:`mcsps_ros.checkpoint`).
+exists (:mod:`mcsps_ros.recording.checkpoint`).
 """
 
 import argparse
@@ -11,10 +11,10 @@ import os
 import signal
 import sys
 
-from . import checkpoint
-from .problems import PROBLEMS, PROTOCOL, make_problem
-from .search import MonteCarloSwarmPolicySearch
-from .swarm import PERSONAL_BEST_MODES, UPDATES
+from .core.problems import PROBLEMS, PROTOCOL, make_problem
+from .core.search import MonteCarloSwarmPolicySearch
+from .core.swarm import PERSONAL_BEST_MODES, UPDATES
+from .recording import checkpoint
 
 
 def at_least(low):

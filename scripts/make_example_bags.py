@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mcsps_ros.problems import PROBLEMS, make_problem
-from mcsps_ros.recording import read_recording, record_best_policy
-from mcsps_ros.rng import rollout_key
-from mcsps_ros.search import MonteCarloSwarmPolicySearch
+from mcsps_ros.core.problems import PROBLEMS, make_problem
+from mcsps_ros.core.rng import rollout_key
+from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
+from mcsps_ros.recording.bag import read_recording, record_best_policy
 
 MAX_BYTES = 1_000_000
 # Training per benchmark: enough for a good example policy, not the paper's full protocol.

@@ -111,8 +111,8 @@ def pumping_policy():
 @pytest.fixture(scope="session")
 def balancing_policy():
     """Pendulum parameters that balance for thousands of steps, from a short seeded search."""
-    from mcsps_ros.problems import make_problem
-    from mcsps_ros.search import MonteCarloSwarmPolicySearch
+    from mcsps_ros.core.problems import make_problem
+    from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 
     search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0, retest_trajectories=100)
     search.run(200, callback=lambda record: record.best_metric < 2990)

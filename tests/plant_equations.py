@@ -1,7 +1,7 @@
 """The plants and policies written out a second time, from ../shared/reference/benchmarks.md, for the tests.
 
 Plain float math (and numpy for the acrobot's 2x2 solve and its 256 basis
-functions), sharing no code with mcsps_ros.plants or mcsps_ros.policies: every
+functions), sharing no code with mcsps_ros.core.plants or mcsps_ros.core.policies: every
 constant is a literal from benchmarks.md, and where the package takes a
 shortcut (Cramer's rule, sin th cos th, separable exponentials) this takes the
 textbook route, so an error in either shows as a disagreement.
@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from mcsps_ros.rng import PURPOSE_ACTION, PURPOSE_INIT, PURPOSE_NOISE, uniform01
+from mcsps_ros.core.rng import PURPOSE_ACTION, PURPOSE_INIT, PURPOSE_NOISE, uniform01
 
 G = 9.8
 

@@ -11,8 +11,8 @@ import numba
 import numpy as np
 import pytest
 
-from mcsps_ros import plants, policies, problems
-from mcsps_ros.problems import make_problem
+from mcsps_ros.core import plants, policies, problems
+from mcsps_ros.core.problems import make_problem
 
 MATHS = ["libm", "vector"]
 GOAL_ROWS = [165, 336, 872]           # rows of uniform(-300, 300, (1000, 257)), seed 0, that reach the goal box

@@ -31,7 +31,7 @@ from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
 from mcsps_ros import topics
 from mcsps_ros.nodes.bridge import FORWARDED, INSTALL_HINT
 from mcsps_ros.nodes.common import CLOCK_QOS, PROGRESS_QOS, STREAM_QOS, UPDATE_QOS
-from mcsps_ros.recording import CHANNELS, DEFINITIONS
+from mcsps_ros.recording.bag import CHANNELS, DEFINITIONS
 from ros_helpers import Probe, output, start_node, stop, unique_namespace
 
 websockets_sync = pytest.importorskip("websockets.sync.client")

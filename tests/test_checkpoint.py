@@ -16,10 +16,11 @@ import time
 import numpy as np
 import pytest
 
-from mcsps_ros import checkpoint, train
-from mcsps_ros.problems import make_problem
-from mcsps_ros.recording import read_recording
-from mcsps_ros.search import RECORD_FIELDS, IterationRecord, MonteCarloSwarmPolicySearch
+from mcsps_ros import train
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import RECORD_FIELDS, IterationRecord, MonteCarloSwarmPolicySearch
+from mcsps_ros.recording import checkpoint
+from mcsps_ros.recording.bag import read_recording
 from ros_helpers import output, run_node_cmd, start_node, stop, unique_namespace
 
 COMPUTED = [f for f in RECORD_FIELDS if f != "seconds"]
@@ -274,7 +275,7 @@ def test_train_killed_at_random_points_ends_with_the_uninterrupted_history(tmp_p
 
 WRITER = """
 import sys
-from mcsps_ros import checkpoint
+from mcsps_ros.recording import checkpoint
 n = 0
 while True:
     doc = {"format": checkpoint.FORMAT, "version": checkpoint.VERSION, "iteration": n, "configuration": {},

@@ -20,8 +20,8 @@ import pytest
 from distributed import Client
 
 import mcsps_ros
-from mcsps_ros import experiment
-from mcsps_ros.results import FILENAME, load_results
+from mcsps_ros.reproduction import experiment
+from mcsps_ros.reproduction.results import FILENAME, load_results
 
 DASK = os.path.join(os.path.dirname(sys.executable), "dask")
 STARTUP = 180  # s: processes start slowly while both cores are busy
@@ -183,7 +183,7 @@ def test_a_lost_worker_costs_its_trial_a_rerun(cluster, slow_reference, tmp_path
         since = time.time()
         out = tmp_path / "out"
         run_log = tmp_path / "experiment.log"
-        run = start([sys.executable, "-m", "mcsps_ros.experiment", *SLOW, "--scheduler", cluster.address,
+        run = start([sys.executable, "-m", "mcsps_ros.reproduction.experiment", *SLOW, "--scheduler", cluster.address,
                      "--out", str(out)], run_log)
         try:
             def running_on_doomed():
@@ -211,7 +211,7 @@ def test_ctrl_c_on_a_cluster_keeps_finished_trials_and_resume_completes(cluster,
     path = out / FILENAME
     run_log = tmp_path / "experiment.log"
     argv = [*SLOW, "--scheduler", cluster.address, "--out", str(out)]
-    run = start([sys.executable, "-m", "mcsps_ros.experiment", *argv], run_log)
+    run = start([sys.executable, "-m", "mcsps_ros.reproduction.experiment", *argv], run_log)
     try:
         wait_for(lambda: path.exists() and sum('"kind":"trial"' in line for line in open(path)) >= 2,
                  RUN, "two finished trials", [(run, run_log)])

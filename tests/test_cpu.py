@@ -1,4 +1,4 @@
-"""512-bit vectors for the vector-maths kernels (mcsps_ros.cpu): the setting takes, and changes no result."""
+"""512-bit vectors for the vector-maths kernels (mcsps_ros.core.cpu): the setting takes, and changes no result."""
 
 import json
 import os
@@ -8,10 +8,10 @@ import sys
 import numpy as np
 import pytest
 
-from mcsps_ros import experiment
-from mcsps_ros.cpu import wide_vector_environ
-from mcsps_ros.problems import make_problem
-from mcsps_ros.results import load_results
+from mcsps_ros.core.cpu import wide_vector_environ
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.reproduction import experiment
+from mcsps_ros.reproduction.results import load_results
 
 # Rollouts through every vector lane kernel (unrecorded and recorded Gibbs lanes, the acrobot's lanes);
 # prints the code generator's features and the results.
@@ -19,7 +19,7 @@ ROLLOUTS = r"""
 import json, sys
 import numpy as np
 from numba.core.registry import cpu_target
-from mcsps_ros.problems import make_problem
+from mcsps_ros.core.problems import make_problem
 params = json.loads(sys.stdin.read())
 out = {"features": cpu_target.target_context.codegen()._tm_features}
 for name in ("pendulum", "acrobot"):

@@ -1,4 +1,4 @@
-"""The experiment runner and its results files (mcsps_ros.experiment, mcsps_ros.results)."""
+"""The experiment runner and its results files (mcsps_ros.reproduction.experiment, mcsps_ros.reproduction.results)."""
 
 import json
 import os
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import mcsps_ros
-from mcsps_ros import experiment
-from mcsps_ros.results import FILENAME, load_results
+from mcsps_ros.reproduction import experiment
+from mcsps_ros.reproduction.results import FILENAME, load_results
 
 
 def test_tiny_run_round_trips(tmp_path, capsys):
@@ -122,7 +122,7 @@ def test_torn_last_line_is_ignored(tmp_path):
 
 def test_ctrl_c_keeps_finished_trials(tmp_path):
     """SIGINT to the whole process group (as a terminal's Ctrl-C) mid-run: valid file, finished trials kept."""
-    cmd = [sys.executable, "-m", "mcsps_ros.experiment", "--benchmark", "pendulum", "--trials", "60",
+    cmd = [sys.executable, "-m", "mcsps_ros.reproduction.experiment", "--benchmark", "pendulum", "--trials", "60",
            "--iterations", "40", "--retest", "50", "--workers", "2", "--out", str(tmp_path)]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     path = tmp_path / FILENAME

@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from mcsps_ros.problems import make_problem
-from mcsps_ros.recording import read_recording
-from mcsps_ros.search import MonteCarloSwarmPolicySearch
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
+from mcsps_ros.recording.bag import read_recording
 from ros_helpers import output, start_node, stop, unique_namespace
 
 RUN = {"seed": 7, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1, "evaluator": "ros",

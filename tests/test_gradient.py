@@ -1,11 +1,11 @@
-"""The likelihood-ratio policy gradient (mcsps_ros.gradient): estimator pieces, budget, improvement."""
+"""The likelihood-ratio policy gradient (mcsps_ros.core.gradient): estimator pieces, budget, improvement."""
 
 import numpy as np
 import pytest
 
-from mcsps_ros.gradient import PolicyGradient, gibbs_weighted_score, gpomdp_weights, leave_one_out_baseline, rewards_to_go
-from mcsps_ros.policies import gibbs_probabilities, gibbs_rbf_features
-from mcsps_ros.problems import make_problem
+from mcsps_ros.core.gradient import PolicyGradient, gibbs_weighted_score, gpomdp_weights, leave_one_out_baseline, rewards_to_go
+from mcsps_ros.core.policies import gibbs_probabilities, gibbs_rbf_features
+from mcsps_ros.core.problems import make_problem
 
 
 def _log_likelihood(problem, theta, states, actions):

@@ -18,9 +18,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String, UInt64MultiArray
 
 from mcsps_ros import topics
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes.common import PROGRESS_QOS, STREAM_QOS
-from mcsps_ros.problems import make_problem
-from mcsps_ros.search import MonteCarloSwarmPolicySearch
 from ros_helpers import Probe, output, start_node, stop, unique_namespace
 
 TIMEOUT = 60.0

@@ -9,8 +9,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String, UInt64MultiArray
 
 from mcsps_ros import topics
+from mcsps_ros.core.plants import PLANTS
 from mcsps_ros.nodes import cdr, inbound
-from mcsps_ros.plants import PLANTS
 
 
 def joint_state(frame_id="", positions=(), velocities=(), efforts=(), names=()):

@@ -68,7 +68,7 @@ def executable(argv):
     """``argv`` with its executable resolved as ``ros2 run`` would (here: the same module run by this Python)."""
     modules = {"simulator": "mcsps_ros.nodes.simulator", "controller": "mcsps_ros.nodes.controller",
                "optimizer": "mcsps_ros.nodes.optimizer", "monitor": "mcsps_ros.nodes.monitor",
-               "replay": "mcsps_ros.replay"}
+               "replay": "mcsps_ros.recording.replay"}
     return [sys.executable, "-m", modules[argv[0]]] + argv[1:]
 
 

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from mcsps_ros import experiment
-from mcsps_ros.gradient import PolicyGradient
-from mcsps_ros.lockstep import run_lockstep, serve_together
-from mcsps_ros.problems import LANE_MIN_EPISODES, make_problem
-from mcsps_ros.results import FILENAME
-from mcsps_ros.search import MonteCarloEvaluator, MonteCarloSwarmPolicySearch, RolloutRequest, drive, serve
+from mcsps_ros.core.gradient import PolicyGradient
+from mcsps_ros.core.lockstep import run_lockstep, serve_together
+from mcsps_ros.core.problems import LANE_MIN_EPISODES, make_problem
+from mcsps_ros.core.search import MonteCarloEvaluator, MonteCarloSwarmPolicySearch, RolloutRequest, drive, serve
+from mcsps_ros.reproduction import experiment
+from mcsps_ros.reproduction.results import FILENAME
 
 KEYS = np.array([3, 2**62 + 5, 7, 2**63 - 1], dtype=np.uint64)
 
@@ -211,7 +211,7 @@ def test_the_default_look_ahead():
 @pytest.mark.parametrize("name", ["pendulum", "mountain_car"])
 def test_recorded_lane_batches_are_the_scalar_kernels_recordings(name, maths, monkeypatch):
     """Recorded batches of >= 32 episodes (a lockstep round of gradient batches) run in the lane kernel."""
-    from mcsps_ros import problems
+    from mcsps_ros.core import problems
 
     problem = make_problem(name, maths=maths)
     params = random_params(KEYS.size, seed=7)

@@ -12,13 +12,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 
 from mcsps_ros import topics
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes import inbound
+from mcsps_ros.nodes.common import LATCHED_QOS
 from mcsps_ros.nodes.controller import ControllerNode
 from mcsps_ros.nodes.ros_evaluator import RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode
-from mcsps_ros.problems import make_problem
-from mcsps_ros.search import MonteCarloSwarmPolicySearch
-from mcsps_ros.nodes.common import LATCHED_QOS
 from ros_helpers import STREAM_QOS, Probe, output, start_node, stop, unique_namespace
 
 TIMEOUT = 30.0
@@ -134,7 +134,7 @@ def test_a_realtime_pair_of_two_benchmarks_says_so(tmp_path):
 
 
 def test_simulator_records_what_it_publishes_and_closes_on_sigterm(ros, tmp_path):
-    from mcsps_ros.recording import read_recording
+    from mcsps_ros.recording.bag import read_recording
 
     ns = unique_namespace()
     problem = make_problem("pendulum")

@@ -10,7 +10,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from mcsps_ros import topics
-from mcsps_ros.problems import make_problem
+from mcsps_ros.core.problems import make_problem
 from ros_helpers import Probe, call_service, output, run_node_cmd, spin_until, start_node, stop, unique_namespace
 
 TIMEOUT = 20.0

@@ -9,9 +9,9 @@ from rcl_interfaces.srv import GetParameters
 from std_msgs.msg import Float64, Float64MultiArray
 
 from mcsps_ros import topics
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes.common import LATCHED_QOS
-from mcsps_ros.problems import make_problem
-from mcsps_ros.search import MonteCarloSwarmPolicySearch
 from ros_helpers import Probe, call_service, output, run_node_cmd, start_node, stop, unique_namespace
 
 TINY = {"seed": 3, "iterations": 3, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1}

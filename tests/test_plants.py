@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import plant_equations as eq
-from mcsps_ros import plants
-from mcsps_ros.rng import PURPOSE_INIT, PURPOSE_NOISE, uniform01
-from mcsps_ros.plants import (acrobot_in_goal, acrobot_step, mountain_car_step, pendulum_force, pendulum_step)
+from mcsps_ros.core import plants
+from mcsps_ros.core.rng import PURPOSE_INIT, PURPOSE_NOISE, uniform01
+from mcsps_ros.core.plants import (acrobot_in_goal, acrobot_step, mountain_car_step, pendulum_force, pendulum_step)
 
 # Each compiled step and its plain-Python original must agree: both are "the" definition.
 STEP_FUNCTIONS = [pendulum_step, mountain_car_step, acrobot_step]

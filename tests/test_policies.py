@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from mcsps_ros.policies import (AcrobotRBFLQRPolicy, GibbsRBFPolicy, acrobot_linearisation, check_parameters,
+from mcsps_ros.core.policies import (AcrobotRBFLQRPolicy, GibbsRBFPolicy, acrobot_linearisation, check_parameters,
                                 gibbs_probabilities, gibbs_rbf_features, lqrd_gain)
 
 PUBLISHED_K = np.array([-240.7946, -59.8844, -88.3753, -25.8847])

@@ -15,8 +15,8 @@ import pytest
 
 from mcsps_ros import __version__
 from mcsps_ros import topics as topics_module
-from mcsps_ros.problems import make_problem
-from mcsps_ros.recording import (DEFINITIONS, FORMAT, McapRecorder, RecordingError, read_recording,
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.recording.bag import (DEFINITIONS, FORMAT, McapRecorder, RecordingError, read_recording,
                                  record_best_policy)
 
 KEY = 12345
@@ -230,7 +230,7 @@ CHILD = textwrap.dedent("""
     import signal
     import sys
     import numpy as np
-    from mcsps_ros.recording import McapRecorder, install_signal_close
+    from mcsps_ros.recording.bag import McapRecorder, install_signal_close
     path, mode = sys.argv[1], sys.argv[2]
     if mode == "chain":   # a handler of the program's own, which must still run after the file is closed
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(99))
@@ -286,7 +286,7 @@ def test_recorder_stopped_by_a_signal_leaves_a_whole_file(tmp_path, signum, mode
 
 def test_an_interrupted_best_policy_write_leaves_no_file(tmp_path):
     """``stop`` turning true mid-write, or an exception (Ctrl-C in a script), never leaves a file behind."""
-    from mcsps_ros.recording import RecordingInterrupted
+    from mcsps_ros.recording.bag import RecordingInterrupted
 
     problem = make_problem("mountain_car")
     params = params_for(problem)

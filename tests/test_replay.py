@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mcsps_ros.problems import make_problem
-from mcsps_ros.recording import CHANNELS, DEFINITIONS, FORMAT, read_recording, record_best_policy
-from mcsps_ros.replay import PUBLISHABLE, png_size
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.recording.bag import CHANNELS, DEFINITIONS, FORMAT, read_recording, record_best_policy
+from mcsps_ros.recording.replay import PUBLISHABLE, png_size
 
 SPEED = 4.0
 
@@ -24,7 +24,7 @@ SPEED = 4.0
 def replay_command(*args):
     """The installed ``replay`` entry point next to this interpreter, else ``python -m``."""
     script = Path(sys.executable).parent / "replay"
-    return ([str(script)] if script.exists() else [sys.executable, "-m", "mcsps_ros.replay"]) + list(args)
+    return ([str(script)] if script.exists() else [sys.executable, "-m", "mcsps_ros.recording.replay"]) + list(args)
 
 
 @pytest.fixture(scope="module")
@@ -366,9 +366,9 @@ def test_the_plot_shows_the_acrobots_angles_without_wrap_jumps(tmp_path):
     # the state jump by 2 pi. The plot draws the angle, not the jumps, and matches the states otherwise.
     import matplotlib.pyplot as plt
 
-    from mcsps_ros.problems import make_problem
-    from mcsps_ros.recording import read_recording, record_best_policy
-    from mcsps_ros.replay import draw
+    from mcsps_ros.core.problems import make_problem
+    from mcsps_ros.recording.bag import read_recording, record_best_policy
+    from mcsps_ros.recording.replay import draw
 
     problem = make_problem("acrobot")
     path = tmp_path / "swing.mcap"

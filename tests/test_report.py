@@ -1,4 +1,4 @@
-"""Figures and tables from results files (mcsps_ros.report)."""
+"""Figures and tables from results files (mcsps_ros.reproduction.report)."""
 
 import json
 
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import plant_equations as eq
-from mcsps_ros import experiment, report
-from mcsps_ros.problems import make_problem
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.reproduction import experiment, report
 
 
 def _run(tmp_path, name, argv):
@@ -40,7 +40,7 @@ EXPECTED = {"fig1.png": "curve", "fig1_keep.png": "curve", "fig1_gradient.png": 
 
 
 def trials(run):
-    """The trials of a run's results file, read here as plain JSON (not through mcsps_ros.results)."""
+    """The trials of a run's results file, read here as plain JSON (not through mcsps_ros.reproduction.results)."""
     with open(run / "results.jsonl") as f:
         rows = [json.loads(line) for line in f]
     return [r for r in rows if r["kind"] == "trial"]

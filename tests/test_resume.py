@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from mcsps_ros import experiment
-from mcsps_ros.results import FILENAME, load_results
+from mcsps_ros.reproduction import experiment
+from mcsps_ros.reproduction.results import FILENAME, load_results
 
 # About 1 s per trial on an idle core: a SIGKILL after two trials lands mid-way.
 SLOW = ["--trials", "8", "--iterations", "40", "--retest", "100", "--seed", "7"]
@@ -57,7 +57,7 @@ def reference(tmp_path_factory):
 def test_resume_after_sigkill_gives_the_uninterrupted_trials(tmp_path, reference):
     out = tmp_path / "out"
     path = out / FILENAME
-    cmd = [sys.executable, "-m", "mcsps_ros.experiment", *SLOW, "--workers", "2", "--quiet", "--out", str(out)]
+    cmd = [sys.executable, "-m", "mcsps_ros.reproduction.experiment", *SLOW, "--workers", "2", "--quiet", "--out", str(out)]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
     try:

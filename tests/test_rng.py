@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from mcsps_ros.rng import rollout_key, stream_base, stream_uniform, uniform01
+from mcsps_ros.core.rng import rollout_key, stream_base, stream_uniform, uniform01
 
 
 def test_compiled_and_python_agree_bit_for_bit():

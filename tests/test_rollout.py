@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import plant_equations as eq
-from mcsps_ros.problems import make_problem
-from mcsps_ros.rng import uniform01
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.rng import uniform01
 
 KEY = 0x5EED_1234_ABCD
 

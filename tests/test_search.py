@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mcsps_ros.problems import make_problem
-from mcsps_ros.search import MonteCarloEvaluator, MonteCarloSwarmPolicySearch
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import MonteCarloEvaluator, MonteCarloSwarmPolicySearch
 
 
 def test_seeded_pendulum_run_balances_for_3000_steps():

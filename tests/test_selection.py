@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from mcsps_ros import experiment, train
-from mcsps_ros.problems import make_problem
-from mcsps_ros.results import headline, load_results
-from mcsps_ros.search import SELECTION_CANDIDATES, MonteCarloSwarmPolicySearch
+from mcsps_ros import train
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import SELECTION_CANDIDATES, MonteCarloSwarmPolicySearch
+from mcsps_ros.reproduction import experiment
+from mcsps_ros.reproduction.results import headline, load_results
 
 
 def tied_search(balancing_policy, retest=40):
@@ -189,7 +190,7 @@ def test_experiment_refuses_selection_for_the_gradient():
 def test_optimizer_node_logs_and_records_the_selected_policy(tmp_path):
     from ros_helpers import run_node_cmd, unique_namespace
 
-    from mcsps_ros.recording import read_recording
+    from mcsps_ros.recording.bag import read_recording
 
     bag = tmp_path / "sel.mcap"
     tiny = ["-p", "seed:=3", "-p", "iterations:=3", "-p", "swarm.size:=4", "-p", "retest_trajectories:=5",
@@ -210,7 +211,7 @@ def test_optimizer_node_logs_and_records_the_selected_policy(tmp_path):
 
 
 def test_report_summary_shows_the_selection_as_an_extra_row(tmp_path):
-    from mcsps_ros import report
+    from mcsps_ros.reproduction import report
 
     common = ["--benchmark", "pendulum", "--trials", "2", "--iterations", "3", "--retest", "10", "--workers", "1",
               "--quiet"]

@@ -21,7 +21,7 @@ import pytest
 from sensor_msgs.msg import JointState
 
 from mcsps_ros import topics
-from mcsps_ros.recording import read_recording
+from mcsps_ros.recording.bag import read_recording
 from ros_helpers import Probe, node_command, unique_namespace
 
 DEADLINE = 60.0  # for any single event; only reached if something hangs

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from mcsps_ros.problems import make_problem
-from mcsps_ros.search import MonteCarloEvaluator
-from mcsps_ros.swarm import (ACCELERATION, INERTIA, GlobalBestTopology, ParticleSwarm, RingTopology,
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import MonteCarloEvaluator
+from mcsps_ros.core.swarm import (ACCELERATION, INERTIA, GlobalBestTopology, ParticleSwarm, RingTopology,
                              VonNeumannTopology, constricted_move)
 
 # Informants of each particle of the 5 x 5 torus, k = 5 r + c: itself, north, south, west, east.
@@ -253,7 +253,7 @@ def test_asking_ahead_keeps_what_the_one_at_a_time_swarm_refuses():
 @pytest.mark.parametrize("name, mode", [("pendulum", "reestimate"), ("pendulum", "average"), ("pendulum", "keep"),
                                         ("mountain_car", "reestimate"), ("acrobot", "reestimate")])
 def test_a_search_asking_ahead_has_the_one_at_a_time_history(name, mode):
-    from mcsps_ros.search import MonteCarloSwarmPolicySearch
+    from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 
     problem = make_problem(name)
     iterations = {"pendulum": 12, "mountain_car": 2, "acrobot": 3}[name]

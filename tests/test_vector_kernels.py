@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from numba import njit
 
-from mcsps_ros import problems
-from mcsps_ros.plants import mountain_car_step, pendulum_step
-from mcsps_ros.policies import gibbs_rbf_action
-from mcsps_ros.problems import make_problem
-from mcsps_ros.search import MonteCarloSwarmPolicySearch
-from mcsps_ros.vmath import vcos, vexp, vsin, vtanh
+from mcsps_ros.core import problems
+from mcsps_ros.core.plants import mountain_car_step, pendulum_step
+from mcsps_ros.core.policies import gibbs_rbf_action
+from mcsps_ros.core.problems import make_problem
+from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
+from mcsps_ros.core.vmath import vcos, vexp, vsin, vtanh
 
 KEY = 0x5EED_1234_ABCD
 GIBBS = ["pendulum", "mountain_car"]
@@ -205,8 +205,8 @@ def test_unknown_maths():
 
 
 def test_experiment_runs_with_vector_maths(tmp_path):
-    from mcsps_ros import experiment
-    from mcsps_ros.results import load_results
+    from mcsps_ros.reproduction import experiment
+    from mcsps_ros.reproduction.results import load_results
 
     argv = ["--benchmark", "mountain_car", "--trials", "1", "--iterations", "2", "--trajectories", "2", "--retest",
             "40", "--seed", "4", "--workers", "1", "--quiet"]

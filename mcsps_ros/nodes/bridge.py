@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from .. import config, topics
-from ..recording import DEFINITIONS
+from ..recording.bag import DEFINITIONS
 from .common import CLOCK_QOS, LATCHED_QOS, STREAM_QOS, UPDATE_QOS, run_node
 
 INSTALL_HINT = "pip install 'mcsps_ros[foxglove]'"

@@ -25,7 +25,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from .. import config, topics
-from ..problems import make_problem
+from ..core.problems import make_problem
 from . import cdr, inbound
 from .common import STREAM_QOS, declare_parameters, run_node
 

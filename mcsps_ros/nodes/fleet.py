@@ -20,7 +20,7 @@ import subprocess
 import sys
 import time
 
-from ..problems import PROBLEMS
+from ..core.problems import PROBLEMS
 
 NODES = ("simulator", "controller")
 

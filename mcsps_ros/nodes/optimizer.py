@@ -29,9 +29,10 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from .. import checkpoint, config, topics
-from ..problems import make_problem
-from ..search import MonteCarloSwarmPolicySearch
+from .. import config, topics
+from ..core.problems import make_problem
+from ..core.search import MonteCarloSwarmPolicySearch
+from ..recording import checkpoint
 from . import signals
 from .common import LATCHED_QOS, PROGRESS_QOS, UPDATE_QOS, declare_parameters, policy_request, resolve, run_node
 from .ros_evaluator import RosEvaluationError, RosRollouts, make_ros_evaluator
@@ -212,7 +213,7 @@ class OptimizerNode(Node):
         if path is None:
             return 0
         try:
-            from ..recording import RecordingInterrupted, record_best_policy
+            from ..recording.bag import RecordingInterrupted, record_best_policy
         except ImportError as exc:
             self.get_logger().error(f"cannot write {path}: recording is not available ({exc})")
             return 1
@@ -245,7 +246,7 @@ class OptimizerNode(Node):
 
     # -- checkpoints (issue 11, section 3) --------------------------------------------------------------
     def open_checkpoint(self):
-        """The :class:`~mcsps_ros.checkpoint.Checkpointer` of ``checkpoint_path`` (``None``: not asked for).
+        """The :class:`~mcsps_ros.recording.checkpoint.Checkpointer` of ``checkpoint_path`` (``None``: not asked for).
 
         If the file exists, its run is restored into the search first; a checkpoint of another
         configuration, or an unreadable one, is a configuration error (exit 2) naming the fields.

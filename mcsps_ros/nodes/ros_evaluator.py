@@ -7,7 +7,7 @@ simulator's ``reset`` topic, lets the pair run in lockstep and takes the
 episode's step count and return from the simulator's ``end`` event.
 Everything else (fitness, metric, parameter checks) is the core problem's,
 and :func:`make_ros_evaluator` wraps it in the core's
-:class:`~mcsps_ros.search.MonteCarloEvaluator`, so episodes are numbered,
+:class:`~mcsps_ros.core.search.MonteCarloEvaluator`, so episodes are numbered,
 keyed and counted exactly as in the batch evaluator: the same run gives the
 same estimates through either.
 
@@ -28,8 +28,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String, UInt64MultiArray
 
 from .. import topics
-from ..problems import Rollouts
-from ..search import MonteCarloEvaluator
+from ..core.problems import Rollouts
+from ..core.search import MonteCarloEvaluator
 from . import cdr, inbound
 from .common import STREAM_QOS, policy_request, spin_until
 

@@ -31,7 +31,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
 
 from .. import topics
-from ..problems import make_problem
+from ..core.problems import make_problem
 from . import cdr, inbound
 from .common import CLOCK_QOS, LATCHED_QOS, STREAM_QOS, declare_parameters, run_node
 
@@ -173,7 +173,7 @@ class SimulatorNode(Node):
         if not path:
             return None
         try:
-            from ..recording import McapRecorder
+            from ..recording.bag import McapRecorder
         except ImportError as exc:
             self.get_logger().error(f"cannot record to {path}: {exc}")
             return None

@@ -40,9 +40,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .plants import PLANTS
-from .topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, COMMAND_JOINT, DEFAULT_NAMESPACE, EPISODE, JOINTS,
+from .. import __version__
+from ..core.plants import PLANTS
+from ..topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, COMMAND_JOINT, DEFAULT_NAMESPACE, EPISODE, JOINTS,
                      POLICY_PARAMETER, REWARD, STATE,
                      joints_to_state, state_tag, state_to_joints)
 
@@ -283,7 +283,7 @@ class McapRecorder:
 
     def write_episode(self, start_ns, dt, episode, key, states, commands, applied, rewards, total=None,
                       terminated=False, **extra):
-        """Write a whole episode (arrays as in :class:`~mcsps_ros.problems.Rollouts`, ``T = len(rewards)``)
+        """Write a whole episode (arrays as in :class:`~mcsps_ros.core.problems.Rollouts`, ``T = len(rewards)``)
         framed by its events, from ``start_ns`` with step ``dt`` (s). Returns the start time of the next one.
 
         The events carry the fields the simulator's live ones do (``mode`` is ``"batch"``: the compiled

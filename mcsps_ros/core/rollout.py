@@ -9,7 +9,7 @@ it runs in or the thread that runs it.
 
 An episode returns its total reward and its number of steps (the terminal
 step included); fitness and metrics are derived from those in
-:mod:`mcsps_ros.problems`. Recording (states, commands, applied force
+:mod:`mcsps_ros.core.problems`. Recording (states, commands, applied force
 or torque, rewards per step) is optional and costs memory of
 ``episodes x (max_steps + 1) x state_dim`` floats.
 """
@@ -84,7 +84,7 @@ def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, recor
                     rewards, scratch, vector=False):
     """One acrobot episode from (3pi/2, 0, 0, 0); deterministic. Returns ``(total_reward, steps)``.
 
-    ``vector``: sin, cos, exp and tanh from :mod:`mcsps_ros.vmath` in the policy and the step.
+    ``vector``: sin, cos, exp and tanh from :mod:`mcsps_ros.core.vmath` in the policy and the step.
     """
     literally(vector)  # one compilation per maths: the libm code has no maths branch left in its loops
     th1, th2, dth1, dth2 = ACRO_INITIAL_STATE
@@ -119,7 +119,7 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     """Episodes ``episodes[p, m]`` of policy ``params[p]`` under rollout key ``keys[p]``, in parallel.
 
     Fills ``totals`` and ``steps``. A key per row lets one call serve
-    requests of several runs (trials in lockstep, :mod:`mcsps_ros.lockstep`).
+    requests of several runs (trials in lockstep, :mod:`mcsps_ros.core.lockstep`).
 
     Start states are drawn from the counters unless ``starts`` has one row
     per episode (row p * M + m). With ``record``, episode p * M + m is
@@ -176,7 +176,7 @@ LANE_BLOCK = 8
 @njit(cache=True, error_model="numpy", inline="always")
 def _lane_action(q, s0, s1, low0, low1, span0, span1, c00, c01, c02, c10, c11, c12, inv_two_sigma_sq,
                  u, vector):
-    """:func:`~mcsps_ros.policies.gibbs_rbf_action` for the 3 x 3 grid, without its loops and scratch array.
+    """:func:`~mcsps_ros.core.policies.gibbs_rbf_action` for the 3 x 3 grid, without its loops and scratch array.
 
     ``q`` holds the 30 parameters as a tuple (an array argument would cost reference counting inside
     the lane loop, which stops LLVM vectorising it). The same scalar functions in the same order
@@ -461,7 +461,7 @@ ACRO_INTERLEAVE = 4
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _exp(x, vector):
-    """e**x from libm or :func:`~mcsps_ros.vmath.vexp`, as :func:`~mcsps_ros.policies.acrobot_angle_factor` takes it."""
+    """e**x from libm or :func:`~mcsps_ros.core.vmath.vexp`, as :func:`~mcsps_ros.core.policies.acrobot_angle_factor` takes it."""
     return vexp(x) if vector else math.exp(x)
 
 
@@ -481,8 +481,8 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
     """Acrobot episodes of policies ``first..last-1``, ``ACRO_LANES`` at a time, side by side in lanes.
 
     The same IEEE operations in the same order as :func:`acrobot_episode`
-    (:func:`~mcsps_ros.policies.acrobot_torque` then
-    :func:`~mcsps_ros.plants.acrobot_step`, whose scalar ``@njit`` pieces are
+    (:func:`~mcsps_ros.core.policies.acrobot_torque` then
+    :func:`~mcsps_ros.core.plants.acrobot_step`, whose scalar ``@njit`` pieces are
     inlined here), written as loops whose innermost loop runs over the lanes
     so that LLVM vectorises them: per-axis RBF factors (``f1..f4``, axis by
     axis), then ``acc`` from the bias over the grid in the scalar order

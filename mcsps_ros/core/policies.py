@@ -50,7 +50,7 @@ def _positive(value, name):
 # --------------------------------------------------------------------------
 @njit(cache=True, error_model="numpy", inline="always")
 def rbf_factor(x, centre, inv_two_sigma_sq, vector=False):
-    """exp(-(x - centre)^2 / (2 sigma^2)): one axis of a Gaussian RBF (``vector``: :func:`~mcsps_ros.vmath.vexp`)."""
+    """exp(-(x - centre)^2 / (2 sigma^2)): one axis of a Gaussian RBF (``vector``: :func:`~mcsps_ros.core.vmath.vexp`)."""
     d = x - centre
     a = -d * d * inv_two_sigma_sq
     return vexp(a) if vector else math.exp(a)
@@ -147,7 +147,7 @@ def gibbs_rbf_action(params, s0, s1, centres0, centres1, inv_two_sigma_sq, low, 
 
     With u in [0, 1): a = -1 if u <= P0, 0 if u <= P0 + P1, else +1, with P
     from the features of :func:`gibbs_rbf_features` (see :func:`gibbs_choice`).
-    ``scratch`` holds n0 n1 + n1 floats. ``vector``: exp from :mod:`mcsps_ros.vmath`.
+    ``scratch`` holds n0 n1 + n1 floats. ``vector``: exp from :mod:`mcsps_ros.core.vmath`.
     """
     gibbs_rbf_features(s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, scratch, vector)
     e0, e1, e2 = gibbs_weights(params, scratch, centres0.shape[0] * centres1.shape[0], vector)
@@ -178,7 +178,7 @@ class GibbsRBFPolicy:
         self.n_parameters = self.n_actions * (1 + self.centres[0].size * self.centres[1].size)
         self.n_features = self.centres[0].size * self.centres[1].size
         self._scratch = np.empty(self.n_features + self.centres[1].size)
-        self.vector = bool(vector)  # exp from mcsps_ros.vmath (the kernels' "vector" maths)
+        self.vector = bool(vector)  # exp from mcsps_ros.core.vmath (the kernels' "vector" maths)
 
     @classmethod
     def for_pendulum(cls, centres=((-math.pi / 4, 0.0, math.pi / 4), (-1.0, 0.0, 1.0)), sigma=1.0,
@@ -205,7 +205,7 @@ class GibbsRBFPolicy:
 # --------------------------------------------------------------------------
 @njit(cache=True, error_model="numpy", inline="always")
 def acrobot_angle_exponent(th, centre, inv_two_s_sq, vector=False):
-    """-sin^2(th - centre) / (2 s^2) (``th`` in rad; ``vector``: sin from :mod:`mcsps_ros.vmath`)."""
+    """-sin^2(th - centre) / (2 s^2) (``th`` in rad; ``vector``: sin from :mod:`mcsps_ros.core.vmath`)."""
     s = vsin(th - centre) if vector else math.sin(th - centre)
     return -s * s * inv_two_s_sq
 
@@ -214,7 +214,7 @@ def acrobot_angle_exponent(th, centre, inv_two_s_sq, vector=False):
 def acrobot_angle_factor(th, centre, inv_two_s_sq, vector=False):
     """exp(-sin^2(th - centre) / (2 s^2)): one angle axis of the acrobot's RBFs (``th`` in rad).
 
-    ``vector``: sin and exp from :mod:`mcsps_ros.vmath`.
+    ``vector``: sin and exp from :mod:`mcsps_ros.core.vmath`.
     """
     a = acrobot_angle_exponent(th, centre, inv_two_s_sq, vector)
     return vexp(a) if vector else math.exp(a)
@@ -229,7 +229,7 @@ def acrobot_lqr_torque(th1, th2, dth1, dth2, g0, g1, g2, g3):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def acrobot_squash(acc, vector=False):
-    """2 tanh(acc) in N m: the swing-up torque from the RBF sum (``vector``: :func:`~mcsps_ros.vmath.vtanh`)."""
+    """2 tanh(acc) in N m: the swing-up torque from the RBF sum (``vector``: :func:`~mcsps_ros.core.vmath.vtanh`)."""
     return ACRO_MAX_TORQUE * (vtanh(acc) if vector else math.tanh(acc))
 
 
@@ -243,9 +243,9 @@ def acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, g
     over the grid m1 x m2 x m3 x m4 (m1 outer), as a product of per-axis
     exponentials. ``inv_two_s_sq[k]`` is 1 / (2 s_k^2); ``scratch`` holds
     len(m2) + len(m3) + len(m4) floats. ``vector``: sin, exp and tanh from
-    :mod:`mcsps_ros.vmath`. The sums run in this order (``inner`` over the
+    :mod:`mcsps_ros.core.vmath`. The sums run in this order (``inner`` over the
     last axis from 0.0, then ``acc``): the lane kernel
-    (:func:`mcsps_ros.rollout.acrobot_lanes`) repeats it operation for operation.
+    (:func:`mcsps_ros.core.rollout.acrobot_lanes`) repeats it operation for operation.
     """
     if acrobot_in_goal(th1, th2, dth1, dth2):
         return acrobot_lqr_torque(th1, th2, dth1, dth2, gain[0], gain[1], gain[2], gain[3])
@@ -330,7 +330,7 @@ class AcrobotRBFLQRPolicy:
     (centres up to 5pi/4, velocity widths 4.5) is available through the
     arguments. The LQR gain is computed with :func:`lqrd_gain` (Q = I, R = 1,
     dt = 0.01 s) unless ``gain`` is given. ``vector``: sin, exp and tanh from
-    :mod:`mcsps_ros.vmath` (``maths="vector"``; the lane kernels' SIMD maths).
+    :mod:`mcsps_ros.core.vmath` (``maths="vector"``; the lane kernels' SIMD maths).
     """
 
     def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0), gain=None,
@@ -353,7 +353,7 @@ class AcrobotRBFLQRPolicy:
         self.gain = check_parameters(np.ravel(gain), 4, "LQR gain")
         self.n_parameters = 1 + int(np.prod([c.size for c in self.centres]))
         self._scratch = np.empty(sum(c.size for c in self.centres[1:]))
-        self.vector = bool(vector)  # sin/exp/tanh from mcsps_ros.vmath (the kernels' "vector" maths)
+        self.vector = bool(vector)  # sin/exp/tanh from mcsps_ros.core.vmath (the kernels' "vector" maths)
 
     def torque(self, params, state):
         """Torque in N m for the 4-component ``state``."""

@@ -1,7 +1,7 @@
 """The paper's three plants, one definition of each dynamics.
 
 Each plant is a set of scalar ``@njit`` functions (the single definition of
-its physics, compiled into the batch kernels of :mod:`mcsps_ros.rollout` and
+its physics, compiled into the batch kernels of :mod:`mcsps_ros.core.rollout` and
 callable from plain Python through ``.py_func`` as the reference in tests)
 and a small class that documents the task Gymnasium-style and offers a
 per-step interface for the ROS simulator node.
@@ -55,7 +55,7 @@ def pendulum_step(theta, theta_dot, force, vector=False):
                  / (4 l / 3 - alpha m l cos^2 th)        (paper, section 3.1)
     Both updates use the old state. Returns ``(theta, theta_dot, reward, done)``:
     reward -1 and done once |theta| >= pi/2, else 0. ``vector``: sin and cos
-    from :mod:`mcsps_ros.vmath` instead of libm (the kernels' ``vector`` maths).
+    from :mod:`mcsps_ros.core.vmath` instead of libm (the kernels' ``vector`` maths).
     """
     ml = PENDULUM_POLE_MASS * PENDULUM_POLE_LENGTH
     cos_th = vcos(theta) if vector else math.cos(theta)
@@ -103,7 +103,7 @@ def mountain_car_step(x, x_dot, action, vector=False):
     x' = x + x_dot'; at the left wall x' = -1.2, x_dot' = 0; at x' >= 0.5 the
     car is parked at the goal (x' = 0.5, x_dot' = 0), reward 0 and done;
     otherwise reward -1. Returns ``(x, x_dot, reward, done)``. ``vector``: cos
-    from :mod:`mcsps_ros.vmath`.
+    from :mod:`mcsps_ros.core.vmath`.
     """
     v = x_dot + CAR_THRUST * action - CAR_HILL * (vcos(3.0 * x) if vector else math.cos(3.0 * x))
     v = min(max(v, -CAR_V_MAX), CAR_V_MAX)
@@ -163,7 +163,7 @@ def acrobot_step(th1, th2, dth1, dth2, torque, vector=False):
     [-pi/2, 3pi/2], th2 into [-pi, pi], th1_dot is clamped to +-9 pi and
     th2_dot to +-4 pi. Returns ``(th1, th2, dth1, dth2, reward, done)`` with
     reward 1 when the post-step state is in the goal box; never done.
-    ``vector``: sin and cos from :mod:`mcsps_ros.vmath` instead of libm.
+    ``vector``: sin and cos from :mod:`mcsps_ros.core.vmath` instead of libm.
     """
     c2 = vcos(th2) if vector else math.cos(th2)
     s2 = vsin(th2) if vector else math.sin(th2)
@@ -232,7 +232,7 @@ class InvertedPendulum:
     noisy = True
 
     def __init__(self, vector=False):
-        self.vector = bool(vector)  # sin/cos from mcsps_ros.vmath (the kernels' "vector" maths)
+        self.vector = bool(vector)  # sin/cos from mcsps_ros.core.vmath (the kernels' "vector" maths)
 
     def initial_state(self, key, episode):
         """The start state of ``episode`` under rollout ``key``."""
@@ -274,7 +274,7 @@ class MountainCar:
     noisy = True  # the start state and the policy's toss are random
 
     def __init__(self, vector=False):
-        self.vector = bool(vector)  # cos from mcsps_ros.vmath (the kernels' "vector" maths)
+        self.vector = bool(vector)  # cos from mcsps_ros.core.vmath (the kernels' "vector" maths)
 
     def initial_state(self, key, episode):
         """The start state of ``episode`` under rollout ``key``."""
@@ -295,7 +295,7 @@ class Acrobot:
     Transition: explicit Euler, dt = 0.01 s (:func:`acrobot_step`).
     Reward: +1 per post-step state in the goal box, else 0; no termination.
     Cap: 2000 steps (20 s). Metric: steps in the goal box. Deterministic.
-    ``vector``: sin and cos of the step from :mod:`mcsps_ros.vmath`.
+    ``vector``: sin and cos of the step from :mod:`mcsps_ros.core.vmath`.
     """
 
     name = "acrobot"
@@ -312,7 +312,7 @@ class Acrobot:
     noisy = False
 
     def __init__(self, vector=False):
-        self.vector = bool(vector)  # sin/cos from mcsps_ros.vmath (the kernels' "vector" maths)
+        self.vector = bool(vector)  # sin/cos from mcsps_ros.core.vmath (the kernels' "vector" maths)
 
     def initial_state(self, key=0, episode=0):
         """(3pi/2, 0, 0, 0): hanging down at rest."""

@@ -23,7 +23,7 @@ import json
 import os
 import tempfile
 
-from .search import record_dict
+from ..core.search import record_dict
 
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)  # read once, at import: os.umask can only be read by setting it

@@ -2,10 +2,10 @@
 
 A run (a swarm search, a policy gradient, a whole ``experiment`` trial)
 is written as a request generator: it yields a
-:class:`~mcsps_ros.search.RolloutRequest` whenever it needs episodes and is
-sent their :class:`~mcsps_ros.problems.Rollouts` (``search.requests``,
+:class:`~mcsps_ros.core.search.RolloutRequest` whenever it needs episodes and is
+sent their :class:`~mcsps_ros.core.problems.Rollouts` (``search.requests``,
 ``gradient.requests``, ``experiment.trial_requests``). Alone,
-:func:`~mcsps_ros.search.drive` serves each request by itself.
+:func:`~mcsps_ros.core.search.drive` serves each request by itself.
 :func:`run_lockstep` advances K such runs of one problem together: each
 round gathers the request every live run is waiting on into one
 :meth:`Problem.rollout` call (rows of all runs, each row with its run's
@@ -78,7 +78,7 @@ def run_lockstep(runs, problem):
     :func:`serve_together` (one kernel call, two if some requests are recorded
     and some not) and sends each run its rollouts; a run that returns leaves.
     Each run's value is what it returns when driven alone
-    (:func:`~mcsps_ros.search.drive`), bit for bit.
+    (:func:`~mcsps_ros.core.search.drive`), bit for bit.
     """
     values = [None] * len(runs)
     pending = {}  # run index -> the request it waits on

@@ -30,10 +30,10 @@ import sys
 
 import numpy as np
 
-from .plants import ACRO_DT, ACRO_L1
-from .problems import make_problem
+from ..core.plants import ACRO_DT, ACRO_L1
+from ..core.problems import make_problem
+from ..core.rng import rollout_key
 from .results import PENDULUM_TARGET, format_headline, headline, load_results
-from .rng import rollout_key
 
 DPI = 100
 # Figure sizes in inches; at DPI these are the PNG sizes in pixels (tests check them).

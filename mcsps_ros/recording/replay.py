@@ -25,8 +25,8 @@ import time
 
 import numpy as np
 
-from .recording import RecordingError, normalise_namespace, read_recording, topic_name
-from .topics import CLOCK, STATE
+from ..topics import CLOCK, STATE
+from .bag import RecordingError, normalise_namespace, read_recording, topic_name
 
 # Schema name -> (module, class) of the rclpy message replay publishes it as: the types of
 # recording.CHANNELS, written out so that no module name ever comes from a file.
@@ -51,7 +51,7 @@ def png_size(n_panels):
 
 
 def render_png(recording, out):
-    """Plot ``recording`` (a :class:`~mcsps_ros.recording.Recording`) to the PNG ``out``; returns the panel count."""
+    """Plot ``recording`` (a :class:`~mcsps_ros.recording.bag.Recording`) to the PNG ``out``; returns the panel count."""
     import matplotlib.pyplot as plt
 
     fig, n_panels = draw(recording)
@@ -163,7 +163,7 @@ def _wait_for_listeners(publishers, state, timeout, settle=0.3):
 
 
 def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=2.0, args=None, source="replay"):
-    """Publish ``messages`` (:class:`~mcsps_ros.recording.RawMessage`, file order, :data:`PUBLISHABLE`
+    """Publish ``messages`` (:class:`~mcsps_ros.recording.bag.RawMessage`, file order, :data:`PUBLISHABLE`
     types) at ``speed`` x the recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to
     the state topic (and for the listeners' other subscriptions to settle) first.
     Returns ``False`` if interrupted (SIGINT / SIGTERM), ``True`` once everything was sent;
@@ -173,7 +173,7 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
     from rclpy.exceptions import NameValidationException
     from rclpy.signals import SignalHandlerOptions
 
-    from .nodes import signals
+    from ..nodes import signals
 
     # As in the nodes (.nodes.signals): a signal is only recorded, and the loop stops between two publishes;
     # rclpy's own handler would shut the context down under a publish in progress.

@@ -3,7 +3,7 @@
 :class:`MonteCarloEvaluator` estimates equation (4) with M fresh
 trajectories per parameter vector through the compiled kernels and counts
 the trajectories it uses. :class:`MonteCarloSwarmPolicySearch` drives a
-:class:`~mcsps_ros.swarm.ParticleSwarm` with any evaluator of that shape
+:class:`~mcsps_ros.core.swarm.ParticleSwarm` with any evaluator of that shape
 (``evaluate(positions) -> fitness`` plus ``trajectories_used``) and, after
 each sweep, re-tests the swarm's best on fresh trajectories of its own
 stream, for reporting only. :meth:`MonteCarloSwarmPolicySearch.final_selection`
@@ -47,7 +47,7 @@ class RolloutRequest:
 
     What :meth:`Problem.rollout` takes, as data, so that the run that asks
     need not be the one that runs it: a lockstep driver
-    (:mod:`mcsps_ros.lockstep`) serves the requests of many runs in one call.
+    (:mod:`mcsps_ros.core.lockstep`) serves the requests of many runs in one call.
     """
 
     params: np.ndarray     # (P, D) float64, checked
@@ -57,7 +57,7 @@ class RolloutRequest:
 
 
 def serve(problem, request):
-    """The :class:`~mcsps_ros.problems.Rollouts` of ``request``, run in this process by ``problem``."""
+    """The :class:`~mcsps_ros.core.problems.Rollouts` of ``request``, run in this process by ``problem``."""
     return problem.rollout(request.params, request.episodes, request.key, record=request.record)
 
 
@@ -194,7 +194,7 @@ class MonteCarloSwarmPolicySearch:
     personal_best, ...). ``evaluator`` replaces the in-process
     :class:`MonteCarloEvaluator` (the ROS evaluator uses this). ``ahead``: particles asked for at once
     (:meth:`ParticleSwarm.ask`; the in-process evaluator only): the same history for any value, larger
-    rollout batches and fewer of them for more (a round of :mod:`mcsps_ros.lockstep` then holds up to
+    rollout batches and fewer of them for more (a round of :mod:`mcsps_ros.core.lockstep` then holds up to
     ``ahead`` particles of each trial), at the price of the rows a broken chain wastes.
     """
 
@@ -362,7 +362,7 @@ class MonteCarloSwarmPolicySearch:
         """:meth:`run` as a request generator (see :meth:`step_requests`); returns the history.
 
         ``drive(search.requests(n, cb), search.problem)`` is ``search.run(n, cb)``;
-        :func:`mcsps_ros.lockstep.run_lockstep` serves many such generators together.
+        :func:`mcsps_ros.core.lockstep.run_lockstep` serves many such generators together.
         """
         if int(iterations) < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")

@@ -16,7 +16,7 @@ A results file is a text file of JSON objects, one per line:
    heat maps of Fig. 2b/2c and the trajectory of Fig. 3c). Runs with
    ``--final-selection`` add ``final_selection`` per trial (the chosen
    personal best, its re-test metrics and the trajectories it used; see
-   :class:`mcsps_ros.search.FinalSelection`); older files simply lack it.
+   :class:`mcsps_ros.core.search.FinalSelection`); older files simply lack it.
 3. ``{"kind": "footer", ...}`` when the run ends: completed or interrupted,
    trials finished (and of those, kept from before a resume), wall time.
 
@@ -91,7 +91,7 @@ class ResultsWriter:
     """
 
     def __init__(self, path, config, seed, resume=None):
-        from . import __version__
+        from .. import __version__
 
         self.path = os.fspath(path)
         self.started = time.time()
@@ -266,7 +266,7 @@ def config_differences(header, config, seed):
     Every configuration field counts, plus the run seed and the package version; ``trials`` may grow
     (trial k depends on the seed and k only, so more trials extend the same run) but not shrink.
     """
-    from . import __version__
+    from .. import __version__
 
     def show(value):
         return "(not set)" if value is _MISSING else json.dumps(value)

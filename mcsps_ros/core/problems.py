@@ -23,7 +23,7 @@ from .rollout import acrobot_rollout_lanes
 
 PENDULUM_FITNESS_MODES = ("per_step", "sum")
 # "libm": exp/sin/cos from the C library (the results of every release so far, bit for bit);
-# "vector": mcsps_ros.vmath's branch-free versions, which let the lane kernels run in SIMD
+# "vector": mcsps_ros.core.vmath's branch-free versions, which let the lane kernels run in SIMD
 # (all three plants). Within one mode an episode has the same bits on every path.
 MATHS = ("libm", "vector")
 # Batches of at least this many episodes (3 x 3 RBF grid, recorded or not) run in the lane kernel;
@@ -93,7 +93,7 @@ class Problem:
 
         ``key`` is one rollout key for every row, or an array of shape (P,)
         with the key of each row (one call for the requests of several runs,
-        :mod:`mcsps_ros.lockstep`); an episode's trajectory depends on its
+        :mod:`mcsps_ros.core.lockstep`); an episode's trajectory depends on its
         row's key and index only, so both forms give the same bits.
         """
         raise NotImplementedError

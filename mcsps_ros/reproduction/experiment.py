@@ -2,7 +2,7 @@
 
 Protocol (``../shared/reference/swarm.md``, "Protocol of the paper's
 figures"): each trial runs MCSPS (or the policy gradient of
-:mod:`mcsps_ros.gradient`) from its own seed for a number of iterations and
+:mod:`mcsps_ros.core.gradient`) from its own seed for a number of iterations and
 re-tests the best on fresh trajectories after every iteration. Defaults are
 the paper's, per benchmark:
 
@@ -21,7 +21,7 @@ Seeds: trial k uses the k-th child of ``SeedSequence(seed)``, so a trial's
 result does not depend on how many trials run, in which order, or where.
 
 Lockstep (``--lockstep K``): a worker advances a group of up to K trials
-together (:mod:`mcsps_ros.lockstep`). Each round, the rollouts every live
+together (:mod:`mcsps_ros.core.lockstep`). Each round, the rollouts every live
 trial waits on (a swarm particle and its personal best, a gradient batch, a
 re-test) go to the kernels in one call, each row with its own trial's
 rollout key; each trial gets its own rows back. Alone, the asynchronous
@@ -36,7 +36,7 @@ interrupt loses little) of at most 64 trials.
 
 Looking ahead (``--ahead D``): each swarm asks for up to D particles of
 its sweep at once and keeps those whose move would have been the same one
-at a time (:meth:`mcsps_ros.swarm.ParticleSwarm.ask`); the history is the
+at a time (:meth:`mcsps_ros.core.swarm.ParticleSwarm.ask`); the history is the
 same for any D, the rounds hold up to D times more episodes. Default
 (:func:`default_ahead`): the whole sweep on the deterministic acrobot, up to
 4 particles on noisy problems when the round would be small.
@@ -62,13 +62,13 @@ import uuid
 
 import numpy as np
 
-from .cpu import wide_vector_environ
-from .gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
-from .lockstep import run_lockstep
-from .problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
+from ..core.cpu import wide_vector_environ
+from ..core.gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
+from ..core.lockstep import run_lockstep
+from ..core.problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
+from ..core.search import MonteCarloSwarmPolicySearch
+from ..core.swarm import PERSONAL_BEST_MODES, UPDATES
 from .results import FILENAME, ResultsWriter, format_headline, headline, load_results, read_for_resume
-from .search import MonteCarloSwarmPolicySearch
-from .swarm import PERSONAL_BEST_MODES, UPDATES
 
 TRIALS = {"pendulum": 1000, "mountain_car": 1000, "acrobot": 300}
 GRADIENT_ITERATIONS = 20000
@@ -196,7 +196,7 @@ def trial_seeds(seed, n):
 
 
 def build_method(config, seed, ahead=1):
-    """The search object of one trial: an MCSPS swarm (asking ``ahead`` particles at once) or a :class:`PolicyGradient`."""
+    """The search of one trial: a swarm search (asking ``ahead`` particles at once) or a :class:`PolicyGradient`."""
     problem = make_problem(config["benchmark"], **config["problem"])
     if config["method"] == "gradient":
         g = config["gradient"]
@@ -208,10 +208,10 @@ def build_method(config, seed, ahead=1):
 
 
 def trial_requests(config, index, seed, ahead=1):
-    """Trial ``index`` from ``seed`` as a request generator (:mod:`mcsps_ros.lockstep`); returns its record.
+    """Trial ``index`` from ``seed`` as a request generator (:mod:`mcsps_ros.core.lockstep`); returns its record.
 
     The one definition of a trial: :func:`run_trial` drives it alone, :func:`run_trials` with others in
-    lockstep, to the same record (wall times aside). See :mod:`mcsps_ros.results` for the record.
+    lockstep, to the same record (wall times aside). See :mod:`mcsps_ros.reproduction.results` for the record.
     """
     start = time.perf_counter()
     method = build_method(config, seed, ahead)
@@ -240,7 +240,7 @@ def trial_requests(config, index, seed, ahead=1):
 def run_trials(config, trials, ahead=None):
     """Records of ``trials`` (a list of ``(index, seed)``) run in lockstep, in that order.
 
-    One kernel call per round serves every live trial's next rollouts (:func:`mcsps_ros.lockstep.run_lockstep`);
+    One kernel call per round serves every live trial's next rollouts (:func:`mcsps_ros.core.lockstep.run_lockstep`);
     each record is the one the trial gives alone, for any ``ahead`` (swarm particles asked at once; default
     :func:`default_ahead`). A record's ``seconds`` and ``wall_seconds`` are the group's wall time over that
     trial's iterations.
@@ -252,7 +252,7 @@ def run_trials(config, trials, ahead=None):
 
 
 def run_trial(config, index, seed, ahead=None):
-    """Run one trial alone; return its results-file record (see :mod:`mcsps_ros.results`)."""
+    """Run one trial alone; return its results-file record (see :mod:`mcsps_ros.reproduction.results`)."""
     return run_trials(config, [(index, seed)], ahead)[0]
 
 
@@ -390,7 +390,7 @@ def connect(address):
         from distributed import Client
     except ImportError:
         raise RequestError("--scheduler needs Dask distributed: pip install 'mcsps_ros[cluster]'") from None
-    from . import __version__
+    from .. import __version__
 
     from distributed.comm.addressing import parse_address
     from distributed.comm.registry import get_backend

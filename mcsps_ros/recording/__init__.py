@@ -1,0 +1,1 @@
+"""Files of a run: MCAP recordings of trajectories (``bag``), their replay, search checkpoints."""

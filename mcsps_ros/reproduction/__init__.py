@@ -1,0 +1,1 @@
+"""The paper's experiments: the trial runner, its results files, the figures and tables."""
