@@ -205,6 +205,10 @@ def test_the_default_look_ahead():
     assert ahead(["--benchmark", "pendulum", "--method", "gradient"], 1) == 1
     with pytest.raises(SystemExit):
         experiment.main(["--ahead", "0", "--out", "unused"])
+    # One search on its own (train, the optimizer's batch evaluator) takes the same rule with one run.
+    assert MonteCarloSwarmPolicySearch(make_problem("acrobot")).ahead == 25
+    assert MonteCarloSwarmPolicySearch(make_problem("pendulum")).ahead == 4
+    assert MonteCarloSwarmPolicySearch(make_problem("mountain_car"), trajectories=30).ahead == 1
 
 
 @pytest.mark.parametrize("maths", ["libm", "vector"])

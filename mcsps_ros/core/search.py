@@ -35,6 +35,30 @@ def seed_streams(seed):
     return swarm_seq, rollout_key(train_seq), rollout_key(retest_seq)
 
 
+# Look-ahead rule (default_ahead): episodes a round should reach, and the most particles asked at once, on noisy
+# problems.
+AHEAD_EPISODES = 32
+AHEAD_MAX_NOISY = 4
+
+
+def default_ahead(problem, trajectories=1, size=25, update="asynchronous", personal_best="reestimate", runs=1):
+    """Particles a swarm search asks for at once (:meth:`ParticleSwarm.ask`'s ``ahead``) when not told.
+
+    ``runs``: searches whose requests share one rollout call (a lockstep group). The history is the
+    same for any value; this picks a batch worth its waste. Deterministic problems (the acrobot): the
+    whole sweep, since a chain breaks only when a particle's neighbourhood gets a new best (1-6 % of rows
+    wasted). Noisy ones: enough particles per run to give the call :data:`AHEAD_EPISODES` episodes, at
+    most :data:`AHEAD_MAX_NOISY`, since each re-estimate of a personal best can move the neighbourhood's
+    best (8 % of rows wasted at 4 on the pendulum, 25 % at 8). Synchronous sweeps ask for all at once: 1.
+    """
+    if update != "asynchronous":
+        return 1
+    if not problem.noisy:
+        return int(size)
+    episodes = runs * trajectories * (1 if personal_best == "keep" else 2)
+    return max(1, min(AHEAD_MAX_NOISY, -(-AHEAD_EPISODES // episodes)))
+
+
 def _at_least_one(value, name):
     if int(value) != value or int(value) < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -193,15 +217,15 @@ class MonteCarloSwarmPolicySearch:
     ``seed`` as for :func:`seed_streams`. ``swarm_options`` go to :class:`ParticleSwarm` (size, topology, update,
     personal_best, ...). ``evaluator`` replaces the in-process
     :class:`MonteCarloEvaluator` (the ROS evaluator uses this). ``ahead``: particles asked for at once
-    (:meth:`ParticleSwarm.ask`; the in-process evaluator only): the same history for any value, larger
-    rollout batches and fewer of them for more (a round of :mod:`mcsps_ros.core.lockstep` then holds up to
-    ``ahead`` particles of each trial), at the price of the rows a broken chain wastes.
+    (:meth:`ParticleSwarm.ask`; the in-process evaluator only, the ROS one is asked one at a time): the
+    same history for any value, larger rollout batches and fewer of them for more (a round of
+    :mod:`mcsps_ros.core.lockstep` then holds up to ``ahead`` particles of each trial), at the price of
+    the rows a broken chain wastes; default :func:`default_ahead` of this one search.
     """
 
-    def __init__(self, problem, seed=0, trajectories=1, retest_trajectories=500, evaluator=None, ahead=1,
+    def __init__(self, problem, seed=0, trajectories=1, retest_trajectories=500, evaluator=None, ahead=None,
                  **swarm_options):
         self.problem = problem
-        self.ahead = _at_least_one(ahead, "ahead (particles asked at once)")
         self.seed = seed
         self.retest_trajectories = _at_least_one(retest_trajectories, "retest trajectories")
         swarm_seq, train_key, retest_key = seed_streams(seed)
@@ -209,6 +233,10 @@ class MonteCarloSwarmPolicySearch:
         self.retester = MonteCarloEvaluator(problem, self.retest_trajectories, retest_key)
         self.swarm = ParticleSwarm(problem.n_parameters, problem.bounds, seed=np.random.default_rng(swarm_seq),
                                    noisy=problem.noisy, **swarm_options)
+        sw = self.swarm
+        if ahead is None:
+            ahead = default_ahead(problem, self.evaluator.trajectories, sw.size, sw.update, sw.personal_best)
+        self.ahead = _at_least_one(ahead, "ahead (particles asked at once)")
         self.history = []
         self.selection = None  # the FinalSelection, once final_selection() has run
         self.selection_trajectories_used = 0

@@ -66,7 +66,7 @@ from ..core.cpu import wide_vector_environ
 from ..core.gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
 from ..core.lockstep import run_lockstep
 from ..core.problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
-from ..core.search import MonteCarloSwarmPolicySearch
+from ..core.search import MonteCarloSwarmPolicySearch, default_ahead as search_default_ahead
 from ..core.swarm import PERSONAL_BEST_MODES, UPDATES
 from .results import FILENAME, ResultsWriter, format_headline, headline, load_results, read_for_resume
 
@@ -75,8 +75,6 @@ GRADIENT_ITERATIONS = 20000
 METHODS = ("swarm", "gradient")
 LOCKSTEP_MAX = 64  # default cap on the trials of one lockstep group (see default_lockstep)
 LOCKSTEP_GROUPS_PER_WORKER = 2  # default least number of lockstep groups per worker (see default_lockstep)
-AHEAD_EPISODES = 32  # episodes a round of a noisy swarm's lockstep group should reach (see default_ahead)
-AHEAD_MAX_NOISY = 4  # most particles asked at once on a noisy problem (see default_ahead)
 
 
 def build_parser():
@@ -195,7 +193,7 @@ def trial_seeds(seed, n):
     return [trial_seed(seed, k) for k in range(n)]
 
 
-def build_method(config, seed, ahead=1):
+def build_method(config, seed, ahead=None):
     """The search of one trial: a swarm search (asking ``ahead`` particles at once) or a :class:`PolicyGradient`."""
     problem = make_problem(config["benchmark"], **config["problem"])
     if config["method"] == "gradient":
@@ -207,7 +205,7 @@ def build_method(config, seed, ahead=1):
                                        retest_trajectories=config["retest"], ahead=ahead, **config["swarm"])
 
 
-def trial_requests(config, index, seed, ahead=1):
+def trial_requests(config, index, seed, ahead=None):
     """Trial ``index`` from ``seed`` as a request generator (:mod:`mcsps_ros.core.lockstep`); returns its record.
 
     The one definition of a trial: :func:`run_trial` drives it alone, :func:`run_trials` with others in
@@ -313,17 +311,14 @@ def default_lockstep(trials, workers):
 def default_ahead(config, problem, group):
     """D of ``--ahead`` when not given, for a lockstep group of ``group`` trials of ``config`` on ``problem``.
 
-    Deterministic problems (the acrobot): the whole sweep, since a chain breaks only when a particle's
-    neighbourhood gets a new best (1-6 % of rows wasted). Noisy ones: enough particles per trial to give the
-    round :data:`AHEAD_EPISODES` episodes, at most :data:`AHEAD_MAX_NOISY`, since each re-estimate can move
-    the neighbourhood's best (8 % of rows wasted at 4 on the pendulum). The gradient asks for no particles: 1.
+    :func:`mcsps_ros.core.search.default_ahead` with the group's trials as its runs (1 for the gradient,
+    which asks for no particles): the whole sweep on the acrobot, up to 4 particles on noisy problems.
     """
-    if config["method"] != "swarm" or config["swarm"]["update"] != "asynchronous":
+    if config["method"] != "swarm":
         return 1
-    if not problem.noisy:
-        return config["swarm"]["size"]
-    episodes = group * config["trajectories"] * (1 if config["swarm"]["personal_best"] == "keep" else 2)
-    return max(1, min(AHEAD_MAX_NOISY, -(-AHEAD_EPISODES // episodes)))
+    sw = config["swarm"]
+    return search_default_ahead(problem, config["trajectories"], sw["size"], sw["update"], sw["personal_best"],
+                                runs=group)
 
 
 def _run_group(job):
