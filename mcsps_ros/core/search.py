@@ -235,7 +235,7 @@ class MonteCarloSwarmPolicySearch:
                                    noisy=problem.noisy, **swarm_options)
         sw = self.swarm
         if ahead is None:
-            ahead = default_ahead(problem, self.evaluator.trajectories, sw.size, sw.update, sw.personal_best)
+            ahead = default_ahead(problem, trajectories, sw.size, sw.update, sw.personal_best)
         self.ahead = _at_least_one(ahead, "ahead (particles asked at once)")
         self.history = []
         self.selection = None  # the FinalSelection, once final_selection() has run
