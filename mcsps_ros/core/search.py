@@ -142,7 +142,7 @@ class MonteCarloEvaluator:
 
         The next request gets them, and they leave ``trajectories_used``: as if they had never been asked for.
         """
-        count = int(rows) * self._last_per_row if rows else 0
+        count = int(rows) * self._last_per_row
         self.next_episode -= count
         self.trajectories_used -= count
 

@@ -169,7 +169,7 @@ class ParticleSwarm:
         self._cursor = 0            # next particle of an asynchronous sweep
         self._pending = None        # particles whose rows the last ask() returned
         self._best_version = np.zeros(self.size, dtype=np.int64)  # bumped when a best position is replaced
-        self._chain = None          # look-ahead of the pending ask: (rng state, [(i, l, version, x, v)])
+        self._chain = None          # look-ahead of the pending ask: (rng state, [(l, version, x, v)] per particle)
 
     # -- ask/tell -----------------------------------------------------------
     @property
@@ -198,13 +198,15 @@ class ParticleSwarm:
             if ahead < 1:
                 raise ValueError(f"ahead must be >= 1, got {ahead}")
             particles = np.arange(self._cursor, min(self.size, self._cursor + ahead))
-            rng_state = self.rng.bit_generator.state if particles.size > 1 else None
-            chain = []
+            # What undoing a broken chain needs; a single particle is never undone.
+            chain = [] if particles.size > 1 else None
+            rng_state = None if chain is None else self.rng.bit_generator.state
             for i in particles:
                 l = self.local_best(i)
-                chain.append((i, l, self._best_version[l], self.positions[i].copy(), self.velocities[i].copy()))
+                if chain is not None:
+                    chain.append((l, self._best_version[l], self.positions[i].copy(), self.velocities[i].copy()))
                 self._move(i, self.rng.random(self.dimension), self.rng.random(self.dimension), l)
-            self._chain = (rng_state, chain) if particles.size > 1 else None
+            self._chain = None if chain is None else (rng_state, chain)
             rows = [self.positions[particles]]
             if self.reestimates:
                 rows.append(self.best_positions[particles])
@@ -252,7 +254,7 @@ class ParticleSwarm:
         kept = particles.size
         for k, i in enumerate(particles):
             if k > 0 and chain is not None:
-                _, l, version, _, _ = chain[1][k]
+                l, version, _, _ = chain[1][k]
                 if self.local_best(i) != l or self._best_version[l] != version:
                     kept = k
                     break
@@ -264,7 +266,7 @@ class ParticleSwarm:
                 self.iteration += 1
         if kept < particles.size:
             # Undo the moves from the first particle that read what the chain changed, and their draws.
-            for i, _, _, x, v in chain[1][kept:]:
+            for i, (_, _, x, v) in zip(particles[kept:], chain[1][kept:]):
                 self.positions[i], self.velocities[i] = x, v
             self.rng.bit_generator.state = chain[0]
             for _ in range(2 * kept):
