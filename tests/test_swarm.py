@@ -6,7 +6,7 @@ import pytest
 from mcsps_ros.core.problems import make_problem
 from mcsps_ros.core.search import MonteCarloEvaluator
 from mcsps_ros.core.swarm import (ACCELERATION, INERTIA, GlobalBestTopology, ParticleSwarm, RingTopology,
-                             VonNeumannTopology, constricted_move)
+                                  VonNeumannTopology, _move_row, constricted_move)
 
 # Informants of each particle of the 5 x 5 torus, k = 5 r + c: itself, north, south, west, east.
 VON_NEUMANN_5X5 = {
@@ -61,6 +61,36 @@ def test_confinement_clamps_and_stops_each_component():
     # w v: 3.649 would carry 9 to 12.6 and -9 to -12.6: both clamped with zero velocity.
     np.testing.assert_array_equal(new_x, [10.0, -10.0, INERTIA])
     np.testing.assert_array_equal(new_v, [0.0, 0.0, INERTIA])
+
+
+def test_compiled_row_move_is_constricted_move_bit_for_bit():
+    # The swarm moves a particle in place with _move_row; equation (5) and confinement as constricted_move
+    # computes them, every bit, bounds hit included (positions near the box, large velocities).
+    rng = np.random.default_rng(8)
+    lower, upper = np.full(40, -3.0), np.full(40, 3.0)
+    lower[:5] = -1.0
+    for _ in range(50):
+        x = rng.uniform(-3, 3, (4, 40))
+        v = rng.normal(0, 2, (4, 40))
+        b = rng.uniform(-3, 3, (4, 40))
+        r1, r2 = rng.random(40), rng.random(40)
+        i, l = rng.integers(4), rng.integers(4)
+        expected_x, expected_v = constricted_move(x[i], v[i], b[i], b[l], r1, r2, lower, upper)
+        _move_row(x, v, b, i, l, r1, r2, lower, upper, INERTIA, ACCELERATION, ACCELERATION)
+        np.testing.assert_array_equal(x[i], expected_x)
+        np.testing.assert_array_equal(v[i], expected_v)
+    assert np.any(expected_v == 0.0) and np.any(np.abs(expected_x) == 3.0)  # the bounds were reached
+
+
+def test_local_best_is_the_first_maximum_among_informants():
+    swarm = ParticleSwarm(2, (-10, 10), seed=3, noisy=False)
+    initialise(swarm, np.zeros(25))
+    swarm.best_fitness[[1, 5, 6, 20]] = [2.0, 2.0, 3.0, -np.inf]
+    # Particle 0 of the 5 x 5 torus sees 0, 1, 4, 5, 20: 1 and 5 tie, the lower index wins.
+    assert swarm.local_best(0) == 1
+    assert swarm.local_best(1) == 6  # 0, 1, 2, 6, 21
+    swarm.best_fitness[:] = -np.inf
+    assert swarm.local_best(7) == 2  # all equal: the lowest informant (2, 6, 7, 8, 12)
 
 
 def test_initial_swarm():

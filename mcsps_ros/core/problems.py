@@ -120,7 +120,7 @@ class Problem:
 
     def fitness(self, rollouts):
         """Equation (4): the mean over the M trajectories of each policy, shape (P,)."""
-        return self.trajectory_fitness(rollouts).mean(axis=1)
+        return _row_means(self.trajectory_fitness(rollouts))
 
     def trajectory_metric(self, rollouts):
         """The paper's reported quantity per trajectory, shape (P, M)."""
@@ -128,7 +128,7 @@ class Problem:
 
     def metric(self, rollouts):
         """Mean reported metric per policy, shape (P,)."""
-        return self.trajectory_metric(rollouts).mean(axis=1)
+        return _row_means(self.trajectory_metric(rollouts))
 
     def _buffers(self, n_episodes, record):
         dim = len(self.plant.state_names)
@@ -146,6 +146,12 @@ class Problem:
         if np.any(e < 0):
             raise ValueError("episode indices must be non-negative")
         return np.ascontiguousarray(e, dtype=np.int64)
+
+
+def _row_means(a):
+    # a.mean(axis=1) as numpy computes it (the row sums divided by the count), without np.mean's
+    # per-call overhead, paid once per particle of an asynchronous sweep.
+    return a.sum(axis=1) / a.shape[1]
 
 
 def _check_maths(maths):

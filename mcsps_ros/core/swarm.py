@@ -28,6 +28,7 @@ problems. Fitness is maximised.
 import math
 
 import numpy as np
+from numba import njit
 
 INERTIA = 0.729844
 ACCELERATION = 1.496180
@@ -108,6 +109,36 @@ def constricted_move(x, v, best, local_best, r1, r2, lower, upper, inertia=INERT
     x = np.clip(x, lower, upper)
     v = np.where(out, 0.0, v)
     return x, v
+
+
+@njit(cache=True)
+def _move_row(positions, velocities, best_positions, i, l, r1, r2, lower, upper, inertia, c1, c2):
+    # constricted_move of particle i towards local best l, in place: the same operations in the same
+    # order, one component at a time (the swarm moves one particle per ask: numpy's per-call overhead
+    # on 30-257 components was most of the swarm's time).
+    for k in range(positions.shape[1]):
+        x = positions[i, k]
+        v = (inertia * velocities[i, k] + c1 * r1[k] * (best_positions[i, k] - x)
+             + c2 * r2[k] * (best_positions[l, k] - x))
+        x = x + v
+        if x < lower[k]:
+            x = lower[k]
+            v = 0.0
+        elif x > upper[k]:
+            x = upper[k]
+            v = 0.0
+        positions[i, k] = x
+        velocities[i, k] = v
+
+
+@njit(cache=True)
+def _best_informant(best_fitness, informants):
+    # np.argmax over the informants' estimates: the first maximum (informants are sorted: lowest index).
+    k = informants[0]
+    for j in range(1, informants.shape[0]):
+        if best_fitness[informants[j]] > best_fitness[k]:
+            k = informants[j]
+    return k
 
 
 class ParticleSwarm:
@@ -207,11 +238,14 @@ class ParticleSwarm:
                     chain.append((l, self._best_version[l], self.positions[i].copy(), self.velocities[i].copy()))
                 self._move(i, self.rng.random(self.dimension), self.rng.random(self.dimension), l)
             self._chain = None if chain is None else (rng_state, chain)
-            rows = [self.positions[particles]]
-            if self.reestimates:
-                rows.append(self.best_positions[particles])
             # Particle after particle ([x_i, b_i, x_i+1, ...]): the order one-at-a-time asks number them in.
-            self._request = np.stack(rows, axis=1).reshape(-1, self.dimension)
+            first, last = particles[0], particles[-1] + 1
+            if self.reestimates:
+                self._request = np.empty((2 * particles.size, self.dimension))
+                self._request[0::2] = self.positions[first:last]
+                self._request[1::2] = self.best_positions[first:last]
+            else:
+                self._request = self.positions[first:last].copy()
         else:
             particles = np.arange(self.size)
             for i in particles:
@@ -258,8 +292,7 @@ class ParticleSwarm:
                 if self.local_best(i) != l or self._best_version[l] != version:
                     kept = k
                     break
-            row = f[k * per:(k + 1) * per]
-            self._update_bests(particles[k:k + 1], row[:1], row[1:] if self.reestimates else None)
+            self._update_best(i, f[k * per], f[k * per + 1] if self.reestimates else None)
             self._cursor += 1
             if self._cursor == self.size:
                 self._cursor = 0
@@ -273,6 +306,21 @@ class ParticleSwarm:
                 self.rng.random(self.dimension)
         self.evaluations += kept * per
         return kept * per
+
+    def _update_best(self, i, new, fresh):
+        # _update_bests for the one particle i (the asynchronous sweep's), on numpy scalars: the same bits.
+        if fresh is not None:
+            if self.personal_best == "average":
+                k = self.best_samples[i]
+                self.best_fitness[i] = (self.best_fitness[i] * k + fresh) / (k + 1)
+                self.best_samples[i] = k + 1
+            else:
+                self.best_fitness[i] = fresh
+        if new > self.best_fitness[i]:
+            self.best_positions[i] = self.positions[i]
+            self.best_fitness[i] = new
+            self.best_samples[i] = 1
+            self._best_version[i] += 1
 
     def _update_bests(self, particles, new, fresh):
         # Equation (4)'s estimates of the moved particles (new) and, when re-estimated, of their bests (fresh).
@@ -293,14 +341,12 @@ class ParticleSwarm:
     # -- the algorithm ------------------------------------------------------
     def local_best(self, i):
         """Index of the best personal best among i's informants (stored estimates; ties: lowest index)."""
-        informants = self.topology.informants[i]
-        return int(informants[np.argmax(self.best_fitness[informants])])
+        return int(_best_informant(self.best_fitness, self.topology.informants[i]))
 
     def _move(self, i, r1, r2, local_best=None):
-        l = self.best_positions[self.local_best(i) if local_best is None else local_best]
-        self.positions[i], self.velocities[i] = constricted_move(
-            self.positions[i], self.velocities[i], self.best_positions[i], l, r1, r2, self.lower, self.upper,
-            self.inertia, self.cognitive, self.social)
+        l = self.local_best(i) if local_best is None else local_best
+        _move_row(self.positions, self.velocities, self.best_positions, i, l, r1, r2, self.lower, self.upper,
+                  self.inertia, self.cognitive, self.social)
 
     def best(self):
         """``(index, position, stored estimate)`` of the best personal best (ties: lowest index)."""
