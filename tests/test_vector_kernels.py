@@ -89,7 +89,8 @@ def test_lane_kernel_gives_the_scalar_kernels_bits(name, maths, balancing_policy
 
 @pytest.mark.parametrize("maths", ["libm", "vector"])
 @pytest.mark.parametrize("name", GIBBS)
-@pytest.mark.parametrize("n, per_policy, record", [(3, 3, False), (13, 1, True), (7, 3, True), (150, 2, False)])
+@pytest.mark.parametrize("n, per_policy, record", [(3, 3, False), (13, 1, True), (7, 3, True), (150, 2, False),
+                                                 (150, 2, True)])
 def test_lanes_that_end_early_hand_their_slot_on(name, maths, n, per_policy, record, balancing_policy, pumping_policy,
                                                  monkeypatch):
     # Episodes of very different lengths in one lane block: finished lanes are replaced by the last live

@@ -273,6 +273,33 @@ def _move_lane(j, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_pa
     lane_params[:, i] = lane_params[:, j]
 
 
+# Recorded Gibbs lanes keep each lane's last steps on a tape of this many entries per lane and copy a
+# lane's run of entries into its episode's rows when the episode ends or the tape is full: runs of
+# consecutive stores, where a copy of every step into up to 256 rows touched 5 x 256 pages per step.
+# Measured (640 recorded pendulum episodes of about 3000 steps, one core, 512-bit vectors, 2026-12-16):
+# 20.9 M steps/s copying every step, 20.8 / 25.1 / 24.9 / 25.5 with tapes of 16 / 64 / 128 / 256
+# (unrecorded 38).
+TAPE_STEPS = 64
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _flush_lane(i, first_entry, last_entry, row, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew, states,
+                commands, applied, rewards):
+    """Copy lane ``i``'s tape entries ``first_entry..last_entry`` into episode row ``row``.
+
+    Entry ``last_entry`` is the lane's latest step, which took it to ``step`` steps; entry k is step
+    t = step - 1 - (last_entry - k): its action, force and reward at t, its post-step state at t + 1.
+    """
+    t = step - 1 - (last_entry - first_entry)
+    for k in range(first_entry, last_entry + 1):
+        states[row, t + 1, 0] = tape_s0[i, k]
+        states[row, t + 1, 1] = tape_s1[i, k]
+        commands[row, t] = tape_act[i, k]
+        applied[row, t] = tape_frc[i, k]
+        rewards[row, t] = tape_rew[i, k]
+        t += 1
+
+
 @njit(cache=True, error_model="numpy")
 def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                 max_steps, first, last, lanes, totals, steps, vector, record, states, commands, applied, rewards):
@@ -284,9 +311,11 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     so that LLVM vectorises them; a lane whose episode has ended takes the
     next episode of the range. Every lane's arithmetic is that of the scalar
     kernel, so each episode's total and steps are the scalar kernel's bits.
-    With ``record``, a scalar pass after each step copies every live lane's
-    state, action, applied force and reward into row p * M + m of the
-    per-step arrays, laid out as :func:`gibbs_batch` records them.
+    With ``record``, each step's post-step state, action, applied force and
+    reward go to the lane's tape (``TAPE_STEPS`` entries) in the lane loop;
+    a lane's run of entries is copied into row p * M + m of the per-step
+    arrays, laid out as :func:`gibbs_batch` records them, when its episode
+    ends, when it moves to another slot, and when the tape is full.
     """
     literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
     literally(record)  # likewise: without recording, the lane loops are those of the unrecorded kernel
@@ -307,9 +336,15 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     step = np.zeros(width, dtype=np.int64)
     base_a = np.zeros(width, dtype=np.uint64)
     base_n = np.zeros(width, dtype=np.uint64)
-    act = np.zeros(width)  # this step's action, applied force and reward per lane (kept when recording)
-    frc = np.zeros(width)
-    rew = np.zeros(width)
+    tape_len = TAPE_STEPS if record else 1
+    # Recording: per step and lane the post-step state, action, applied force and reward (docstring).
+    tape_s0 = np.zeros((width, tape_len))
+    tape_s1 = np.zeros((width, tape_len))
+    tape_act = np.zeros((width, tape_len))
+    tape_frc = np.zeros((width, tape_len))
+    tape_rew = np.zeros((width, tape_len))
+    tape_from = np.zeros(width, dtype=np.int64)  # a lane's first entry not yet copied
+    tb = 0  # the tape entry this step writes
     lane_params = np.zeros((params.shape[1], width))  # lane-major copy: the lane loops read it contiguously
     nxt = first
     for i in range(w):
@@ -348,9 +383,11 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 done[i] = d
                 step[i] += 1
                 if record:
-                    act[i] = action
-                    frc[i] = force
-                    rew[i] = r
+                    tape_s0[i, tb] = n0_
+                    tape_s1[i, tb] = n1_
+                    tape_act[i, tb] = action
+                    tape_frc[i, tb] = force
+                    tape_rew[i, tb] = r
         else:
             for i in range(looped):
                 q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
@@ -369,18 +406,11 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 done[i] = d
                 step[i] += 1
                 if record:
-                    act[i] = action
-                    frc[i] = CAR_THRUST * action
-                    rew[i] = r
-        if record:  # scalar pass: the step just made, into each live lane's episode row
-            for i in range(active):
-                row = ep[i]
-                t = step[i]
-                states[row, t, 0] = s0[i]
-                states[row, t, 1] = s1[i]
-                commands[row, t - 1] = act[i]
-                applied[row, t - 1] = frc[i]
-                rewards[row, t - 1] = rew[i]
+                    tape_s0[i, tb] = n0_
+                    tape_s1[i, tb] = n1_
+                    tape_act[i, tb] = action
+                    tape_frc[i, tb] = CAR_THRUST * action
+                    tape_rew[i, tb] = r
         # Scalar pass: finished lanes report and take the next episode; when none is left, the last live
         # lane moves into the finished one's slot, so the live lanes stay in front and the lane loops
         # shrink with them (a lane's arithmetic does not depend on its slot).
@@ -393,6 +423,10 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
             p = idx // n_traj
             totals[p, idx - p * n_traj] = total[i]
             steps[p, idx - p * n_traj] = step[i]
+            if record:
+                _flush_lane(i, tape_from[i], tb, idx, step[i], tape_s0, tape_s1, tape_act, tape_frc, tape_rew,
+                            states, commands, applied, rewards)
+                tape_from[i] = tb + 1  # the slot's next episode starts at the next entry
             if nxt < last:
                 _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
                             base_a, base_n, step, total)
@@ -405,7 +439,19 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 continue
             active -= 1
             if i < active:  # slot i takes lane `active`, which this pass has still to check
+                if record:  # its steps so far go to its row first: its tape column is left behind
+                    _flush_lane(active, tape_from[active], tb, ep[active], step[active], tape_s0, tape_s1,
+                                tape_act, tape_frc, tape_rew, states, commands, applied, rewards)
                 _move_lane(active, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_params)
+        if record:
+            if tb == tape_len - 1:  # tape full: every live lane's run goes to its row, the tape restarts
+                for i in range(active):
+                    _flush_lane(i, tape_from[i], tb, ep[i], step[i], tape_s0, tape_s1, tape_act, tape_frc,
+                                tape_rew, states, commands, applied, rewards)
+                    tape_from[i] = 0
+                tb = 0
+            else:
+                tb += 1
         for i in range(active, looped):  # idle lanes step harmlessly from rest
             s0[i] = 0.0
             s1[i] = 0.0
