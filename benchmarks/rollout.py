@@ -27,6 +27,12 @@ and acrobot use random parameters (episodes run 1500 and 2000 steps).
     python benchmarks/rollout.py            # table
     python benchmarks/rollout.py --json     # one JSON object per line
     python benchmarks/rollout.py --clock cpu --cores 1   # steps per CPU-second (a loaded machine)
+    python benchmarks/rollout.py --record --plants pendulum --batches 640   # recorded, as the gradient runs them
+
+``--record`` measures recorded rollouts (every step's state, action, force
+and reward kept, as the policy gradient and the bags use them; the acrobot
+records through the scalar kernel only), buffers allocated per call as
+:meth:`Problem.rollout` does.
 
 ``--clock cpu`` divides by the process's CPU time instead of the wall-clock
 time: on a machine shared with other jobs, a one-thread figure then
@@ -81,20 +87,23 @@ def peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
 
-def scalar_rollout(problem):
+def scalar_rollout(problem, record=False):
     """The one-episode-at-a-time kernel whatever the batch size; returns the steps of each episode."""
     pol = problem.policy
-    placeholder = (np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
+
+    def buffers(n_episodes):
+        # Problem.rollout's per-step arrays when recording, else 1-row placeholders of the same ranks.
+        return problem._buffers(n_episodes, record)
+
     if problem.name == "acrobot":
         c = pol.centres
-        acro_placeholder = (np.zeros((1, 1, 4)),) + placeholder[1:]
 
         def acrobot_rollout(params, episodes, key):
             # Deterministic: one episode per policy (M = 1 here).
             totals = np.zeros(params.shape[0])
             steps = np.zeros(params.shape[0], dtype=np.int64)
-            acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, problem.max_steps, False,
-                          totals, steps, *acro_placeholder, False)
+            acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, problem.max_steps, record,
+                          totals, steps, *buffers(params.shape[0]), False)
             return steps
 
         return acrobot_rollout
@@ -104,19 +113,19 @@ def scalar_rollout(problem):
         steps = np.zeros(episodes.shape, dtype=np.int64)
         gibbs_batch(problem.plant_id, params, episodes, np.zeros((0, 2)), pol.centres[0], pol.centres[1],
                     pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.full(params.shape[0], key, dtype=np.uint64),
-                    problem.max_steps, False,
-                    totals, steps, *placeholder, False)
+                    problem.max_steps, record,
+                    totals, steps, *buffers(episodes.size), False)
         return steps
 
     return rollout
 
 
-def make_rollout(name, kernel):
+def make_rollout(name, kernel, record=False):
     if kernel == "scalar":
         problem = make_problem(name)
-        return problem, scalar_rollout(problem)
+        return problem, scalar_rollout(problem, record)
     problem = make_problem(name, maths="vector" if kernel == "lanes-vector" else "libm")
-    return problem, lambda p, e, k: problem.rollout(p, e, k).steps
+    return problem, lambda p, e, k: problem.rollout(p, e, k, record=record).steps
 
 
 def measure(rollout, params, batch, min_seconds, clock=time.perf_counter):
@@ -147,6 +156,7 @@ def main(argv=None):
     parser.add_argument("--min-seconds", type=float, default=1.0, help="time per measurement")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                         help="wall: steps per second (default); cpu: steps per CPU-second of this process")
+    parser.add_argument("--record", action="store_true", help="recorded rollouts (per-step arrays kept)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
 
@@ -156,13 +166,14 @@ def main(argv=None):
     if not args.json:
         features = os.environ.get("NUMBA_CPU_FEATURES", "")
         width = "512-bit vectors preferred" if "-prefer-256-bit" in features.split(",") else "numba's CPU defaults"
-        print(f"numba {numba.__version__}, {all_cores} threads available, float64, {args.clock} clock, {width}")
+        print(f"numba {numba.__version__}, {all_cores} threads available, float64, {args.clock} clock, {width}"
+              + (", recorded" if args.record else ""))
         print(f"{'plant':13s} {'kernel':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs scalar':>9s} "
               f"{'vs target':>9s} {'peak MB':>8s}")
     for name in args.plants:
         params = benchmark_policy(make_problem(name))
         kernels = [k for k in KERNELS[name] if k in args.kernels]
-        runs = {k: make_rollout(name, k)[1] for k in kernels}
+        runs = {k: make_rollout(name, k, args.record)[1] for k in kernels}
         for batch in args.batches:
             for cores in cores_list:
                 numba.set_num_threads(cores)
@@ -176,6 +187,8 @@ def main(argv=None):
                         row["clock"] = "cpu"
                     if args.vector_width != "default":
                         row["vector_width"] = args.vector_width
+                    if args.record:
+                        row["record"] = True
                     if scalar is not None:
                         row["vs_scalar"] = round(rate / scalar, 3)
                     if args.json:

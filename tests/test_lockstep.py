@@ -183,7 +183,13 @@ def test_groups_and_the_default_size():
     assert experiment.default_lockstep(4, 2) == 1        # small runs: one trial per group, as before
     assert experiment.default_lockstep(8, 2) == 2
     assert experiment.default_lockstep(60, 2) == 15      # at least 2 groups per worker
-    assert experiment.default_lockstep(1000, 2) == experiment.LOCKSTEP_MAX
+    assert experiment.default_lockstep(1000, 2) == 63     # 16 groups (8 per worker) of at most 64
+    assert experiment.default_lockstep(300, 2) == 50      # 6 equal groups, 3 per worker: not 4 x 64 + 44
+    assert experiment.default_lockstep(300, 3) == 50      # 6 groups, 2 per worker
+    for trials, workers in ((1000, 2), (300, 2), (300, 3), (977, 4), (65, 1)):
+        k = experiment.default_lockstep(trials, workers)
+        groups = experiment.lockstep_groups(range(trials), k)
+        assert k <= experiment.LOCKSTEP_MAX and len(groups) % workers == 0
     with pytest.raises(SystemExit):
         experiment.main(["--lockstep", "0", "--out", "unused"])
 

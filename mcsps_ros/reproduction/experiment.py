@@ -304,8 +304,14 @@ def default_lockstep(trials, workers):
     50 s with groups of 3 (4 per worker; rounds of 3-6 episodes, under the lane kernel's 8), 32 s with
     groups of 5 (this default), 28 s with one group of 10 per worker.
     Runs of up to 2 trials per worker run one trial per group, as before lockstep.
+    The number of groups is a multiple of the workers and the groups are as equal as they can be: 300
+    trials on 2 workers make 6 groups of 50 (3 per worker), not 64, 64, 64, 64 and 44, which kept one
+    worker busy for 172 trials' worth against 128 (the paper's acrobot run, whose trials all take as long).
     """
-    return max(1, min(LOCKSTEP_MAX, -(-trials // (LOCKSTEP_GROUPS_PER_WORKER * max(1, workers)))))
+    workers = max(1, workers)
+    groups = max(LOCKSTEP_GROUPS_PER_WORKER * workers, -(-trials // LOCKSTEP_MAX))
+    groups = -(-groups // workers) * workers
+    return max(1, -(-trials // groups))
 
 
 def default_ahead(config, problem, group):
