@@ -101,7 +101,9 @@ def constricted_move(x, v, best, local_best, r1, r2, lower, upper, inertia=INERT
     """Equation (5) then confinement; returns the new ``(x, v)``.
 
     v <- w v + c1 r1 (b - x) + c2 r2 (l - x); x <- x + v; a component that
-    leaves [lower, upper] is set to the bound and its velocity to 0.
+    leaves [lower, upper] is set to the bound and its velocity to 0. The
+    swarm moves its particles with ``_move_row``, this function compiled and
+    in place, the same bits (tested).
     """
     v = inertia * v + c1 * r1 * (best - x) + c2 * r2 * (local_best - x)
     x = x + v
@@ -281,7 +283,8 @@ class ParticleSwarm:
         if self.update == "synchronous":
             self.evaluations += f.size
             n = particles.size
-            self._update_bests(particles, f[:n], f[n:] if self.reestimates else None)
+            for k, i in enumerate(particles):  # each particle's bests are its own: order does not matter
+                self._update_best(i, f[k], f[n + k] if self.reestimates else None)
             self.iteration += 1
             return f.size
         per = 2 if self.reestimates else 1
@@ -308,7 +311,7 @@ class ParticleSwarm:
         return kept * per
 
     def _update_best(self, i, new, fresh):
-        # _update_bests for the one particle i (the asynchronous sweep's), on numpy scalars: the same bits.
+        # Equation (4)'s estimate of moved particle i (new) and, when re-estimated, of its best (fresh).
         if fresh is not None:
             if self.personal_best == "average":
                 k = self.best_samples[i]
@@ -321,22 +324,6 @@ class ParticleSwarm:
             self.best_fitness[i] = new
             self.best_samples[i] = 1
             self._best_version[i] += 1
-
-    def _update_bests(self, particles, new, fresh):
-        # Equation (4)'s estimates of the moved particles (new) and, when re-estimated, of their bests (fresh).
-        if fresh is not None:
-            if self.personal_best == "average":
-                k = self.best_samples[particles]
-                self.best_fitness[particles] = (self.best_fitness[particles] * k + fresh) / (k + 1)
-                self.best_samples[particles] = k + 1
-            else:
-                self.best_fitness[particles] = fresh
-        better = new > self.best_fitness[particles]
-        improved = particles[better]
-        self.best_positions[improved] = self.positions[improved]
-        self.best_fitness[improved] = new[better]
-        self.best_samples[improved] = 1
-        self._best_version[improved] += 1
 
     # -- the algorithm ------------------------------------------------------
     def local_best(self, i):
