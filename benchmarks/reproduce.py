@@ -1,7 +1,7 @@
 """Reproduce the paper's experiments: reduced by default (minutes on 2 cores), paper scale with ``--full``.
 
     python benchmarks/reproduce.py                      # reduced: about 100 s on 2 quiet cores (README)
-    python benchmarks/reproduce.py --full               # paper scale: estimated 2.4 h on 2 cores (README)
+    python benchmarks/reproduce.py --full               # paper scale: estimated 2.3 h on 2 cores (README)
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
     python benchmarks/reproduce.py --full --scheduler tcp://HOST:8786 --resume   # on a Dask cluster; continue
