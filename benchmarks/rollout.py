@@ -90,11 +90,8 @@ def peak_rss_mb():
 def scalar_rollout(problem, record=False):
     """The one-episode-at-a-time kernel whatever the batch size; returns the steps of each episode."""
     pol = problem.policy
-
-    def buffers(n_episodes):
-        # Problem.rollout's per-step arrays when recording, else 1-row placeholders of the same ranks.
-        return problem._buffers(n_episodes, record)
-
+    # Problem.rollout's per-step arrays (1-row placeholders of the same ranks when not recording).
+    buffers = problem._buffers
     if problem.name == "acrobot":
         c = pol.centres
 
@@ -103,7 +100,7 @@ def scalar_rollout(problem, record=False):
             totals = np.zeros(params.shape[0])
             steps = np.zeros(params.shape[0], dtype=np.int64)
             acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, problem.max_steps, record,
-                          totals, steps, *buffers(params.shape[0]), False)
+                          totals, steps, *buffers(params.shape[0], record), False)
             return steps
 
         return acrobot_rollout
@@ -114,7 +111,7 @@ def scalar_rollout(problem, record=False):
         gibbs_batch(problem.plant_id, params, episodes, np.zeros((0, 2)), pol.centres[0], pol.centres[1],
                     pol.inv_two_sigma_sq, pol.state_low, pol.state_span, np.full(params.shape[0], key, dtype=np.uint64),
                     problem.max_steps, record,
-                    totals, steps, *buffers(episodes.size), False)
+                    totals, steps, *buffers(episodes.size, record), False)
         return steps
 
     return rollout

@@ -284,15 +284,16 @@ TAPE_STEPS = 64
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _flush_lane(i, first_entry, last_entry, row, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew, states,
+def _flush_lane(i, last_entry, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew, states,
                 commands, applied, rewards):
-    """Copy lane ``i``'s tape entries ``first_entry..last_entry`` into episode row ``row``.
+    """Copy lane ``i``'s tape entries ``tape_from[i]..last_entry`` into its episode's row ``ep[i]``.
 
-    Entry ``last_entry`` is the lane's latest step, which took it to ``step`` steps; entry k is step
-    t = step - 1 - (last_entry - k): its action, force and reward at t, its post-step state at t + 1.
+    Entry ``last_entry`` is the lane's latest step, which took it to ``step[i]`` steps; entry k is step
+    t = step[i] - 1 - (last_entry - k): its action, force and reward at t, its post-step state at t + 1.
     """
-    t = step - 1 - (last_entry - first_entry)
-    for k in range(first_entry, last_entry + 1):
+    row = ep[i]
+    t = step[i] - 1 - (last_entry - tape_from[i])
+    for k in range(tape_from[i], last_entry + 1):
         states[row, t + 1, 0] = tape_s0[i, k]
         states[row, t + 1, 1] = tape_s1[i, k]
         commands[row, t] = tape_act[i, k]
@@ -425,8 +426,8 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
             totals[p, idx - p * n_traj] = total[i]
             steps[p, idx - p * n_traj] = step[i]
             if record:
-                _flush_lane(i, tape_from[i], tb, idx, step[i], tape_s0, tape_s1, tape_act, tape_frc, tape_rew,
-                            states, commands, applied, rewards)
+                _flush_lane(i, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew, states,
+                            commands, applied, rewards)
                 tape_from[i] = tb + 1  # the slot's next episode starts at the next entry
             if nxt < last:
                 _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
@@ -441,14 +442,14 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
             active -= 1
             if i < active:  # slot i takes lane `active`, which this pass has still to check
                 if record:  # its steps so far go to its row first: its tape column is left behind
-                    _flush_lane(active, tape_from[active], tb, ep[active], step[active], tape_s0, tape_s1,
-                                tape_act, tape_frc, tape_rew, states, commands, applied, rewards)
+                    _flush_lane(active, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew,
+                                states, commands, applied, rewards)
                 _move_lane(active, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_params)
         if record:
             if tb == tape_len - 1:  # tape full: every live lane's run goes to its row, the tape restarts
                 for i in range(active):
-                    _flush_lane(i, tape_from[i], tb, ep[i], step[i], tape_s0, tape_s1, tape_act, tape_frc,
-                                tape_rew, states, commands, applied, rewards)
+                    _flush_lane(i, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew,
+                                states, commands, applied, rewards)
                     tape_from[i] = 0
                 tb = 0
             else:
