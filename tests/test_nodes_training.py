@@ -6,13 +6,15 @@ import time
 import numpy as np
 import pytest
 from rcl_interfaces.srv import GetParameters
+from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
 
 from mcsps_ros import topics
 from mcsps_ros.core.problems import make_problem
 from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes.common import LATCHED_QOS
-from ros_helpers import Probe, call_service, output, run_node_cmd, start_node, stop, unique_namespace
+from ros_helpers import (Probe, call_service, output, run_node_cmd, spin_until, start_node, stop,
+                         unique_namespace)
 
 TINY = {"seed": 3, "iterations": 3, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1}
 
@@ -93,6 +95,38 @@ def test_monitor_shows_live_progress(ros, tmp_path):
         assert -1.0 <= float(fields[1]) <= 0.0 and 1.0 <= float(fields[2]) <= 3000.0
     assert [int(f[0]) for f in lines] == sorted(int(f[0]) for f in lines)
     assert len(probe.messages[topics.BEST_POLICY][-1].data) == 30
+
+
+def test_a_display_controller_that_never_answers_delays_the_exit_a_bounded_time(ros, tmp_path):
+    # A node nobody spins: the optimizer sees its set_parameters service, and no request is ever answered.
+    # As in the monitor test, M = 3 makes the run outlast discovery.
+    ns = unique_namespace()
+    mute = Node("controller", namespace=ns, context=ros.context)
+    args = ["-p", "bag_path:=none", "-p", "trajectories:=3"]
+    found = f"found {ns}/controller/set_parameters"
+    procs = []
+    try:
+        (tmp_path / "waits").mkdir()
+        first = start_node("optimizer", ns, *args, log_dir=str(tmp_path / "waits"))
+        procs.append(first)
+        assert wait_exit(first, 300) == 0, output(first)  # a hang guard
+        _, err = output(first)
+        assert found in err, err
+        assert f"{ns}/controller/set_parameters did not answer for the last best in 10 s" in err, err
+        # A signal during that wait stops the node at once, saying so.
+        (tmp_path / "stopped").mkdir()
+        second = start_node("optimizer", ns, *args, log_dir=str(tmp_path / "stopped"))
+        procs.append(second)
+        assert spin_until(ros.executor, lambda: "final best:" in output(second)[1] or second.poll() is not None, 300)
+        assert found in output(second)[1], output(second)
+        second.send_signal(signal.SIGINT)
+        assert wait_exit(second, 60) == 130, output(second)
+        _, err = output(second)
+        assert "SIGINT: interrupted before the last best reached its subscribers" in err, err
+        assert "did not answer" not in err and "Traceback" not in err, err
+    finally:
+        stop(*procs)
+        mute.destroy_node()
 
 
 def test_killing_the_controller_mid_episode_stops_the_optimizer_cleanly(ros, tmp_path):

@@ -9,22 +9,28 @@ simulator/controller pair in its namespace (:mod:`.ros_evaluator`).
 
 Published (see ``msg_docs/optimizer.md``): ``progress`` after every iteration,
 ``swarm_fitness`` (the stored estimate of every personal best) and
-``best_policy`` (latched) whenever the best changes. Each new best is also
-pushed into ``display_controller`` when one is running, without waiting for
-it, so a realtime simulator shows the current best.
+``best_policy`` (latched) whenever the best changes, and at the end the final
+selection's choice. Each new best is also pushed into ``display_controller``
+when one is running, without waiting for it, so a realtime simulator shows the
+current best. Before it exits, the node waits (at most :data:`SETTLE_SECONDS`)
+until ``best_policy``'s subscribers have the last best and the display
+controller holds it: what a process leaves behind would otherwise go with it.
 
 Exit status: 0 done, 1 the ros evaluator failed or the MCAP could not be
 written (message logged), 2 bad configuration, 130 interrupted by SIGINT or
 SIGTERM at any moment (a line logged saying what was interrupted: start-up,
-the iteration, or the MCAP write, whose unfinished file is removed).
+the iteration, the wait for the last best to be taken, or the MCAP write,
+whose unfinished file is removed).
 """
 
 import json
 import os
+import time
 
 import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor
 from rcl_interfaces.srv import SetParameters
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -35,9 +41,10 @@ from ..core.search import MonteCarloSwarmPolicySearch
 from ..recording import checkpoint
 from . import signals
 from .common import LATCHED_QOS, PROGRESS_QOS, UPDATE_QOS, declare_parameters, policy_request, resolve, run_node
-from .ros_evaluator import RosEvaluationError, RosRollouts, make_ros_evaluator
+from .ros_evaluator import ResentCall, RosEvaluationError, RosRollouts, make_ros_evaluator
 
 EVALUATION_CONTROLLER = "controller"  # the ros evaluator's controller, in the optimizer's namespace
+SETTLE_SECONDS = 10.0  # at most this long at the end for the last best to reach its subscribers and the display
 
 
 def array_msg(values, label):
@@ -69,7 +76,9 @@ class OptimizerNode(Node):
         self.best_pub = self.create_publisher(Float64MultiArray, topics.BEST_POLICY, LATCHED_QOS)
         self.display = self._display_client(p["display_controller"])
         self.best_position = None
-        self.pushed = None  # the best last sent to the display controller
+        self.pushed = None  # the best the display controller last answered for
+        self.push = None  # (ResentCall, position) of the push not yet answered
+        self.display_seen = False
 
     def _declare_pairs(self):
         """The ``pairs`` parameter (a string array without default: unset means this namespace's pair)."""
@@ -105,28 +114,76 @@ class OptimizerNode(Node):
         # Fitnesses first, so a monitor shows them on this iteration's progress line.
         self.fitness_pub.publish(array_msg(self.search.swarm.best_fitness, "personal_best_estimate"))
         self.publish_progress(record)
-        position, _ = self.search.best()
-        if self.best_position is None or not np.array_equal(position, self.best_position):
-            self.best_position = position
-            self.best_pub.publish(array_msg(position, topics.POLICY_PARAMETER))
-        self._push(position)
+        self.publish_best(self.search.best()[0])
         if record.iteration % self.p["log_every"] == 0 or record.iteration == self.p["iterations"]:
             self.get_logger().info(
                 f"iteration {record.iteration:5d}  best estimate {record.best_estimate:10.4f}  "
                 f"{self.problem.metric_name} {record.best_metric:8.1f}  trajectories {record.trajectories_used}  "
                 f"{record.seconds:.3f} s")
 
-    def _push(self, position):
-        """Send the best to the display controller if it is up and lacks it; never wait for it.
+    def publish_best(self, position):
+        """Publish ``position`` on ``best_policy`` unless it is the last one published; push it to the display."""
+        if self.best_position is None or not np.array_equal(position, self.best_position):
+            self.best_position = position
+            self.best_pub.publish(array_msg(position, topics.POLICY_PARAMETER))
+        self._push(position)
 
-        Called every iteration, so a controller discovered late still gets the current best.
+    def _push(self, position):
+        """Send ``position`` to the display controller until it answers; never wait for it.
+
+        Called every iteration, so a controller discovered late still gets the current best. A request or
+        reply can be lost while discovery is half done (the client sees the service before the service
+        sees the client), so an unanswered push is resent (:class:`~.ros_evaluator.ResentCall`); a newer
+        best, or the controller gone, replaces it.
         """
-        if self.display is None or not self.display.service_is_ready():
+        if self.display is None:
             return
-        if self.pushed is not None and np.array_equal(self.pushed, position):
+        ready = self.display.service_is_ready()
+        if ready and not self.display_seen:
+            self.display_seen = True
+            self.get_logger().info(f"found {self.display.srv_name}: each new best goes there")
+        if self.push is not None:
+            call, sent = self.push
+            response = call.poll(time.monotonic())
+            if response is not None:
+                self.push, self.pushed = None, sent
+                results = response.results
+                if not (results and results[0].successful):
+                    reason = results[0].reason if results else "no result"
+                    self.get_logger().warning(f"{self.display.srv_name} refused the best policy: {reason}",
+                                              once=True)
+            elif ready and np.array_equal(sent, position):
+                return
+            else:
+                call.cancel()
+                self.push = None
+        if not ready or (self.pushed is not None and np.array_equal(self.pushed, position)):
             return
-        self.display.call_async(policy_request(position))
-        self.pushed = position
+        self.push = (ResentCall(self.display, policy_request(position), time.monotonic()), position)
+
+    def settle(self, executor, position):
+        """Before exit: wait until ``best_policy``'s subscribers have acknowledged the last best and the
+        display controller (if one is up) has answered for ``position``, at most :data:`SETTLE_SECONDS`.
+
+        Returns ``False`` if it gave up (logged); raises :class:`~.signals.Interrupted` after a signal.
+        """
+        deadline = time.monotonic() + SETTLE_SECONDS
+        while not self.best_pub.wait_for_all_acked(Duration(seconds=0.05)):
+            executor.spin_once(timeout_sec=0)  # raises Interrupted after a signal
+            if time.monotonic() > deadline:
+                self.get_logger().warning(f"a subscriber of {self.best_pub.topic_name} did not acknowledge the "
+                                          f"last best in {SETTLE_SECONDS:.0f} s")
+                return False
+        while self.display is not None and self.display.service_is_ready():
+            self._push(position)
+            if self.push is None:
+                return True
+            executor.spin_once(timeout_sec=0.05)
+            if time.monotonic() > deadline:
+                self.get_logger().warning(f"{self.display.srv_name} did not answer for the last best in "
+                                          f"{SETTLE_SECONDS:.0f} s")
+                return False
+        return True
 
     # -- the run ----------------------------------------------------------------------------------
     def run(self, executor):
@@ -184,16 +241,23 @@ class OptimizerNode(Node):
             if checkpoints is not None:  # stopped (signal, failed pair): the last whole iteration, if not yet written
                 self.write_checkpoint(checkpoints)
         last = history[-1]
-        metric, chosen = last.best_metric, ""
+        metric, chosen, position = last.best_metric, "", self.search.best()[0]
         if p["final_selection"]:
             sel = self.search.final_selection()
-            metric = sel.metric
+            metric, position = sel.metric, sel.position
             chosen = (f", final selection: particle {sel.index} of {len(sel.candidates)} candidates, "
                       f"{sel.trajectories_used} selection trajectories")
+            self.publish_best(position)
         self.get_logger().info(
             f"final best: {self.problem.metric_name} {metric:.1f} (mean over {p['retest_trajectories']} "
             f"fresh trajectories), {last.trajectories_used} trajectories, {sum(r.seconds for r in history):.1f} s"
             f"{chosen}")
+        try:
+            self.settle(executor, position)
+        except signals.Interrupted as exc:
+            self.get_logger().warning(f"{exc.signal_name}: interrupted before the last best reached its "
+                                      f"subscribers; stopping without writing the MCAP")
+            return 130
         return self.write_bag()
 
     def bag_path(self):
