@@ -40,14 +40,17 @@ REDUCED = [
     ("mountain_car", ["--benchmark", "mountain_car", "--trials", "20"]),
     ("acrobot", ["--benchmark", "acrobot", "--trials", "4", "--iterations", "500"]),
 ]
-# Paper scale (swarm.md, "Protocol of the paper's figures"); the gradient gets the
-# paper's 200,000-trajectory budget.
+# Paper scale (swarm.md, "Protocol of the paper's figures"); the gradient gets the paper's 200,000-trajectory
+# budget and 200 trials. The paper reports no trial count for it (one sentence, "an order of 200.10^3
+# trajectories"); 200 give the share that reaches 3000 to about +-2 % and its mean trajectories to about
+# +-3 % (one standard error), while 1000 would take about 3650 s, 44 % of the whole run (README, "How long
+# the reproduction takes").
 FULL = [
     ("pendulum", ["--benchmark", "pendulum", "--final-selection"]),
     ("pendulum_keep", ["--benchmark", "pendulum", "--personal-best", "keep"]),
     ("pendulum_average", ["--benchmark", "pendulum", "--personal-best", "average"]),
-    ("pendulum_gradient", ["--benchmark", "pendulum", "--method", "gradient", "--iterations", "20000",
-                           "--retest-every", "50", "--stop-at", "3000"]),
+    ("pendulum_gradient", ["--benchmark", "pendulum", "--method", "gradient", "--trials", "200", "--iterations",
+                           "20000", "--retest-every", "50", "--stop-at", "3000"]),
     ("mountain_car", ["--benchmark", "mountain_car"]),
     ("acrobot", ["--benchmark", "acrobot"]),
 ]
@@ -79,7 +82,7 @@ def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=Fal
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--full", action="store_true", help="paper-scale trials (1000 / 1000 / 300)")
+    p.add_argument("--full", action="store_true", help="paper-scale trials (1000 / 1000 / 300; gradient 200)")
     p.add_argument("--out", default="results/reproduce", help="directory for the results files")
     p.add_argument("--figures", help="directory for the figures (default OUT/figures)")
     p.add_argument("--seed", type=int, default=2009)

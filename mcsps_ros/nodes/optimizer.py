@@ -163,9 +163,8 @@ class OptimizerNode(Node):
 
     def settle(self, executor, position):
         """Before exit: wait until ``best_policy``'s subscribers have acknowledged the last best and the
-        display controller (if one is up) has answered for ``position``, at most :data:`SETTLE_SECONDS`.
-
-        Returns ``False`` if it gave up (logged); raises :class:`~.signals.Interrupted` after a signal.
+        display controller (if one is up) has answered for ``position``, at most :data:`SETTLE_SECONDS`
+        (then a warning says which one did not). Raises :class:`~.signals.Interrupted` after a signal.
         """
         deadline = time.monotonic() + SETTLE_SECONDS
         while not self.best_pub.wait_for_all_acked(Duration(seconds=0.05)):
@@ -173,17 +172,16 @@ class OptimizerNode(Node):
             if time.monotonic() > deadline:
                 self.get_logger().warning(f"a subscriber of {self.best_pub.topic_name} did not acknowledge the "
                                           f"last best in {SETTLE_SECONDS:.0f} s")
-                return False
+                return
         while self.display is not None and self.display.service_is_ready():
             self._push(position)
             if self.push is None:
-                return True
+                return
             executor.spin_once(timeout_sec=0.05)
             if time.monotonic() > deadline:
                 self.get_logger().warning(f"{self.display.srv_name} did not answer for the last best in "
                                           f"{SETTLE_SECONDS:.0f} s")
-                return False
-        return True
+                return
 
     # -- the run ----------------------------------------------------------------------------------
     def run(self, executor):
