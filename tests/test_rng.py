@@ -2,7 +2,9 @@
 
 import numpy as np
 
-from mcsps_ros.core.rng import rollout_key, stream_base, stream_uniform, uniform01
+from numba import njit
+
+from mcsps_ros.core.rng import rollout_key, stream_base, stream_uniform, to_unit, uniform01
 
 
 def test_compiled_and_python_agree_bit_for_bit():
@@ -40,3 +42,18 @@ def test_hoisted_streams_equal_the_reference_draw():
         base = np.uint64(stream_base(key, episode, purpose))  # numba returns a Python int
         for step in (0, 1, 2999):
             assert stream_uniform(base, step) == uniform01(key, episode, step, purpose)
+
+
+@njit
+def _to_unit_all(z, out):
+    for i in range(z.shape[0]):  # a loop LLVM vectorises, as in the lane kernels
+        out[i] = to_unit(z[i])
+
+
+def test_to_unit_converts_the_53_high_bits_exactly():
+    z = np.random.default_rng(4).integers(0, 2**64, 200_000, dtype=np.uint64, endpoint=False)
+    z[:6] = [0, 2**11 - 1, 2**11, 2**63 - 1, 2**63, 2**64 - 1]  # 0, the first step, around the sign bit, the top
+    out = np.empty(z.size)
+    _to_unit_all(z, out)
+    np.testing.assert_array_equal(out, (z >> np.uint64(11)).astype(np.float64) * 2.0**-53)
+    assert out[0] == 0.0 and out[2] == 2.0**-53 and out[5] == 1.0 - 2.0**-53

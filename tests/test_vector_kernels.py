@@ -12,7 +12,7 @@ from mcsps_ros.core.plants import mountain_car_step, pendulum_step
 from mcsps_ros.core.policies import gibbs_rbf_action
 from mcsps_ros.core.problems import make_problem
 from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
-from mcsps_ros.core.vmath import vcos, vexp, vsin, vtanh
+from mcsps_ros.core.vmath import vcos, vexp, vsin, vtanh, whole_to_int
 
 KEY = 0x5EED_1234_ABCD
 GIBBS = ["pendulum", "mountain_car"]
@@ -54,6 +54,19 @@ def test_vector_maths_is_within_a_few_ulp_of_libm(f, kind, low, high, max_ulp):
     # plain Python gives the compiled bits (the reference replays call .py_func)
     with np.errstate(all="ignore"):
         np.testing.assert_array_equal([f.py_func(v) for v in x[:3000]], ours[:3000])
+
+
+@njit
+def _whole_to_int_all(x, out):
+    for i in range(x.shape[0]):
+        out[i] = whole_to_int(x[i])
+
+
+def test_whole_to_int_is_the_integer_of_a_whole_float():
+    x = np.concatenate([np.arange(-2000.0, 2001.0), [2.0**51 - 1, -(2.0**51 - 1), 2.0**40 + 3, -0.0]])
+    out = np.empty(x.size, dtype=np.int64)
+    _whole_to_int_all(x, out)
+    np.testing.assert_array_equal(out, x.astype(np.int64))
 
 
 def test_vector_exp_edges():

@@ -16,6 +16,8 @@ double in [0, 1).
 import numpy as np
 from numba import njit
 
+from .vmath import _bits_as_float
+
 # What a draw is for; part of the counter so that streams never overlap.
 PURPOSE_INIT = 0       # initial state, component index added: 0, 1, ...
 PURPOSE_ACTION = 16    # the policy's action toss
@@ -31,6 +33,24 @@ _S27 = np.uint64(27)
 _S31 = np.uint64(31)
 _S11 = np.uint64(11)
 _TO_UNIT = 1.0 / 9007199254740992.0  # 2**-53
+_S26 = np.uint64(26)
+_LOW26 = np.uint64((1 << 26) - 1)
+_TWO52_BITS = np.uint64(0x4330000000000000)  # the bits of 2**52
+_TWO52 = 4503599627370496.0
+
+
+@njit(cache=True, inline="always")
+def to_unit(z):
+    """``np.float64(z >> 11) * 2**-53`` for a uint64 ``z``: its 53 high bits as a double in [0, 1).
+
+    The 53-bit integer is converted in two exact halves of 27 and 26 bits (each or-ed into the
+    mantissa of 2**52, less 2**52), whose sum is the integer exactly: the same double. x86 has packed
+    int64-to-float64 conversions only with AVX-512DQ; on AVX2 LLVM converts lane by lane.
+    """
+    m = z >> _S11
+    hi = _bits_as_float(np.int64((m >> _S26) | _TWO52_BITS)) - _TWO52
+    lo = _bits_as_float(np.int64((m & _LOW26) | _TWO52_BITS)) - _TWO52
+    return (hi * 67108864.0 + lo) * _TO_UNIT
 
 
 @njit(cache=True, inline="always")
@@ -50,10 +70,11 @@ def stream_base(key, episode, purpose):
 
 @njit(cache=True, inline="always")
 def stream_uniform(base, step):
-    """``uniform01(key, episode, step, purpose)`` given ``base = stream_base(key, episode, purpose)``."""
+    """``uniform01(key, episode, step, purpose)`` given ``base = stream_base(key, episode, purpose)`` (the
+    same bits: :func:`to_unit` converts as ``uniform01`` does, without a float conversion)."""
     # Cast: an int64 base mixed with uint64 would be promoted to float64.
     z = mix64(np.uint64(base) + np.uint64(step) * _STEP_STRIDE)
-    return np.float64(z >> _S11) * _TO_UNIT
+    return to_unit(z)
 
 
 @njit(cache=True)

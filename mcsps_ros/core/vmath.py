@@ -2,7 +2,7 @@
 
 The pip llvmlite has no SVML, so ``math.exp`` in a numba loop is a scalar libm
 call and the loop stays scalar. These functions use only IEEE +, -, *, min,
-max, float-to-int conversion and an integer-to-float bit cast, so a loop
+max, integer +, -, shifts and bit casts between float64 and int64, so a loop
 over episodes that calls them compiles to SIMD code; the same function
 called on one number (a batch of 1, the ROS simulator and controller, or its
 ``.py_func`` in plain Python) performs the same IEEE operations in the same
@@ -53,6 +53,31 @@ def _bits_as_float(typingctx, bits):
     return sig, codegen
 
 
+@intrinsic
+def _float_as_bits(typingctx, x):
+    """The int64 whose bits are the IEEE pattern of the float64 ``x`` (an LLVM bitcast)."""
+    sig = types.int64(types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+
+    return sig, codegen
+
+
+_SHIFT_BITS = int(np.float64(_SHIFT).view(np.int64))
+
+
+@njit(cache=True, inline="always")
+def whole_to_int(kf):
+    """``np.int64(kf)`` for a whole float64 |kf| < 2**51, without a float-to-int conversion.
+
+    kf + 1.5 * 2**52 is exact (the ulp there is 1), and its bits are those of 1.5 * 2**52 plus kf.
+    x86 has packed float64-to-int64 conversions only with AVX-512DQ; on AVX2 LLVM converts lane by
+    lane, which a bit cast and an integer subtraction avoid (the same integer, so the same results).
+    """
+    return _float_as_bits(kf + _SHIFT) - _SHIFT_BITS
+
+
 @njit(cache=True, inline="always")
 def pow2(k):
     """2**k as a float64 for an integer -1022 <= k <= 1023 (exact)."""
@@ -98,7 +123,7 @@ def vexp(x):
     p = _taylor_tail(r)
     p = p * r + 1.0
     p = p * r + 1.0
-    k = np.int64(kf)
+    k = whole_to_int(kf)
     half = k >> 1
     return p * pow2(half) * pow2(k - half)
 
@@ -108,7 +133,7 @@ def _reduce(x):
     """(r, quadrant) with x = quadrant pi/2 + r, |r| <= about pi/4, quadrant in 0..3."""
     kf = (x * _TWO_OVER_PI + _SHIFT) - _SHIFT
     r = ((x - kf * _PIO2_1) - kf * _PIO2_2) - kf * _PIO2_3
-    return r, np.int64(kf) & 3
+    return r, whole_to_int(kf) & 3
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -159,7 +184,7 @@ def _expm1_nonneg(x):
     """
     kf, r = _reduce_ln2(x)
     q = r + r * r * _taylor_tail(r)
-    scale = pow2(np.int64(kf))
+    scale = pow2(whole_to_int(kf))
     return scale * q + (scale - 1.0)
 
 
