@@ -1,7 +1,7 @@
 """Reproduce the paper's experiments: reduced by default (minutes on 2 cores), paper scale with ``--full``.
 
-    python benchmarks/reproduce.py                      # reduced: about 100 s on 2 quiet cores (README)
-    python benchmarks/reproduce.py --full               # paper scale: estimated 2.3 h on 2 cores (README)
+    python benchmarks/reproduce.py                      # reduced: about 100 s on 2 AVX-512 cores, 250 s on AVX2 (README)
+    python benchmarks/reproduce.py --full               # paper scale: estimated 1.5 h on 2 AVX-512 cores (README)
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
     python benchmarks/reproduce.py --full --scheduler tcp://HOST:8786 --resume   # on a Dask cluster; continue
@@ -42,9 +42,9 @@ REDUCED = [
 ]
 # Paper scale (swarm.md, "Protocol of the paper's figures"); the gradient gets the paper's 200,000-trajectory
 # budget and 200 trials. The paper reports no trial count for it (one sentence, "an order of 200.10^3
-# trajectories"); 200 give the share that reaches 3000 to about +-2 % and its mean trajectories to about
-# +-3 % (one standard error), while 1000 would take about 3650 s, 44 % of the whole run (README, "How long
-# the reproduction takes").
+# trajectories"); 200 give the share that reaches 3000 to about +-2 % (one standard error at the 93 % of
+# the 128-trial sample), while 1000 would take about 3650 s, 44 % of the whole run (README, "How long the
+# reproduction takes").
 FULL = [
     ("pendulum", ["--benchmark", "pendulum", "--final-selection"]),
     ("pendulum_keep", ["--benchmark", "pendulum", "--personal-best", "keep"]),

@@ -7,9 +7,10 @@ import time
 import numpy as np
 import pytest
 from rosgraph_msgs.msg import Clock
+from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray, String, UInt64MultiArray
 
 from mcsps_ros import topics
 from mcsps_ros.core.problems import make_problem
@@ -17,9 +18,9 @@ from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes import inbound
 from mcsps_ros.nodes.common import LATCHED_QOS
 from mcsps_ros.nodes.controller import ControllerNode
-from mcsps_ros.nodes.ros_evaluator import RosRollouts
+from mcsps_ros.nodes.ros_evaluator import RosEvaluationError, RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode
-from ros_helpers import STREAM_QOS, Probe, output, start_node, stop, unique_namespace
+from ros_helpers import STREAM_QOS, Probe, output, spin_until, start_node, stop, unique_namespace
 
 TIMEOUT = 30.0
 KEY = 0x5EED_1234_ABCD  # any 63-bit rollout key
@@ -228,6 +229,27 @@ def test_malformed_bytes_on_the_loop_topics_are_ignored_with_a_warning(ros, tmp_
         probe.close()
         codes = stop(*procs)
     assert codes == [0, 0]
+
+
+def test_a_pair_has_the_first_timeout_until_it_has_served_an_episode(ros):
+    # The endpoints of a pair on a node nobody spins: the evaluator sees them all, and nothing ever answers
+    # (as a pair whose side of discovery lags). Its first swap gets first_timeout, not episode_timeout.
+    ns = unique_namespace()
+    mute = Node("controller", namespace=ns, context=ros.context)
+    mute.create_subscription(UInt64MultiArray, topics.RESET, lambda msg: None, STREAM_QOS)
+    mute.create_publisher(JointState, topics.STATE, STREAM_QOS)
+    mute.create_publisher(String, topics.EPISODE, STREAM_QOS)
+    probe = Probe(ros, ns, {})
+    problem = make_problem("pendulum")
+    try:
+        for first, waited in ((None, "0.5 s"), (2.0, "2.0 s")):
+            rollouts = RosRollouts(problem, probe.node, ros.executor, episode_timeout=0.5, first_timeout=first)
+            assert spin_until(ros.executor, rollouts.pairs[0].ready, TIMEOUT)
+            with pytest.raises(RosEvaluationError, match=f"did not answer SetParameters within {waited}"):
+                rollouts.rollout(np.zeros((1, problem.n_parameters)), np.array([[0]]), KEY)
+    finally:
+        probe.close()
+        mute.destroy_node()
 
 
 class SimulatorMissingTheFirstReset(SimulatorNode):

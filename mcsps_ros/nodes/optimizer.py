@@ -193,7 +193,7 @@ class OptimizerNode(Node):
             self.publish_progress(record)
         if p["evaluator"] == "ros":
             rollouts = RosRollouts(self.problem, self, executor, EVALUATION_CONTROLLER, p["episode_timeout"],
-                                   pairs=p["pairs"])
+                                   pairs=p["pairs"], first_timeout=p["startup_timeout"])
             names = ", ".join(pair.name for pair in rollouts.pairs)
             self.get_logger().info(f"ros evaluator: waiting up to {p['startup_timeout']:.0f} s for the "
                                    f"simulator/controller pair{'s' if len(rollouts.pairs) > 1 else ''} in {names}")

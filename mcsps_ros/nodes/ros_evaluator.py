@@ -157,13 +157,20 @@ class Pair:
     result once complete, raises :class:`PairFailed` when the pair goes silent
     and :class:`RosEvaluationError` when it can never serve (wrong benchmark or
     mode, a refused policy).
+
+    Until the pair has served one episode, its silences may be discovery still
+    settling (a node can see a peer's endpoint before the peer sees its own,
+    and messages sent meanwhile are lost): the first swap and episode get
+    ``first_timeout`` instead of ``episode_timeout``.
     """
 
-    def __init__(self, problem, node, namespace, controller, episode_timeout, record, drops):
+    def __init__(self, problem, node, namespace, controller, episode_timeout, record, drops, first_timeout=None):
         self.problem, self.node, self.record = problem, node, record
         self.namespace = namespace.rstrip("/") or ""
         self.name = self.namespace or "/"
         self.episode_timeout = episode_timeout
+        self.first_timeout = episode_timeout if first_timeout is None else max(first_timeout, episode_timeout)
+        self.served = False          # has completed an episode
         self.controller = controller if controller.startswith("/") else f"{self.namespace}/{controller}"
         self.reset_pub = node.create_publisher(UInt64MultiArray, self.topic(topics.RESET), STREAM_QOS)
         self.param_client = node.create_client(SetParameters, f"{self.controller}/set_parameters")
@@ -284,10 +291,14 @@ class Pair:
         else:
             self.swap = ResentCall(self.param_client, policy_request(params), now)
 
+    def _patience(self):
+        """Seconds of silence before this pair counts as failed (see the class docstring)."""
+        return self.episode_timeout if self.served else self.first_timeout
+
     def _begin(self, now):
         _, key, episode, _ = self.job
         self.collected = {"states": {}, "commands": {}, "applied": [], "rewards": []} if self.record else None
-        self.run = EpisodeRun(int(key), int(episode), self.next_request, self._send_reset, self.episode_timeout, now)
+        self.run = EpisodeRun(int(key), int(episode), self.next_request, self._send_reset, self._patience(), now)
 
     def _send_reset(self, key, episode, request):
         self.reset_pub.publish(UInt64MultiArray(data=[key, episode, request]))
@@ -331,11 +342,11 @@ class Pair:
                     raise RosEvaluationError(f"controller {self.controller} refused the policy: {result.reason}")
                 self.loaded = np.array(self.job[3], dtype=np.float64)
                 self._begin(now)
-            elif now - self.swap.sent > self.episode_timeout:
+            elif now - self.swap.sent > self._patience():
                 self.swap.cancel()
                 self.swap = None
                 raise PairFailed(f"controller {self.controller} did not answer SetParameters within "
-                                 f"{self.episode_timeout:.1f} s: {self.missing()}")
+                                 f"{self._patience():.1f} s: {self.missing()}")
             return None
         run = self.run
         if self.mismatch is not None:
@@ -352,7 +363,7 @@ class Pair:
                 self.next_request = run.request + 1
                 self.run = None
                 raise PairFailed(f"episode {run.episode} (key {run.key}) stalled ({run.phase}, {run.steps_seen} "
-                                 f"states seen): no progress for {self.episode_timeout:.1f} s ({run.restarts + 1} "
+                                 f"states seen): no progress for {run.timeout:.1f} s ({run.restarts + 1} "
                                  f"reset(s) sent); {self.missing()}")
             return None
         self.restarts += run.restarts
@@ -368,6 +379,7 @@ class Pair:
                 raise RosEvaluationError(f"episode {run.episode}: rewards sum to {sum(rewards)}, the simulator of "
                                          f"{self.name} says {total}")
         index, self.job, self.run = self.job[0], None, None
+        self.served = True
         return index, total, steps, self.collected
 
     def close(self):
@@ -389,11 +401,13 @@ class RosRollouts:
     result is the same), so the results do not depend on how many pairs there
     are or which ran what. ``record=True`` also subscribes to the command,
     applied and reward topics so that rollouts can return the per-step arrays
-    like ``problem.rollout(record=True)``.
+    like ``problem.rollout(record=True)``. ``first_timeout`` (default
+    ``episode_timeout``): the patience of a pair before its first episode is
+    done (:class:`Pair`).
     """
 
     def __init__(self, problem, node, executor, controller="controller", episode_timeout=5.0, record=False,
-                 pairs=None):
+                 pairs=None, first_timeout=None):
         self.problem = problem
         self.node = node
         self.executor = executor
@@ -402,8 +416,8 @@ class RosRollouts:
         namespaces = list(pairs) if pairs else [node.get_namespace()]
         if len(set(namespaces)) != len(namespaces):
             raise ValueError(f"pairs must be distinct namespaces, got {namespaces}")
-        self.pairs = [Pair(problem, node, ns, controller, float(episode_timeout), record, self.drops)
-                      for ns in namespaces]
+        self.pairs = [Pair(problem, node, ns, controller, float(episode_timeout), record, self.drops,
+                           None if first_timeout is None else float(first_timeout)) for ns in namespaces]
         self.dropped = []            # (pair, why) of pairs that went silent
 
     def __getattr__(self, name):
