@@ -71,7 +71,7 @@ def stream_base(key, episode, purpose):
 @njit(cache=True, inline="always")
 def stream_uniform(base, step):
     """``uniform01(key, episode, step, purpose)`` given ``base = stream_base(key, episode, purpose)`` (the
-    same bits: :func:`to_unit` converts as ``uniform01`` does, without a float conversion)."""
+    same bits: :func:`to_unit` gives the double ``uniform01`` converts to, with no int-to-float instruction)."""
     # Cast: an int64 base mixed with uint64 would be promoted to float64.
     z = mix64(np.uint64(base) + np.uint64(step) * _STEP_STRIDE)
     return to_unit(z)

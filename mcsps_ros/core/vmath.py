@@ -21,6 +21,8 @@ libm: results of the ``vector`` kernels are not the bits of the ``libm``
 ones (see ``docs/kernels.md``).
 """
 
+# numba caches each kernel by its own file: the kernels that inline these (rollout.py, plants.py,
+# policies.py) keep their old cached code after an edit here. Delete core/__pycache__/*.nbi, *.nbc.
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
