@@ -100,7 +100,8 @@ def scalar_rollout(problem, record=False):
             totals = np.zeros(params.shape[0])
             steps = np.zeros(params.shape[0], dtype=np.int64)
             acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, problem.max_steps, record,
-                          totals, steps, *buffers(params.shape[0], record), False)
+                          totals, steps, *buffers(params.shape[0], record), np.full(params.shape[0], -np.inf),
+                          False)
             return steps
 
         return acrobot_rollout

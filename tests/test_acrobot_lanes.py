@@ -193,3 +193,68 @@ def test_vector_flags_reach_the_per_step_classes():
     s = (1.0, 0.4, -2.0, 3.0)
     assert plants.acrobot_step(*s, 0.5, True) == plants.acrobot_step.py_func(*s, 0.5, True)
     assert math.isclose(plants.acrobot_step(*s, 0.5, True)[0], plants.acrobot_step(*s, 0.5)[0], rel_tol=1e-15)
+
+
+def _expected_stop(rewards, cutoff, max_steps):
+    """(total, steps) of an episode with these per-step rewards stopped at the first hopeless step."""
+    total = 0.0
+    for t, r in enumerate(rewards, start=1):
+        total += r
+        if total + (max_steps - t) <= cutoff:
+            return total, t
+    return total, max_steps
+
+
+@pytest.mark.parametrize("maths", MATHS)
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_cutoff_stops_an_episode_at_its_first_hopeless_step(maths, threads, monkeypatch):
+    # Goal-reaching rows and random ones, each with cutoffs below, at and above its whole total, none
+    # (-inf) and high ones (1500: a row that never reaches the goal box stops at step 500), in one
+    # batch: the lanes then run episodes of different lengths side by side and start new ones midway.
+    problem = make_problem("acrobot", maths=maths)
+    T = problem.max_steps
+    rows = np.concatenate([_seed0_rows()[GOAL_ROWS], _mixed_params(5, seed=7)])
+    recorded = problem.rollout(rows, _episodes(len(rows)), record=True)
+    whole = recorded.totals[:, 0]
+    assert whole.max() > 0
+    params, cutoffs, expected = [], [], []
+    for k, row in enumerate(rows):
+        for cutoff in (whole[k] - 1, whole[k], whole[k] + 3, -np.inf, 1500.0, 1995.0):
+            params.append(row)
+            cutoffs.append(cutoff)
+            expected.append(_expected_stop(recorded.rewards[k, 0], cutoff, T))
+    params, cutoffs = np.array(params), np.array(cutoffs)
+    want_totals = np.array([e[0] for e in expected])
+    want_steps = np.array([e[1] for e in expected])
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(_threads(threads))
+        lanes = problem.rollout(params, _episodes(len(params)), cutoffs=cutoffs)
+    finally:
+        numba.set_num_threads(before)
+    scalar = _scalar_with(problem, params, cutoffs, monkeypatch)
+    for got in (lanes, scalar):
+        np.testing.assert_array_equal(got.totals[:, 0], want_totals)
+        np.testing.assert_array_equal(got.steps[:, 0], want_steps)
+    # What a swarm relies on: exact above the cutoff, at most the cutoff otherwise.
+    exact = np.repeat(whole, 6)
+    above = exact > cutoffs
+    np.testing.assert_array_equal(lanes.totals[above, 0], exact[above])
+    assert (lanes.totals[~above, 0] <= cutoffs[~above]).all()
+    assert (lanes.steps[above, 0] == T).all()
+    assert 500 in want_steps and (want_steps < T).sum() > len(rows)  # under 1500 a random row stops at 500
+
+
+def _scalar_with(problem, params, cutoffs, monkeypatch):
+    with monkeypatch.context() as m:
+        m.setattr(problems, "ACRO_LANE_MIN_POLICIES", 10 ** 9)
+        return problem.rollout(params, _episodes(params.shape[0]), cutoffs=cutoffs)
+
+
+@pytest.mark.parametrize("cutoffs, message", [(np.zeros(3), r"shape \(4,\)"), (np.array([0, 1, np.nan, 2]), "NaN")])
+def test_bad_cutoffs_are_refused(cutoffs, message):
+    for name in ("acrobot", "pendulum"):
+        problem = make_problem(name)
+        params = np.zeros((4, problem.n_parameters))
+        with pytest.raises(ValueError, match=message):
+            problem.rollout(params, _episodes(4), 0, cutoffs=cutoffs)

@@ -251,3 +251,31 @@ def test_runs_on_one_shared_pool_give_the_files_of_their_own_pools(tmp_path):
     own = trial_lines(tmp_path / "own" / FILENAME)
     assert len(own) == 5
     assert trial_lines(tmp_path / "first" / FILENAME) == own == trial_lines(tmp_path / "second" / FILENAME)
+
+
+def test_acrobot_searches_stopping_hopeless_episodes_keep_their_histories():
+    # ParticleSwarm.cutoffs through the lockstep round and the lane kernel (3 searches, 75 rows a call)
+    # and alone asking one particle at a time (the scalar kernel): the history of whole episodes, in
+    # fewer steps.
+    def run(prune, seeds, ahead=None):
+        problem = make_problem("acrobot", maths="vector")
+        ran = []
+        rollout = problem.rollout
+
+        def counting(*args, **kwargs):
+            result = rollout(*args, **kwargs)
+            ran.append((int(result.steps[:, 0].sum()), result.steps.shape[0] * problem.max_steps))
+            return result
+
+        problem.rollout = counting
+        searches = [MonteCarloSwarmPolicySearch(problem, seed=s, retest_trajectories=1, ahead=ahead, prune=prune)
+                    for s in seeds]
+        histories = run_lockstep([s.requests(100) for s in searches], problem)
+        return [history(h) for h in histories], sum(r[0] for r in ran) / sum(r[1] for r in ran)
+
+    whole, whole_share = run(False, [4, 5, 6])
+    pruned, pruned_share = run(True, [4, 5, 6])
+    assert pruned == whole
+    assert whole_share == 1.0 and pruned_share < 0.999
+    alone, alone_share = run(True, [5], ahead=1)
+    assert alone == whole[1:2] and alone_share < 1.0

@@ -310,3 +310,30 @@ def test_a_search_asking_ahead_has_the_one_at_a_time_history(name, mode):
         assert (other.evaluator.next_episode, other.evaluator.trajectories_used) == (
             base.evaluator.next_episode, base.evaluator.trajectories_used)
     assert wasted[1] == 0 and wasted[25] > 0  # chains did break, and were undone
+
+
+def test_cutoffs_are_the_stored_bests_of_the_asked_particles():
+    swarm = ParticleSwarm(2, (-10, 10), seed=9, noisy=False)
+    swarm.ask()
+    assert swarm.cutoffs() is None  # the initial positions are all kept
+    values = np.arange(25, dtype=np.float64)
+    initialise(swarm, values)
+    swarm.ask(ahead=3)
+    np.testing.assert_array_equal(swarm.cutoffs(), values[:3])
+    kept = swarm.best_positions.copy()
+    swarm.tell(values[:3])  # at the cutoff: discarded, as any value below it would be
+    np.testing.assert_array_equal(swarm.best_positions, kept)
+    swarm.ask(ahead=2)
+    np.testing.assert_array_equal(swarm.cutoffs(), values[3:5])
+    swarm.tell([3.5, -1.0])
+    assert swarm.best_fitness[3] == 3.5 and swarm.best_fitness[4] == 4.0
+    with pytest.raises(RuntimeError, match="pending"):
+        swarm.cutoffs()
+    sync = ParticleSwarm(2, (-10, 10), seed=9, noisy=False, update="synchronous")
+    initialise(sync, values)
+    sync.ask()
+    np.testing.assert_array_equal(sync.cutoffs(), values)
+    noisy = ParticleSwarm(2, (-10, 10), seed=9)  # re-estimates: the new position meets a fresh estimate
+    initialise(noisy, values)
+    noisy.ask()
+    assert noisy.cutoffs() is None

@@ -48,7 +48,7 @@ def serve_together(problem, requests):
     every request has the same M, else one row per episode (the policy row
     repeated M times; an episode is the same in either layout). Each row
     carries its request's rollout key. Returns a list in the order of
-    ``requests``.
+    ``requests``; cutoffs are kept with their rows.
     """
     results = [None] * len(requests)
     for record in (False, True):
@@ -56,7 +56,8 @@ def serve_together(problem, requests):
         if not chosen:
             continue
         group = [requests[k] for k in chosen]
-        if len({r.episodes.shape[1] for r in group}) == 1:
+        per_row = len({r.episodes.shape[1] for r in group}) == 1
+        if per_row:
             params = np.concatenate([r.params for r in group])
             episodes = np.concatenate([r.episodes for r in group])
             sizes = [r.episodes.shape[0] for r in group]
@@ -65,7 +66,13 @@ def serve_together(problem, requests):
             episodes = np.concatenate([r.episodes.reshape(-1, 1) for r in group])
             sizes = [r.episodes.size for r in group]
         keys = np.repeat(np.array([r.key for r in group], dtype=np.uint64), sizes)
-        rollouts = problem.rollout(params, episodes, keys, record=record)
+        cutoffs = None
+        if any(r.cutoffs is not None for r in group):
+            # -inf (none) for requests without; in the one-row-per-episode layout, repeated with the policy.
+            cutoffs = np.concatenate([
+                np.repeat(np.full(r.episodes.shape[0], -np.inf) if r.cutoffs is None else r.cutoffs,
+                          1 if per_row else r.episodes.shape[1]) for r in group])
+        rollouts = problem.rollout(params, episodes, keys, record=record, cutoffs=cutoffs)
         for k, part in zip(chosen, _split(rollouts, sizes, [r.episodes.shape for r in group])):
             results[k] = part
     return results

@@ -88,15 +88,36 @@ class Problem:
             policies.check_parameters(p[bad], self.n_parameters, f"{self.name} policy (row {bad})")
         return np.ascontiguousarray(p)
 
-    def rollout(self, params, episodes, key, record=False, starts=None):
+    # Whether rollout() can stop an episode early on its row's cutoff (see rollout()).
+    uses_cutoffs = False
+
+    def rollout(self, params, episodes, key, record=False, starts=None, cutoffs=None):
         """Run episode ``episodes[p, m]`` with policy ``params[p]`` under rollout ``key``.
 
         ``key`` is one rollout key for every row, or an array of shape (P,)
         with the key of each row (one call for the requests of several runs,
         :mod:`mcsps_ros.core.lockstep`); an episode's trajectory depends on its
         row's key and index only, so both forms give the same bits.
+
+        ``cutoffs``: optional (P,) fitness values; a row whose fitness cannot
+        exceed its cutoff may stop early and then reports a fitness at most
+        its cutoff (and the steps it ran), while a row that ends above its
+        cutoff is exact. Problems with ``uses_cutoffs`` False (the noisy
+        ones: no early bound on their fitness) run every row whole.
         """
         raise NotImplementedError
+
+    @staticmethod
+    def _cutoffs(cutoffs, n_policies):
+        """``cutoffs`` as a (P,) float64 array (``-inf`` for none); ``ValueError`` on a wrong shape or NaN."""
+        if cutoffs is None:
+            return np.full(n_policies, -np.inf)
+        c = np.asarray(cutoffs, dtype=np.float64)
+        if c.shape != (n_policies,):
+            raise ValueError(f"cutoffs must have shape ({n_policies},), got {c.shape}")
+        if np.isnan(c).any():
+            raise ValueError("cutoffs must not be NaN")
+        return np.ascontiguousarray(c)
 
     @staticmethod
     def _keys(key, n_policies):
@@ -168,10 +189,11 @@ class _GibbsProblem(Problem):
     def vector(self):
         return self.maths == "vector"
 
-    def rollout(self, params, episodes, key, record=False, starts=None):
+    def rollout(self, params, episodes, key, record=False, starts=None, cutoffs=None):
         params = self.check_parameters(params)
         episodes = self._episodes(episodes, params.shape[0])
         keys = self._keys(key, params.shape[0])
+        self._cutoffs(cutoffs, params.shape[0])  # checked, then not used: every episode runs whole
         n = episodes.size
         if starts is None:
             starts = np.zeros((0, 2))
@@ -290,10 +312,13 @@ class AcrobotProblem(Problem):
 
     Fitness = metric = steps in the goal box (0..2000). ``episodes`` and
     ``key`` are accepted for a uniform interface and do not change anything.
+    A row with a cutoff stops once it cannot end above it
+    (:func:`~mcsps_ros.core.rollout.acrobot_hopeless`), in every kernel alike.
     """
 
     name = "acrobot"
     metric_name = "steps_in_goal"
+    uses_cutoffs = True  # fitness = steps in the goal box: at most the steps so far plus the steps left
     selection_tolerance = 0.0  # deterministic: a stored estimate is exact, only ties are close
 
     def __init__(self, centres=None, widths=(0.25, 0.25, 2.25, 2.25), bounds=(-300.0, 300.0), maths="libm"):
@@ -306,12 +331,13 @@ class AcrobotProblem(Problem):
     def vector(self):
         return self.maths == "vector"
 
-    def rollout(self, params, episodes, key=0, record=False, starts=None):
+    def rollout(self, params, episodes, key=0, record=False, starts=None, cutoffs=None):
         if starts is not None:
             raise ValueError("acrobot episodes always start at (3pi/2, 0, 0, 0); starts are not supported")
         params = self.check_parameters(params)
         episodes = self._episodes(episodes, params.shape[0])
         n_pol = params.shape[0]
+        cutoffs = self._cutoffs(cutoffs, n_pol)
         totals = np.zeros(n_pol)
         steps = np.zeros(n_pol, dtype=np.int64)
         states, commands, applied, rewards = self._buffers(n_pol, record)
@@ -321,10 +347,10 @@ class AcrobotProblem(Problem):
             # One episode per policy (deterministic): the lanes run over policies. The same bits.
             chunks = max(1, min(numba.get_num_threads(), n_pol // ACRO_LANES))
             acrobot_rollout_lanes(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, chunks,
-                                  totals, steps, self.vector)
+                                  totals, steps, cutoffs, self.vector)
         else:
             acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, record, totals,
-                          steps, states, commands, applied, rewards, self.vector)
+                          steps, states, commands, applied, rewards, cutoffs, self.vector)
         # Deterministic: all M trajectories of a policy are the same one; recorded arrays keep M = 1.
         m = episodes.shape[1]
         result = _result(totals[:, None], steps[:, None], record, states, commands, applied, rewards)

@@ -16,7 +16,7 @@ double in [0, 1).
 import numpy as np
 from numba import njit
 
-from .vmath import _bits_as_float
+from .vmath import bits_as_float
 
 # What a draw is for; part of the counter so that streams never overlap.
 PURPOSE_INIT = 0       # initial state, component index added: 0, 1, ...
@@ -48,8 +48,8 @@ def to_unit(z):
     int64-to-float64 conversions only with AVX-512DQ; on AVX2 LLVM converts lane by lane.
     """
     m = z >> _S11
-    hi = _bits_as_float(np.int64((m >> _S26) | _TWO52_BITS)) - _TWO52
-    lo = _bits_as_float(np.int64((m & _LOW26) | _TWO52_BITS)) - _TWO52
+    hi = bits_as_float(np.int64((m >> _S26) | _TWO52_BITS)) - _TWO52
+    lo = bits_as_float(np.int64((m & _LOW26) | _TWO52_BITS)) - _TWO52
     return (hi * 67108864.0 + lo) * _TO_UNIT
 
 

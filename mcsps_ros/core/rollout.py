@@ -79,38 +79,16 @@ def gibbs_episode(plant_id, params, s0, s1, centres0, centres1, inv_two_sigma_sq
     return total, steps
 
 
-@njit(cache=True)
-def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, states, commands, applied,
-                    rewards, scratch, vector=False):
-    """One acrobot episode from (3pi/2, 0, 0, 0); deterministic. Returns ``(total_reward, steps)``.
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_hopeless(total, steps_left, cutoff):
+    """Whether an acrobot episode with ``total`` steps in the goal box and ``steps_left`` to go cannot end above ``cutoff``.
 
-    ``vector``: sin, cos, exp and tanh from :mod:`mcsps_ros.core.vmath` in the policy and the step.
+    Even in the goal box for every step left it ends at ``total + steps_left``. A swarm
+    discards the estimate of a new position that does not beat its personal best (the plant is
+    deterministic, so the best's stored estimate is exact): such an episode may stop here, and the
+    swarm's history is the same (``docs/kernels.md``, "Hopeless acrobot episodes").
     """
-    literally(vector)  # one compilation per maths: the libm code has no maths branch left in its loops
-    th1, th2, dth1, dth2 = ACRO_INITIAL_STATE
-    if record:
-        states[0, 0] = th1
-        states[0, 1] = th2
-        states[0, 2] = dth1
-        states[0, 3] = dth2
-    total = 0.0
-    steps = 0
-    while steps < max_steps:
-        torque = acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch, vector)
-        th1, th2, dth1, dth2, reward, done = acrobot_step(th1, th2, dth1, dth2, torque, vector)
-        total += reward
-        if record:
-            states[steps + 1, 0] = th1
-            states[steps + 1, 1] = th2
-            states[steps + 1, 2] = dth1
-            states[steps + 1, 3] = dth2
-            commands[steps] = torque
-            applied[steps] = torque
-            rewards[steps] = reward
-        steps += 1
-        if done:
-            break
-    return total, steps
+    return total + steps_left <= cutoff
 
 
 @njit(cache=True, parallel=True)
@@ -147,20 +125,62 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
             max_steps, record, states[r], commands[r], applied[r], rewards[r], scratch, vector)
 
 
+@njit(cache=True)
+def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, states, commands, applied,
+                    rewards, scratch, cutoff, vector=False):
+    """One acrobot episode from (3pi/2, 0, 0, 0); deterministic. Returns ``(total_reward, steps)``.
+
+    ``cutoff``: the episode stops after the first step from which it can no longer end above it
+    (:func:`acrobot_hopeless`; ``-inf``: never); its total is then the steps in the goal box so far,
+    at most ``cutoff``. ``vector``: sin, cos, exp and tanh from :mod:`mcsps_ros.core.vmath` in the
+    policy and the step.
+    """
+    literally(vector)  # one compilation per maths: the libm code has no maths branch left in its loops
+    th1, th2, dth1, dth2 = ACRO_INITIAL_STATE
+    if record:
+        states[0, 0] = th1
+        states[0, 1] = th2
+        states[0, 2] = dth1
+        states[0, 3] = dth2
+    total = 0.0
+    steps = 0
+    while steps < max_steps:
+        torque = acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch, vector)
+        th1, th2, dth1, dth2, reward, done = acrobot_step(th1, th2, dth1, dth2, torque, vector)
+        total += reward
+        if record:
+            states[steps + 1, 0] = th1
+            states[steps + 1, 1] = th2
+            states[steps + 1, 2] = dth1
+            states[steps + 1, 3] = dth2
+            commands[steps] = torque
+            applied[steps] = torque
+            rewards[steps] = reward
+        steps += 1
+        if done or acrobot_hopeless(total, max_steps - steps, cutoff):
+            break
+    return total, steps
+
+
 @njit(cache=True, parallel=True)
 def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states, commands,
-                  applied, rewards, vector=False):
-    """One (deterministic) acrobot episode per row of ``params``, in parallel (recording as in gibbs_batch)."""
+                  applied, rewards, cutoffs, vector=False):
+    """One (deterministic) acrobot episode per row of ``params``, in parallel (recording as in gibbs_batch).
+
+    ``cutoffs[p]``: :func:`acrobot_episode`'s cutoff of row ``p`` (``-inf`` runs it whole).
+    """
     for i in prange(params.shape[0]):
         p = np.int64(i)
         r = p if record else 0
         scratch = np.empty(m2.shape[0] + m3.shape[0] + m4.shape[0])
         if vector:
             totals[p], steps[p] = acrobot_episode(params[p], m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
-                                                  states[r], commands[r], applied[r], rewards[r], scratch, True)
+                                                  states[r], commands[r], applied[r], rewards[r], scratch,
+                                                  cutoffs[p], True)
         else:
             totals[p], steps[p] = acrobot_episode(params[p], m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
-                                                  states[r], commands[r], applied[r], rewards[r], scratch, False)
+                                                  states[r], commands[r], applied[r], rewards[r], scratch,
+                                                  cutoffs[p], False)
 
 
 # --------------------------------------------------------------------------
@@ -524,8 +544,21 @@ def _inner4(lane_params, j, i, f4):
     return inner
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _load_acrobot_lane(i, p, params, lane_params, th1, th2, dth1, dth2, total, left, max_steps, policy, cut,
+                       cutoffs):
+    # Lane i starts policy p's episode from the initial state.
+    for k in range(params.shape[1]):
+        lane_params[k, i] = params[p, k]
+    th1[i], th2[i], dth1[i], dth2[i] = ACRO_INITIAL_STATE
+    total[i] = 0.0
+    left[i] = max_steps
+    policy[i] = p
+    cut[i] = cutoffs[p]
+
+
 @njit(cache=True, error_model="numpy")
-def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, vector):
+def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs, vector):
     """Acrobot episodes of policies ``first..last-1``, ``ACRO_LANES`` at a time, side by side in lanes.
 
     The same IEEE operations in the same order as :func:`acrobot_episode`
@@ -538,14 +571,19 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
     third axis's 4 too), then the torque (LQR and 2 tanh both computed, the
     goal box selects: the branch of the scalar policy) and the step. Needs 4
     centres on axes 3 and 4 (the paper's grid); fills ``totals[p]`` and
-    ``steps[p]``. Acrobot episodes all run ``max_steps`` steps (the plant
-    never terminates), so a block of lanes starts and ends together; a lane
-    whose step reported ``done`` would stop counting, as the scalar kernel does.
+    ``steps[p]``.
+
+    A lane's episode ends after ``max_steps`` steps, when its step reports
+    ``done`` (the acrobot never does) or once :func:`acrobot_hopeless` holds
+    for ``cutoffs[p]``, as :func:`acrobot_episode` stops; the lane then
+    starts the next policy's episode (policies start lowest cutoff first),
+    so lanes run episodes of different lengths side by side. With no cutoff
+    (``-inf``) all of a block's episodes start and end together.
 
     The lane arrays have rows of the constant length ``ACRO_LANES`` and every
     lane loop runs over all of them (a constant trip count: no remainder
-    loop; lanes past the block's episodes run a zero policy and are not
-    reported). Call it through :func:`acrobot_rollout_lanes`.
+    loop; an idle lane, with no policy left to start, runs on uncounted).
+    Call it through :func:`acrobot_rollout_lanes`.
     """
     literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
     if m2.shape[0] != 4 or m3.shape[0] != 4 or m4.shape[0] != 4:
@@ -559,8 +597,13 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
     dth1 = np.empty(W)
     dth2 = np.empty(W)
     total = np.empty(W)
-    count = np.empty(W, dtype=np.int64)
+    # Steps left as a float64: whole numbers, exact; an int64 counter would need a conversion per
+    # lane for acrobot_hopeless, which AVX2 has no packed instruction for.
+    left = np.empty(W)
     live = np.empty(W, dtype=np.bool_)
+    ended = np.empty(W, dtype=np.bool_)
+    cut = np.empty(W)
+    policy = np.empty(W, dtype=np.int64)
     acc = np.empty(W)
     f1 = np.empty((n1, W))
     f2 = np.empty((n2, W))
@@ -569,89 +612,100 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
     lane_params = np.empty((n_par, W))  # lane-major: the innermost loops read it contiguously
     g0, g1, g2, g3 = gain[0], gain[1], gain[2], gain[3]
     inv0, inv1, inv2, inv3 = inv_two_s_sq[0], inv_two_s_sq[1], inv_two_s_sq[2], inv_two_s_sq[3]
-    for start in range(first, last, W):
-        b = min(W, last - start)
-        # Every lane loop runs over all W lanes (a constant trip count, no remainder loop); lanes past
-        # the block's b episodes run a zero policy from the start state and are not reported.
-        for k in range(n_par):
-            for i in range(b):
-                lane_params[k, i] = params[start + i, k]
-            for i in range(b, W):
+    # Policies start in the order of their cutoffs, lowest first: a high cutoff stops its episode early
+    # (from step max_steps - cutoff on), so the episodes that end the call are short ones, and few lanes
+    # idle at its end. An episode's bits do not depend on its lane or start.
+    order = first + np.argsort(cutoffs[first:last], kind="mergesort")
+    following = 0  # the next policy to start: order[following]
+    for i in range(W):
+        if following < order.size:
+            _load_acrobot_lane(i, order[following], params, lane_params, th1, th2, dth1, dth2, total, left, max_steps,
+                               policy, cut, cutoffs)
+            following += 1
+            live[i] = True
+        else:
+            # Idle from the start: a zero policy from the initial state, uncounted.
+            for k in range(n_par):
                 lane_params[k, i] = 0.0
-        for i in range(W):
             th1[i], th2[i], dth1[i], dth2[i] = ACRO_INITIAL_STATE
             total[i] = 0.0
-            count[i] = 0
-            live[i] = i < b
-        active = b
-        t = 0
-        while t < max_steps and active > 0:
-            # RBF factors of the pre-step state, one axis at a time (acrobot_torque's scratch and e1).
-            # The angle factors in two passes (exponent, then exp): the same operations, and two short
-            # loops that keep their constants in registers run faster than one long one.
-            for a in range(n1):
-                c = m1[a]
-                for i in range(W):
-                    f1[a, i] = acrobot_angle_exponent(th1[i], c, inv0, vector)
-                for i in range(W):
-                    f1[a, i] = _exp(f1[a, i], vector)
-            for a in range(n2):
-                c = m2[a]
-                for i in range(W):
-                    f2[a, i] = acrobot_angle_exponent(th2[i], c, inv1, vector)
-                for i in range(W):
-                    f2[a, i] = _exp(f2[a, i], vector)
-            for a in range(4):
-                c = m3[a]
-                for i in range(W):
-                    f3[a, i] = rbf_factor(dth1[i], c, inv2, vector)
-            for a in range(4):
-                c = m4[a]
-                for i in range(W):
-                    f4[a, i] = rbf_factor(dth2[i], c, inv3, vector)
-            # acc = p0 + sum over (a, bb, c) of ((e1 e2) e3) inner, in acrobot_torque's order.
+            left[i] = max_steps
+            cut[i] = math.inf
+            live[i] = False
+    active = min(W, last - first)
+    while active > 0:
+        # RBF factors of the pre-step state, one axis at a time (acrobot_torque's scratch and e1).
+        # The angle factors in two passes (exponent, then exp): the same operations, and two short
+        # loops that keep their constants in registers run faster than one long one.
+        for a in range(n1):
+            c = m1[a]
             for i in range(W):
-                acc[i] = lane_params[0, i]
-            j = 1
-            for a in range(n1):
-                for i in range(W):
-                    e1 = f1[a, i]
-                    s = acc[i]
-                    for bb in range(4):
-                        e12 = e1 * f2[bb, i]
-                        s += e12 * f3[0, i] * _inner4(lane_params, j + 16 * bb, i, f4)
-                        s += e12 * f3[1, i] * _inner4(lane_params, j + 16 * bb + 4, i, f4)
-                        s += e12 * f3[2, i] * _inner4(lane_params, j + 16 * bb + 8, i, f4)
-                        s += e12 * f3[3, i] * _inner4(lane_params, j + 16 * bb + 12, i, f4)
-                    acc[i] = s
-                j += 64
-            # Torque (the goal box picks LQR or 2 tanh: a select, not a branch) and the plant step.
+                f1[a, i] = acrobot_angle_exponent(th1[i], c, inv0, vector)
             for i in range(W):
-                a1, a2, v1, v2 = th1[i], th2[i], dth1[i], dth2[i]
-                lqr = acrobot_lqr_torque(a1, a2, v1, v2, g0, g1, g2, g3)
-                swing = acrobot_squash(acc[i], vector)
-                torque = lqr if acrobot_in_goal(a1, a2, v1, v2) else swing
-                n_a1, n_a2, n_v1, n_v2, reward, done = acrobot_step(a1, a2, v1, v2, torque, vector)
-                th1[i] = n_a1
-                th2[i] = n_a2
-                dth1[i] = n_v1
-                dth2[i] = n_v2
-                on = live[i]
-                total[i] = total[i] + reward if on else total[i]
-                count[i] = count[i] + 1 if on else count[i]
-                live[i] = on and not done
-            t += 1
-            if t < max_steps:
-                active = 0
-                for i in range(b):
-                    active += live[i]
-        for i in range(b):
-            totals[start + i] = total[i]
-            steps[start + i] = count[i]
+                f1[a, i] = _exp(f1[a, i], vector)
+        for a in range(n2):
+            c = m2[a]
+            for i in range(W):
+                f2[a, i] = acrobot_angle_exponent(th2[i], c, inv1, vector)
+            for i in range(W):
+                f2[a, i] = _exp(f2[a, i], vector)
+        for a in range(4):
+            c = m3[a]
+            for i in range(W):
+                f3[a, i] = rbf_factor(dth1[i], c, inv2, vector)
+        for a in range(4):
+            c = m4[a]
+            for i in range(W):
+                f4[a, i] = rbf_factor(dth2[i], c, inv3, vector)
+        # acc = p0 + sum over (a, bb, c) of ((e1 e2) e3) inner, in acrobot_torque's order.
+        for i in range(W):
+            acc[i] = lane_params[0, i]
+        j = 1
+        for a in range(n1):
+            for i in range(W):
+                e1 = f1[a, i]
+                s = acc[i]
+                for bb in range(4):
+                    e12 = e1 * f2[bb, i]
+                    s += e12 * f3[0, i] * _inner4(lane_params, j + 16 * bb, i, f4)
+                    s += e12 * f3[1, i] * _inner4(lane_params, j + 16 * bb + 4, i, f4)
+                    s += e12 * f3[2, i] * _inner4(lane_params, j + 16 * bb + 8, i, f4)
+                    s += e12 * f3[3, i] * _inner4(lane_params, j + 16 * bb + 12, i, f4)
+                acc[i] = s
+            j += 64
+        # Torque (the goal box picks LQR or 2 tanh: a select, not a branch) and the plant step.
+        for i in range(W):
+            a1, a2, v1, v2 = th1[i], th2[i], dth1[i], dth2[i]
+            lqr = acrobot_lqr_torque(a1, a2, v1, v2, g0, g1, g2, g3)
+            swing = acrobot_squash(acc[i], vector)
+            torque = lqr if acrobot_in_goal(a1, a2, v1, v2) else swing
+            n_a1, n_a2, n_v1, n_v2, reward, done = acrobot_step(a1, a2, v1, v2, torque, vector)
+            th1[i] = n_a1
+            th2[i] = n_a2
+            dth1[i] = n_v1
+            dth2[i] = n_v2
+            on = live[i]
+            total[i] = total[i] + reward if on else total[i]
+            left[i] = left[i] - 1.0 if on else left[i]
+            # Bitwise, not short-circuit: a select the loop vectorises.
+            ended[i] = on & (done | (left[i] == 0.0) | acrobot_hopeless(total[i], left[i], cut[i]))
+        # Report the episodes that ended; their lanes start the next policies, or go idle.
+        for i in range(W):
+            if ended[i]:
+                totals[policy[i]] = total[i]
+                steps[policy[i]] = max_steps - np.int64(left[i])
+                if following < order.size:
+                    _load_acrobot_lane(i, order[following], params, lane_params, th1, th2, dth1, dth2, total, left,
+                                       max_steps, policy, cut, cutoffs)
+                    following += 1
+                else:
+                    live[i] = False
+                    active -= 1
 
 
 @njit(cache=True, parallel=True)
-def acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, vector):
+def acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
+                        vector):
     """:func:`acrobot_batch` without recording, in lanes: ``chunks`` ranges of policies in parallel."""
     n = params.shape[0]
     for c in prange(chunks):
@@ -660,12 +714,15 @@ def acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, c
         if last <= first:
             continue
         if vector:
-            acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, True)
+            acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
+                          True)
         else:
-            acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, False)
+            acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
+                          False)
 
 
-def acrobot_rollout_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, vector):
+def acrobot_rollout_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
+                          vector):
     """:func:`acrobot_lanes_batch`, compiled (on its first call, unless cached) with LLVM's loop
     interleave count forced to ``ACRO_INTERLEAVE``.
 
@@ -678,6 +735,7 @@ def acrobot_rollout_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps,
     """
     llvm.set_option("", f"-force-vector-interleave={ACRO_INTERLEAVE}")
     try:
-        acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, vector)
+        acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
+                            vector)
     finally:
         llvm.set_option("", "-force-vector-interleave=0")

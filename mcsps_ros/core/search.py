@@ -17,6 +17,7 @@ re-test rollout key.
 
 import time
 from dataclasses import asdict, dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -78,11 +79,13 @@ class RolloutRequest:
     episodes: np.ndarray   # (P, M) int64, global episode indices
     key: int               # the asking run's rollout key
     record: bool = False   # whether per-step arrays are wanted
+    cutoffs: Optional[np.ndarray] = None  # (P,): the fitness a row must exceed to matter (Problem.rollout)
 
 
 def serve(problem, request):
     """The :class:`~mcsps_ros.core.problems.Rollouts` of ``request``, run in this process by ``problem``."""
-    return problem.rollout(request.params, request.episodes, request.key, record=request.record)
+    return problem.rollout(request.params, request.episodes, request.key, record=request.record,
+                           cutoffs=request.cutoffs)
 
 
 def drive(requests, problem):
@@ -121,12 +124,13 @@ class MonteCarloEvaluator:
         self.next_episode += count
         return episodes.reshape(n_policies, per_policy)
 
-    def request(self, positions, per_policy=None, record=False):
+    def request(self, positions, per_policy=None, record=False, cutoffs=None):
         """The :class:`RolloutRequest` of ``per_policy`` (default M) fresh episodes per row of ``positions``.
 
         Allocates the episodes and counts them in ``trajectories_used``, as
         running them would: whoever serves the request, the numbering and
-        the count are this evaluator's.
+        the count are this evaluator's (an episode stopped at its cutoff
+        counts as one trajectory too).
         """
         params = self.problem.check_parameters(positions)
         per_policy = self.trajectories if per_policy is None else per_policy
@@ -135,7 +139,7 @@ class MonteCarloEvaluator:
         episodes = self._next_episodes(params.shape[0], used)
         self.trajectories_used += params.shape[0] * used
         self._last_per_row = used
-        return RolloutRequest(params, episodes, self.key, record)
+        return RolloutRequest(params, episodes, self.key, record, cutoffs)
 
     def release(self, rows):
         """Hand back the episodes of the last ``rows`` rows of the latest request, unused (a swarm's look-ahead).
@@ -220,11 +224,14 @@ class MonteCarloSwarmPolicySearch:
     (:meth:`ParticleSwarm.ask`; the in-process evaluator only, the ROS one is asked one at a time): the
     same history for any value, larger rollout batches and fewer of them for more (a round of
     :mod:`mcsps_ros.core.lockstep` then holds up to ``ahead`` particles of each trial), at the price of
-    the rows a broken chain wastes; default :func:`default_ahead` of this one search.
+    the rows a broken chain wastes; default :func:`default_ahead` of this one search. ``prune`` (in-process
+    evaluator, problems with ``uses_cutoffs``: the acrobot): each new position's episode stops once it can no
+    longer beat the personal best it competes with (:meth:`ParticleSwarm.cutoffs`); the same history, fewer
+    steps.
     """
 
     def __init__(self, problem, seed=0, trajectories=1, retest_trajectories=500, evaluator=None, ahead=None,
-                 **swarm_options):
+                 prune=True, **swarm_options):
         self.problem = problem
         self.seed = seed
         self.retest_trajectories = _at_least_one(retest_trajectories, "retest trajectories")
@@ -237,6 +244,7 @@ class MonteCarloSwarmPolicySearch:
         if ahead is None:
             ahead = default_ahead(problem, trajectories, sw.size, sw.update, sw.personal_best)
         self.ahead = _at_least_one(ahead, "ahead (particles asked at once)")
+        self.prune = bool(prune) and problem.uses_cutoffs
         self.history = []
         self.selection = None  # the FinalSelection, once final_selection() has run
         self.selection_trajectories_used = 0
@@ -283,7 +291,8 @@ class MonteCarloSwarmPolicySearch:
         while not swarm.initialised or swarm.iteration < target:  # ParticleSwarm.run_iteration's loop
             if in_process:
                 positions = swarm.ask(self.ahead)
-                fitness = self.problem.fitness((yield self.evaluator.request(positions)))
+                cutoffs = swarm.cutoffs() if self.prune else None
+                fitness = self.problem.fitness((yield self.evaluator.request(positions, cutoffs=cutoffs)))
                 self.evaluator.release(len(positions) - swarm.tell(fitness))
             else:
                 swarm.tell(self.evaluator(swarm.ask()))

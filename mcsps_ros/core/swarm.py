@@ -259,6 +259,23 @@ class ParticleSwarm:
         self._pending = particles
         return self._request
 
+    def cutoffs(self):
+        """Per row of the pending ask, the estimate it must exceed to change the swarm; ``None``: every row counts.
+
+        Without re-estimation a new position's estimate is kept only if it is
+        strictly better than its particle's stored best, and otherwise
+        discarded: so the row's value matters only above that best (read now;
+        stored bests only rise then, so it stays a safe bound until ``tell``).
+        Any value at most the cutoff gives the same history. ``None`` for the
+        initial positions (all kept) and when personal bests are re-estimated
+        (the new position competes with a fresh estimate of the same request).
+        """
+        if self._pending is None:
+            raise RuntimeError("cutoffs() called without a pending ask()")
+        if not self.initialised or self.reestimates:
+            return None
+        return self.best_fitness[self._pending].copy()
+
     def tell(self, fitness):
         """Hand back one finite estimate per row of the last ``ask()``; returns how many rows were used.
 

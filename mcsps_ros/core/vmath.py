@@ -45,7 +45,7 @@ _C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.1359
 
 
 @intrinsic
-def _bits_as_float(typingctx, bits):
+def bits_as_float(typingctx, bits):
     """The float64 whose IEEE bit pattern is the int64 ``bits`` (an LLVM bitcast: free, vectorisable)."""
     sig = types.float64(types.int64)
 
@@ -56,7 +56,7 @@ def _bits_as_float(typingctx, bits):
 
 
 @intrinsic
-def _float_as_bits(typingctx, x):
+def float_as_bits(typingctx, x):
     """The int64 whose bits are the IEEE pattern of the float64 ``x`` (an LLVM bitcast)."""
     sig = types.int64(types.float64)
 
@@ -77,13 +77,13 @@ def whole_to_int(kf):
     x86 has packed float64-to-int64 conversions only with AVX-512DQ; on AVX2 LLVM converts lane by
     lane, which a bit cast and an integer subtraction avoid (the same integer, so the same results).
     """
-    return _float_as_bits(kf + _SHIFT) - _SHIFT_BITS
+    return float_as_bits(kf + _SHIFT) - _SHIFT_BITS
 
 
 @njit(cache=True, inline="always")
 def pow2(k):
     """2**k as a float64 for an integer -1022 <= k <= 1023 (exact)."""
-    return _bits_as_float((np.int64(k) + 1023) << 52)
+    return bits_as_float((np.int64(k) + 1023) << 52)
 
 
 @njit(cache=True, error_model="numpy", inline="always")

@@ -164,12 +164,12 @@ class Pair:
     ``first_timeout`` instead of ``episode_timeout``.
     """
 
-    def __init__(self, problem, node, namespace, controller, episode_timeout, record, drops, first_timeout=None):
+    def __init__(self, problem, node, namespace, controller, episode_timeout, record, drops, first_timeout):
         self.problem, self.node, self.record = problem, node, record
         self.namespace = namespace.rstrip("/") or ""
         self.name = self.namespace or "/"
         self.episode_timeout = episode_timeout
-        self.first_timeout = episode_timeout if first_timeout is None else max(first_timeout, episode_timeout)
+        self.first_timeout = first_timeout
         self.served = False          # has completed an episode
         self.controller = controller if controller.startswith("/") else f"{self.namespace}/{controller}"
         self.reset_pub = node.create_publisher(UInt64MultiArray, self.topic(topics.RESET), STREAM_QOS)
@@ -416,8 +416,11 @@ class RosRollouts:
         namespaces = list(pairs) if pairs else [node.get_namespace()]
         if len(set(namespaces)) != len(namespaces):
             raise ValueError(f"pairs must be distinct namespaces, got {namespaces}")
-        self.pairs = [Pair(problem, node, ns, controller, float(episode_timeout), record, self.drops,
-                           None if first_timeout is None else float(first_timeout)) for ns in namespaces]
+        episode_timeout = float(episode_timeout)
+        # A pair is never less patient before its first episode than after it.
+        first_timeout = episode_timeout if first_timeout is None else max(float(first_timeout), episode_timeout)
+        self.pairs = [Pair(problem, node, ns, controller, episode_timeout, record, self.drops, first_timeout)
+                      for ns in namespaces]
         self.dropped = []            # (pair, why) of pairs that went silent
 
     def __getattr__(self, name):
@@ -454,9 +457,13 @@ class RosRollouts:
             raise RosEvaluationError("no simulator/controller pair is left: " + "; ".join(
                 f"{p.name}: {w}" for p, w in self.dropped))
 
-    def rollout(self, params, episodes, key, record=False):
-        """As ``problem.rollout``: episode ``episodes[p, m]`` with policy ``params[p]``, through ROS."""
+    uses_cutoffs = False  # episodes through the nodes always run whole
+
+    def rollout(self, params, episodes, key, record=False, cutoffs=None):
+        """As ``problem.rollout``: episode ``episodes[p, m]`` with policy ``params[p]``, through ROS (whole:
+        ``cutoffs`` are checked and not used)."""
         params = self.problem.check_parameters(params)
+        self.problem._cutoffs(cutoffs, params.shape[0])
         episodes = np.asarray(episodes, dtype=np.int64).reshape(params.shape[0], -1)
         if record and not self.record:
             raise ValueError("construct RosRollouts with record=True to record per-step arrays")
