@@ -87,7 +87,8 @@ def main(argv=None):
             print(f"same histories: {same}; whole / stopped time: {ratios[-1]:.2f}x", flush=True)
     if len(ratios) > 1:
         median = float(np.median(ratios))
-        print(json.dumps({"median_speedup": round(median, 3)}) if args.json else f"median of {len(ratios)}: {median:.2f}x")
+        print(json.dumps({"median_speedup": round(median, 3)}) if args.json
+              else f"median of {len(ratios)}: {median:.2f}x")
     return 0 if same else 1
 
 

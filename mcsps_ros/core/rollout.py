@@ -81,12 +81,12 @@ def gibbs_episode(plant_id, params, s0, s1, centres0, centres1, inv_two_sigma_sq
 
 @njit(cache=True, error_model="numpy", inline="always")
 def acrobot_hopeless(total, steps_left, cutoff):
-    """Whether an acrobot episode with ``total`` steps in the goal box and ``steps_left`` to go cannot end above ``cutoff``.
+    """Whether an episode, ``total`` steps in the goal box and ``steps_left`` to go, cannot end above ``cutoff``.
 
     Even in the goal box for every step left it ends at ``total + steps_left``. A swarm
     discards the estimate of a new position that does not beat its personal best (the plant is
     deterministic, so the best's stored estimate is exact): such an episode may stop here, and the
-    swarm's history is the same (``docs/kernels.md``, "Hopeless acrobot episodes").
+    swarm's history is the same (``docs/kernels.md``, "Hopeless acrobot episodes stop early").
     """
     return total + steps_left <= cutoff
 
