@@ -91,40 +91,6 @@ def acrobot_hopeless(total, steps_left, cutoff):
     return total + steps_left <= cutoff
 
 
-@njit(cache=True, parallel=True)
-def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
-                max_steps, record, totals, steps, states, commands, applied, rewards, vector=False):
-    """Episodes ``episodes[p, m]`` of policy ``params[p]`` under rollout key ``keys[p]``, in parallel.
-
-    Fills ``totals`` and ``steps``. A key per row lets one call serve
-    requests of several runs (trials in lockstep, :mod:`mcsps_ros.core.lockstep`).
-
-    Start states are drawn from the counters unless ``starts`` has one row
-    per episode (row p * M + m). With ``record``, episode p * M + m is
-    recorded in row p * M + m of ``states``, ``commands``, ``applied`` and ``rewards``;
-    otherwise those are 1-row placeholders.
-    """
-    n_pol, n_traj = episodes.shape
-    given_starts = starts.shape[0] == n_pol * n_traj
-    for i in prange(n_pol * n_traj):
-        idx = np.int64(i)  # prange indices may be unsigned; keep integer arithmetic signed
-        p = idx // n_traj
-        m = idx - p * n_traj
-        episode = episodes[p, m]
-        key = keys[p]
-        if given_starts:
-            s0, s1 = starts[idx, 0], starts[idx, 1]
-        elif plant_id == PENDULUM_ID:
-            s0, s1 = pendulum_initial_state(key, episode)
-        else:
-            s0, s1 = mountain_car_initial_state(key, episode)
-        r = idx if record else 0
-        scratch = np.empty(centres0.shape[0] * centres1.shape[0] + centres1.shape[0])
-        totals[p, m], steps[p, m] = gibbs_episode(
-            plant_id, params[p], s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, key, episode,
-            max_steps, record, states[r], commands[r], applied[r], rewards[r], scratch, vector)
-
-
 @njit(cache=True)
 def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, states, commands, applied,
                     rewards, scratch, cutoff, vector=False):
@@ -160,6 +126,40 @@ def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, recor
         if done or acrobot_hopeless(total, max_steps - steps, cutoff):
             break
     return total, steps
+
+
+@njit(cache=True, parallel=True)
+def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
+                max_steps, record, totals, steps, states, commands, applied, rewards, vector=False):
+    """Episodes ``episodes[p, m]`` of policy ``params[p]`` under rollout key ``keys[p]``, in parallel.
+
+    Fills ``totals`` and ``steps``. A key per row lets one call serve
+    requests of several runs (trials in lockstep, :mod:`mcsps_ros.core.lockstep`).
+
+    Start states are drawn from the counters unless ``starts`` has one row
+    per episode (row p * M + m). With ``record``, episode p * M + m is
+    recorded in row p * M + m of ``states``, ``commands``, ``applied`` and ``rewards``;
+    otherwise those are 1-row placeholders.
+    """
+    n_pol, n_traj = episodes.shape
+    given_starts = starts.shape[0] == n_pol * n_traj
+    for i in prange(n_pol * n_traj):
+        idx = np.int64(i)  # prange indices may be unsigned; keep integer arithmetic signed
+        p = idx // n_traj
+        m = idx - p * n_traj
+        episode = episodes[p, m]
+        key = keys[p]
+        if given_starts:
+            s0, s1 = starts[idx, 0], starts[idx, 1]
+        elif plant_id == PENDULUM_ID:
+            s0, s1 = pendulum_initial_state(key, episode)
+        else:
+            s0, s1 = mountain_car_initial_state(key, episode)
+        r = idx if record else 0
+        scratch = np.empty(centres0.shape[0] * centres1.shape[0] + centres1.shape[0])
+        totals[p, m], steps[p, m] = gibbs_episode(
+            plant_id, params[p], s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, key, episode,
+            max_steps, record, states[r], commands[r], applied[r], rewards[r], scratch, vector)
 
 
 @njit(cache=True, parallel=True)
