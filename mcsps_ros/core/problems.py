@@ -108,7 +108,7 @@ class Problem:
         raise NotImplementedError
 
     @staticmethod
-    def _cutoffs(cutoffs, n_policies):
+    def check_cutoffs(cutoffs, n_policies):
         """``cutoffs`` as a (P,) float64 array (``-inf`` for none); ``ValueError`` on a wrong shape or NaN."""
         if cutoffs is None:
             return np.full(n_policies, -np.inf)
@@ -193,7 +193,7 @@ class _GibbsProblem(Problem):
         params = self.check_parameters(params)
         episodes = self._episodes(episodes, params.shape[0])
         keys = self._keys(key, params.shape[0])
-        self._cutoffs(cutoffs, params.shape[0])  # checked, then not used: every episode runs whole
+        self.check_cutoffs(cutoffs, params.shape[0])  # checked, then not used: every episode runs whole
         n = episodes.size
         if starts is None:
             starts = np.zeros((0, 2))
@@ -337,7 +337,7 @@ class AcrobotProblem(Problem):
         params = self.check_parameters(params)
         episodes = self._episodes(episodes, params.shape[0])
         n_pol = params.shape[0]
-        cutoffs = self._cutoffs(cutoffs, n_pol)
+        cutoffs = self.check_cutoffs(cutoffs, n_pol)
         totals = np.zeros(n_pol)
         steps = np.zeros(n_pol, dtype=np.int64)
         states, commands, applied, rewards = self._buffers(n_pol, record)

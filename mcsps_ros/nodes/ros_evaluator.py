@@ -463,7 +463,7 @@ class RosRollouts:
         """As ``problem.rollout``: episode ``episodes[p, m]`` with policy ``params[p]``, through ROS (whole:
         ``cutoffs`` are checked and not used)."""
         params = self.problem.check_parameters(params)
-        self.problem._cutoffs(cutoffs, params.shape[0])
+        self.problem.check_cutoffs(cutoffs, params.shape[0])
         episodes = np.asarray(episodes, dtype=np.int64).reshape(params.shape[0], -1)
         if record and not self.record:
             raise ValueError("construct RosRollouts with record=True to record per-step arrays")
