@@ -66,16 +66,19 @@ def node_command(name, namespace=None, *ros_args):
 
 
 def start_node(name, namespace=None, *ros_args, log_dir=None, cwd=None):
-    """Start node ``name`` as its own process; stdout/stderr go to files in ``log_dir`` (or pipes)."""
+    """Start node ``name`` as its own process; stdout/stderr go to files in ``log_dir`` (or nowhere), one
+    pair per process (two simulators of one test must not write into one file)."""
     cmd = node_command(name, namespace, *ros_args)
+    stem = f"{name}-{uuid.uuid4().hex[:6]}"
     if log_dir is not None:
-        out = open(os.path.join(log_dir, f"{name}.out"), "w")
-        err = open(os.path.join(log_dir, f"{name}.err"), "w")
+        out = open(os.path.join(log_dir, f"{stem}.out"), "w")
+        err = open(os.path.join(log_dir, f"{stem}.err"), "w")
     else:
         out = err = subprocess.DEVNULL
     proc = subprocess.Popen(cmd, env=os.environ.copy(), stdout=out, stderr=err, cwd=cwd, start_new_session=True)
     proc.log_dir = log_dir
     proc.node_name = name
+    proc.log_stem = stem
     return proc
 
 
@@ -83,7 +86,7 @@ def output(proc):
     """(stdout, stderr) text of a process started with ``log_dir``."""
     texts = []
     for ext in ("out", "err"):
-        with open(os.path.join(proc.log_dir, f"{proc.node_name}.{ext}")) as f:
+        with open(os.path.join(proc.log_dir, f"{proc.log_stem}.{ext}")) as f:
             texts.append(f.read())
     return tuple(texts)
 
@@ -101,6 +104,10 @@ def stop(*procs, sig=signal.SIGINT, timeout=60.0):
         except subprocess.TimeoutExpired:
             p.kill()
             codes.append(p.wait(timeout=5))
+    for p, code in zip(procs, codes):
+        if code != 0 and getattr(p, "log_dir", None) is not None:
+            # Shown with the test's captured output if it fails: a CI log then says why a node stopped so.
+            print(f"--- {p.log_stem} exited {code}; its stderr ends:\n{output(p)[1][-6000:]}")
     return codes
 
 

@@ -77,7 +77,7 @@ def start(argv, log_dir):
     proc = subprocess.Popen(executable(argv), env=os.environ.copy(), start_new_session=True,
                             stdout=open(os.path.join(log_dir, f"{name}.out"), "w"),
                             stderr=open(os.path.join(log_dir, f"{name}.err"), "w"))
-    proc.log_dir, proc.node_name = log_dir, name
+    proc.log_dir, proc.node_name, proc.log_stem = log_dir, name, name  # as ros_helpers.start_node sets them
     return proc
 
 

@@ -218,7 +218,7 @@ def run_node(prog, make_node, argv=None, body=None, own_arguments=False):
     except Exception as exc:  # rcl argument/params-file errors
         print(f"{prog}: cannot start: {exc}", file=sys.stderr)
         return 2
-    node = None
+    node = executor = None
     status = 0
     stage = "starting"
     try:
@@ -245,6 +245,11 @@ def run_node(prog, make_node, argv=None, body=None, own_arguments=False):
                 if close is not None:
                     close()  # files are written here, unbounded; what follows only lets go
                 _bound_shutdown()
+                if executor is not None:
+                    # As rclpy.spin does: the executor lets go of the node's entities (and unhooks their
+                    # middleware callbacks) before they are destroyed.
+                    executor.remove_node(node)
+                    executor.shutdown(timeout_sec=1.0)
                 node.destroy_node()
         finally:
             _bound_shutdown()
