@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 import uuid
+import warnings
 
 import pytest
 import rclpy
@@ -20,8 +21,8 @@ from rclpy.node import Node
 from mcsps_ros.nodes.common import STREAM_QOS, spin_until
 from mcsps_ros.nodes.ros_evaluator import ResentCall
 
-__all__ = ["unique_namespace", "start_node", "stop", "Probe", "spin_until", "STREAM_QOS", "run_node_cmd",
-           "output", "RosEnv", "call_service"]
+__all__ = ["unique_namespace", "start_node", "stop", "through_clean_up_bound", "Probe", "spin_until", "STREAM_QOS",
+           "run_node_cmd", "output", "RosEnv", "call_service"]
 
 
 class RosEnv:
@@ -91,9 +92,23 @@ def output(proc):
     return tuple(texts)
 
 
+def through_clean_up_bound(code, err):
+    """Whether a node's exit ``code`` and ``err`` (its stderr) are those of the clean-up bound
+    (``nodes.common._bound_shutdown``, docs/ros.md "Stopping"): status 1 with faulthandler's timeout
+    report, which it arms only after the node's ``close()`` has written its files, and no Python
+    traceback (an uncaught error, which is also status 1)."""
+    return (code == 1 and "Timeout (" in err and "(most recent call first)" in err
+            and "Traceback (most recent call last)" not in err)
+
+
 def stop(*procs, sig=signal.SIGINT, timeout=60.0):
     """Signal every process and wait for it (SIGKILL after ``timeout``, a hang guard: a node stops in well
-    under a second on a quiet machine, but a loaded one can take many); returns their exit codes."""
+    under a second on a quiet machine, but a loaded one can take many); returns their exit codes.
+
+    A node whose middleware clean-up hung past the bound (:func:`through_clean_up_bound`) did all its
+    own work; it counts as a clean stop (0), with a warning holding its stacks, so the run's summary
+    shows where the middleware hung (seen in CI runs, never on a test machine; docs/ros.md).
+    """
     for p in procs:
         if p.poll() is None:
             p.send_signal(sig)
@@ -104,10 +119,16 @@ def stop(*procs, sig=signal.SIGINT, timeout=60.0):
         except subprocess.TimeoutExpired:
             p.kill()
             codes.append(p.wait(timeout=5))
-    for p, code in zip(procs, codes):
-        if code != 0 and getattr(p, "log_dir", None) is not None:
+    for k, (p, code) in enumerate(zip(procs, codes)):
+        if code == 0 or getattr(p, "log_dir", None) is None:
+            continue
+        err = output(p)[1]
+        if through_clean_up_bound(code, err):
+            warnings.warn(f"{p.log_stem}: clean-up hung past the bound after close(); its stderr ends:\n{err[-6000:]}")
+            codes[k] = 0
+        else:
             # Shown with the test's captured output if it fails: a CI log then says why a node stopped so.
-            print(f"--- {p.log_stem} exited {code}; its stderr ends:\n{output(p)[1][-6000:]}")
+            print(f"--- {p.log_stem} exited {code}; its stderr ends:\n{err[-6000:]}")
     return codes
 
 

@@ -333,21 +333,29 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
     try:
         assert probe.wait(lambda: len(client.channels) == len(FORWARDED), 30.0), client.channels
         client.subscribe(training)
+        # The server takes a subscription in its own time: the run starts once the bridge has logged all three.
+        bridge_err = Path(tmp_path, "bridge.err")
+        assert probe.wait(lambda: all(f"a client subscribed to {t}" in bridge_err.read_text() for t in training),
+                          30.0), bridge_err.read_text()
         # Latched data goes with its publisher's process, and a batch run of this size can end before the
         # bridge has matched the optimizer. Through the ros evaluator the run waits for the pair (discovery),
         # and M = 5 episodes per estimate keep it going for seconds after that.
-        # The run outlasts discovery on a loaded machine too: it is stopped once the probe has seen iteration 3.
+        # The run outlasts discovery on a loaded machine too: it is stopped once iteration 3 has reached both the
+        # probe and, through the bridge, the client (a loaded bridge can match the optimizer later than the probe;
+        # a CI-like run once ended with the client holding iteration 3 only).
         opt = start_node("optimizer", ns, "-p", "evaluator:=ros", "-p", "iterations:=100000", "-p", "swarm.size:=4",
                          "-p", "trajectories:=5", "-p", "retest_trajectories:=5", "-p", "bag_path:=none",
                          log_dir=str(tmp_path))
         progress = probe.messages[topics.PROGRESS]
-        assert probe.wait(lambda: (progress and progress[-1].data[0] >= 3) or opt.poll() is not None, 120.0), \
-            output(opt)
-        assert stop(opt) == [130], output(opt)
-        # The last iteration's progress may still be queued in the probe's subscription when the process ends.
 
         def bridged(name):
             return client.decoded(f"{ns}/{name}", Float64MultiArray)
+
+        assert probe.wait(lambda: (progress and progress[-1].data[0] >= 3
+                                   and any(m.data[0] >= 3 for m in bridged(topics.PROGRESS)))
+                          or opt.poll() is not None, 120.0), output(opt)
+        assert stop(opt) == [130], output(opt)
+        # The last iteration's progress may still be queued in the probe's subscription when the process ends.
 
         def progress_agrees():
             # Both read the same publisher; the one message sent as the optimizer stopped may reach one only.

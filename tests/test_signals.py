@@ -22,7 +22,7 @@ from sensor_msgs.msg import JointState
 
 from mcsps_ros import topics
 from mcsps_ros.recording.bag import read_recording
-from ros_helpers import Probe, node_command, unique_namespace
+from ros_helpers import Probe, node_command, through_clean_up_bound, unique_namespace
 
 DEADLINE = 60.0  # for any single event; only reached if something hangs
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -280,22 +280,43 @@ class StuckOnDestroy(Node):
         threading.Event().wait()  # as a middleware call that never returns
 
 
-sys.exit(common.run_node("stuck", StuckOnDestroy, argv=["stuck"]))
+class FailingClose(StuckOnDestroy):
+    def close(self):
+        raise RuntimeError("a bug in close()")
+
+
+sys.exit(common.run_node("stuck", {"stuck": StuckOnDestroy, "failing": FailingClose}[sys.argv[1]], argv=["stuck"]))
 """
+
+
+def stopped_node(tmp_path, kind):
+    """The exit status and (stdout, stderr) of STUCK_NODE's ``kind`` node after a SIGINT."""
+    script = tmp_path / "stuck.py"
+    script.write_text(STUCK_NODE)
+    out, err = open(tmp_path / "stuck.out", "w"), open(tmp_path / "stuck.err", "w")
+    proc = subprocess.Popen([sys.executable, str(script), kind], stdout=out, stderr=err, start_new_session=True,
+                            env=os.environ.copy())
+    proc.files = (out.name, err.name)
+    wait_for(lambda: "serving" in text(proc) and handlers_installed(proc), "the node serving", [proc])
+    proc.send_signal(signal.SIGINT)
+    code = wait_exit(proc)
+    with open(err.name) as f:
+        return code, text(proc), f.read()
 
 
 def test_a_stop_that_hangs_in_clean_up_ends_with_the_stacks(tmp_path):
     # After the node's files are written, clean-up is bounded: a hang there ends the process (status 1)
     # with every thread's stack on stderr, instead of waiting for a SIGKILL.
-    script = tmp_path / "stuck.py"
-    script.write_text(STUCK_NODE)
-    out, err = open(tmp_path / "stuck.out", "w"), open(tmp_path / "stuck.err", "w")
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=out, stderr=err, start_new_session=True,
-                            env=os.environ.copy())
-    proc.files = (out.name, err.name)
-    wait_for(lambda: "serving" in text(proc) and handlers_installed(proc), "the node serving", [proc])
-    proc.send_signal(signal.SIGINT)
-    assert wait_exit(proc) == 1, text(proc)
-    output = text(proc)
+    code, output, err = stopped_node(tmp_path, "stuck")
+    assert code == 1, output
     assert "SIGINT while running: stopping" in output
     assert "destroy_node" in output and "wait" in output  # where it was stuck
+    assert through_clean_up_bound(code, err)  # what ros_helpers.stop counts as a clean stop
+
+
+def test_an_error_in_close_is_not_taken_for_the_clean_up_bound(tmp_path):
+    # Also status 1, but a bug of the node's own: the test helpers must not count it as a clean stop.
+    code, output, err = stopped_node(tmp_path, "failing")
+    assert code == 1, output
+    assert "RuntimeError: a bug in close()" in err
+    assert not through_clean_up_bound(code, err)

@@ -63,9 +63,11 @@ class LatchedReplay:
     subscribed sees the latest message once more, which changes nothing it
     shows. The server calls ``on_subscribe`` from its own thread; storing and
     replaying share a lock, so an older message never follows a newer one.
+    Each subscription is reported on ``logger`` (info), once its replay is sent.
     """
 
-    def __init__(self):
+    def __init__(self, logger):
+        self._logger = logger  # says when a subscription starts: what it gets comes after that line
         self._lock = threading.Lock()
         self._channels = {}    # channel id -> foxglove Channel
         self._last = {}        # channel id -> CDR bytes
@@ -84,6 +86,7 @@ class LatchedReplay:
             data = self._last.get(channel_view.id)
             if data is not None:
                 self._channels[channel_view.id].log(data)
+        self._logger.info(f"a client subscribed to {channel_view.topic}")
 
     def on_unsubscribe(self, client, channel_view):
         pass
@@ -104,7 +107,7 @@ class BridgeNode(Node):
         super().__init__("bridge", **kwargs)
         # A context of our own: only these channels reach this server.
         self._context = foxglove.Context()
-        self._replay = LatchedReplay()
+        self._replay = LatchedReplay(self.get_logger())
         self.channels = {}
         self.server = None
         for name, (msg_class, type_name, qos) in FORWARDED.items():
