@@ -142,8 +142,18 @@ class RawProbe:
         self.env = env
         self.node = env.node(f"raw_probe_{uuid.uuid4().hex[:6]}", namespace)
         self.payloads = {name: [] for name in topics}
-        for name, (msg_class, qos) in topics.items():
-            self.node.create_subscription(msg_class, name, self.payloads[name].append, qos, raw=True)
+        self.subscriptions = {name: self.node.create_subscription(msg_class, name, self.payloads[name].append, qos,
+                                                                  raw=True)
+                              for name, (msg_class, qos) in topics.items()}
+
+    def take_waiting(self):
+        """Take what waits in the subscriptions, as ``rclpy.wait_for_message`` takes (the thread and queue of
+        the executor's callbacks, so the order holds). With the callbacks alone, a loaded run ended with
+        1144 of a topic's 3088 messages here while the bridge had them all (2 of about 38 loaded runs;
+        where the rest went is not known); with this, none of 16 loaded runs fell short."""
+        for name, sub in self.subscriptions.items():
+            while (taken := sub.handle.take_message(sub.msg_type, sub.raw)) is not None:
+                self.payloads[name].append(taken[0])
 
     def decoded(self, name, msg_class):
         return [deserialize_message(bytes(p), msg_class) for p in self.payloads[name]]
@@ -155,6 +165,7 @@ class RawProbe:
         while True:
             now = time.monotonic()
             if now >= check:
+                self.take_waiting()
                 if done():
                     return True
                 check = now + every
