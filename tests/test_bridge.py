@@ -353,7 +353,7 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
         # and M = 5 episodes per estimate keep it going for seconds after that.
         # The run outlasts discovery on a loaded machine too: it is stopped once iteration 3 has reached both the
         # probe and, through the bridge, the client (a loaded bridge can match the optimizer later than the probe;
-        # a CI-like run once ended with the client holding iteration 3 only).
+        # a loaded run once ended with the client holding iteration 3 only).
         opt = start_node("optimizer", ns, "-p", "evaluator:=ros", "-p", "iterations:=100000", "-p", "swarm.size:=4",
                          "-p", "trajectories:=5", "-p", "retest_trajectories:=5", "-p", "bag_path:=none",
                          log_dir=str(tmp_path))

@@ -290,7 +290,7 @@ sys.exit(common.run_node("stuck", {"stuck": StuckOnDestroy, "failing": FailingCl
 
 
 def stopped_node(tmp_path, kind):
-    """The exit status and (stdout, stderr) of STUCK_NODE's ``kind`` node after a SIGINT."""
+    """STUCK_NODE's ``kind`` node after a SIGINT: its exit status, whole output and stderr."""
     script = tmp_path / "stuck.py"
     script.write_text(STUCK_NODE)
     out, err = open(tmp_path / "stuck.out", "w"), open(tmp_path / "stuck.err", "w")
