@@ -79,6 +79,17 @@ def gibbs_episode(plant_id, params, s0, s1, centres0, centres1, inv_two_sigma_sq
     return total, steps
 
 
+@njit(cache=True, inline="always")
+def gibbs_start_state(plant_id, starts, given_starts, idx, key, episode):
+    """Start state of flat episode ``idx`` (episode ``episode`` of rollout ``key``): row ``idx`` of ``starts``
+    if ``given_starts``, else the plant's counter-based draw."""
+    if given_starts:
+        return starts[idx, 0], starts[idx, 1]
+    if plant_id == PENDULUM_ID:
+        return pendulum_initial_state(key, episode)
+    return mountain_car_initial_state(key, episode)
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def acrobot_hopeless(total, steps_left, cutoff):
     """Whether an episode, ``total`` steps in the goal box and ``steps_left`` to go, cannot end above ``cutoff``.
@@ -149,12 +160,7 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
         m = idx - p * n_traj
         episode = episodes[p, m]
         key = keys[p]
-        if given_starts:
-            s0, s1 = starts[idx, 0], starts[idx, 1]
-        elif plant_id == PENDULUM_ID:
-            s0, s1 = pendulum_initial_state(key, episode)
-        else:
-            s0, s1 = mountain_car_initial_state(key, episode)
+        s0, s1 = gibbs_start_state(plant_id, starts, given_starts, idx, key, episode)
         r = idx if record else 0
         scratch = np.empty(centres0.shape[0] * centres1.shape[0] + centres1.shape[0])
         totals[p, m], steps[p, m] = gibbs_episode(
@@ -262,12 +268,7 @@ def _start_lane(i, idx, plant_id, episodes, starts, given_starts, n_traj, keys, 
     p = idx // n_traj
     episode = episodes[p, idx - p * n_traj]
     key = keys[p]
-    if given_starts:
-        a, b = starts[idx, 0], starts[idx, 1]
-    elif plant_id == PENDULUM_ID:
-        a, b = pendulum_initial_state(key, episode)
-    else:
-        a, b = mountain_car_initial_state(key, episode)
+    a, b = gibbs_start_state(plant_id, starts, given_starts, idx, key, episode)
     s0[i] = a
     s1[i] = b
     pol[i] = p
