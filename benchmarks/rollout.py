@@ -93,13 +93,11 @@ def scalar_rollout(problem, record=False):
     # Problem.rollout's per-step arrays (1-row placeholders of the same ranks when not recording).
     buffers = problem._buffers
     if problem.name == "acrobot":
-        c = pol.centres
-
         def acrobot_rollout(params, episodes, key):
             # Deterministic: one episode per policy (M = 1 here).
             totals = np.zeros(params.shape[0])
             steps = np.zeros(params.shape[0], dtype=np.int64)
-            acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, problem.max_steps, record,
+            acrobot_batch(params, *pol.kernel_grid(), pol.inv_two_s_sq, pol.gain, problem.max_steps, record,
                           totals, steps, *buffers(params.shape[0], record), np.full(params.shape[0], -np.inf),
                           False)
             return steps

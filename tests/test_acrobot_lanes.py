@@ -104,12 +104,12 @@ def test_transitions_replay_through_the_scalar_reference(maths):
     np.testing.assert_array_equal(rec.commands[0, 0], commands)
     np.testing.assert_array_equal(rec.rewards[0, 0], rewards)
     pol = problem.policy
-    c = pol.centres
+    grid = pol.kernel_grid()
     scratch = np.empty(12)
     lqr_steps = 0
     for t in range(2000):
         s = rec.states[0, 0, t]
-        tau = policies.acrobot_torque.py_func(params, *s, *c, pol.inv_two_s_sq, pol.gain, scratch, vector)
+        tau = policies.acrobot_torque.py_func(params, *s, *grid, pol.inv_two_s_sq, pol.gain, scratch, vector)
         assert tau == rec.commands[0, 0, t]
         nxt = plants.acrobot_step.py_func(*s, rec.applied[0, 0, t], vector)
         np.testing.assert_array_equal(nxt[:4], rec.states[0, 0, t + 1])
@@ -168,14 +168,14 @@ def test_vector_and_libm_agree_per_transition():
     rows = _seed0_rows()[GOAL_ROWS]
     rec = libm.rollout(rows, _episodes(3), record=True)
     pol = libm.policy
-    c = pol.centres
+    grid = pol.kernel_grid()
     scratch = np.empty(12)
     worst_torque = worst_state = 0.0
     for k in range(3):
         for t in range(0, 2000, 3):
             s = rec.states[k, 0, t]
-            tl = policies.acrobot_torque(rows[k], *s, *c, pol.inv_two_s_sq, pol.gain, scratch, False)
-            tv = policies.acrobot_torque(rows[k], *s, *c, pol.inv_two_s_sq, pol.gain, scratch, True)
+            tl = policies.acrobot_torque(rows[k], *s, *grid, pol.inv_two_s_sq, pol.gain, scratch, False)
+            tv = policies.acrobot_torque(rows[k], *s, *grid, pol.inv_two_s_sq, pol.gain, scratch, True)
             worst_torque = max(worst_torque, abs(tl - tv))
             nl = np.array(plants.acrobot_step(*s, tl, False)[:4])
             nv = np.array(plants.acrobot_step(*s, tl, True)[:4])
@@ -183,7 +183,7 @@ def test_vector_and_libm_agree_per_transition():
     assert worst_torque <= 1e-12 and worst_state <= 1e-13
     assert worst_torque > 0 and worst_state > 0  # they are two definitions, not one
     totals = vector.rollout(rows, _episodes(3)).totals[:, 0]
-    assert (totals > 0).all()  # measured 19, 16, 17 (libm: 19, 16, 16)
+    assert (totals > 0).all()  # measured 19, 16, 15 (libm: 19, 16, 16; before the shared sines: 19, 16, 17)
 
 
 def test_vector_flags_reach_the_per_step_classes():

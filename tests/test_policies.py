@@ -5,8 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from mcsps_ros.core.policies import (AcrobotRBFLQRPolicy, GibbsRBFPolicy, acrobot_linearisation, check_parameters,
-                                gibbs_probabilities, gibbs_rbf_features, lqrd_gain)
+from mcsps_ros.core.plants import acrobot_trig
+from mcsps_ros.core.policies import (AcrobotRBFLQRPolicy, GibbsRBFPolicy, acrobot_angle_exponent, acrobot_centre_trig,
+                                     acrobot_linearisation, check_parameters, gibbs_probabilities, gibbs_rbf_features,
+                                     lqrd_gain)
 
 PUBLISHED_K = np.array([-240.7946, -59.8844, -88.3753, -25.8847])
 
@@ -105,6 +107,30 @@ def test_acrobot_rbf_by_hand_for_one_weight():
     e = math.exp(-math.sin(th1 + math.pi / 4) ** 2 / (2 * 0.25 ** 2) - math.sin(th2 + math.pi / 4) ** 2
                  / (2 * 0.25 ** 2) - (d1 + 9) ** 2 / (2 * 2.25 ** 2) - (d2 + 9) ** 2 / (2 * 2.25 ** 2))
     assert pol.torque(p, (th1, th2, d1, d2)) == pytest.approx(2 * math.tanh(0.1 + 0.5 * e), rel=1e-12)
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_acrobot_angle_exponent_from_the_states_sine_and_cosine(vector):
+    # sin(th - c) = sin th cos c - cos th sin c, with the state's sin and cos as the plant's step takes them:
+    # close to -sin^2(th - c) / (2 s^2) over the whole angle range, and 0 (or nearly) at the centre itself.
+    inv = 1.0 / (2 * 0.25 ** 2)
+    centres = np.linspace(-math.pi / 4, 3 * math.pi / 4, 4)
+    trig = acrobot_centre_trig(centres)
+    np.testing.assert_array_equal(trig, [[math.cos(c) for c in centres], [math.sin(c) for c in centres]])
+    worst = 0.0
+    for th in np.r_[np.linspace(-math.pi, 1.5 * math.pi, 2001), centres]:
+        s1, c1, s2, c2 = acrobot_trig(th, -th, vector)
+        for k, c in enumerate(centres):
+            got = acrobot_angle_exponent.py_func(s1, c1, trig[0, k], trig[1, k], inv)
+            worst = max(worst, abs(got + math.sin(th - c) ** 2 * inv))
+            assert got <= 0.0
+            other = acrobot_angle_exponent.py_func(s2, c2, trig[0, k], trig[1, k], inv)
+            worst = max(worst, abs(other + math.sin(-th - c) ** 2 * inv))
+    assert worst < 2e-14  # exponents up to inv = 8; measured 6.2e-15 with either maths
+    for k, c in enumerate(centres):
+        s1, c1, _, _ = acrobot_trig(c, 0.0, vector)
+        # exactly 0 with libm; the vector sine (within 2 ulp of libm's) leaves at most about 1e-31
+        assert abs(acrobot_angle_exponent.py_func(s1, c1, trig[0, k], trig[1, k], inv)) < 1e-29
 
 
 def test_paper_centres_and_widths_are_an_option():

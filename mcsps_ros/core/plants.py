@@ -155,6 +155,18 @@ def acrobot_in_goal(th1, th2, dth1, dth2):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def acrobot_trig(th1, th2, vector=False):
+    """``(sin th1, cos th1, sin th2, cos th2)`` of the angles in rad: all the trigonometry of one step.
+
+    :func:`acrobot_step_trig` and the policy (:func:`~mcsps_ros.core.policies.acrobot_torque_trig`)
+    both take it, so a kernel computes it once per step. ``vector``: from :mod:`mcsps_ros.core.vmath`.
+    """
+    if vector:
+        return vsin(th1), vcos(th1), vsin(th2), vcos(th2)
+    return math.sin(th1), math.cos(th1), math.sin(th2), math.cos(th2)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def acrobot_step(th1, th2, dth1, dth2, torque, vector=False):
     """One explicit-Euler step of dt = 0.01 s under ``torque`` (N m) on joint 2.
 
@@ -165,8 +177,17 @@ def acrobot_step(th1, th2, dth1, dth2, torque, vector=False):
     reward 1 when the post-step state is in the goal box; never done.
     ``vector``: sin and cos from :mod:`mcsps_ros.core.vmath` instead of libm.
     """
-    c2 = vcos(th2) if vector else math.cos(th2)
-    s2 = vsin(th2) if vector else math.sin(th2)
+    s1, c1, s2, c2 = acrobot_trig(th1, th2, vector)
+    return acrobot_step_trig(th1, th2, dth1, dth2, s1, c1, s2, c2, torque)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_step_trig(th1, th2, dth1, dth2, s1, c1, s2, c2, torque):
+    """:func:`acrobot_step` given ``(s1, c1, s2, c2) = acrobot_trig(th1, th2)`` of the pre-step state.
+
+    cos(th1 + th2) is c1 c2 - s1 s2 (within an ulp or two of the direct cosine), so the step and
+    the policy share four trigonometric values.
+    """
     d11 = (ACRO_M1 * ACRO_LC1 * ACRO_LC1
            + ACRO_M2 * (ACRO_L1 * ACRO_L1 + ACRO_LC2 * ACRO_LC2 + 2.0 * ACRO_L1 * ACRO_LC2 * c2)
            + ACRO_I1 + ACRO_I2)
@@ -174,8 +195,8 @@ def acrobot_step(th1, th2, dth1, dth2, torque, vector=False):
     d22 = ACRO_M2 * ACRO_LC2 * ACRO_LC2 + ACRO_I2
     h1 = -ACRO_M2 * ACRO_L1 * ACRO_LC2 * s2 * (dth2 * dth2 + 2.0 * dth1 * dth2)
     h2 = ACRO_M2 * ACRO_L1 * ACRO_LC2 * s2 * dth1 * dth1
-    phi2 = ACRO_M2 * ACRO_LC2 * ACRO_GRAVITY * (vcos(th1 + th2) if vector else math.cos(th1 + th2))
-    phi1 = (ACRO_M1 * ACRO_LC1 + ACRO_M2 * ACRO_L1) * ACRO_GRAVITY * (vcos(th1) if vector else math.cos(th1)) + phi2
+    phi2 = ACRO_M2 * ACRO_LC2 * ACRO_GRAVITY * (c1 * c2 - s1 * s2)
+    phi1 = (ACRO_M1 * ACRO_LC1 + ACRO_M2 * ACRO_L1) * ACRO_GRAVITY * c1 + phi2
     # Cramer's rule on [[d11, d12], [d12, d22]] q_ddot = (-h1 - phi1, tau - h2 - phi2).
     rhs1 = -h1 - phi1
     rhs2 = torque - h2 - phi2

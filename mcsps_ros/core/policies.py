@@ -13,8 +13,8 @@ import scipy.linalg
 from numba import njit
 
 from .plants import (ACRO_DT, ACRO_GRAVITY, ACRO_I1, ACRO_I2, ACRO_L1, ACRO_LC1, ACRO_LC2, ACRO_M1,
-                     ACRO_M2, ACRO_MAX_TORQUE, CAR_V_MAX, CAR_X_MAX, CAR_X_MIN, acrobot_in_goal)
-from .vmath import vexp, vsin, vtanh
+                     ACRO_M2, ACRO_MAX_TORQUE, CAR_V_MAX, CAR_X_MAX, CAR_X_MIN, acrobot_in_goal, acrobot_trig)
+from .vmath import vexp, vtanh
 
 
 def check_parameters(params, size, what="policy"):
@@ -203,20 +203,33 @@ class GibbsRBFPolicy:
 # --------------------------------------------------------------------------
 # Acrobot: tanh RBF swing-up, LQR inside the goal box
 # --------------------------------------------------------------------------
-@njit(cache=True, error_model="numpy", inline="always")
-def acrobot_angle_exponent(th, centre, inv_two_s_sq, vector=False):
-    """-sin^2(th - centre) / (2 s^2) (``th`` in rad; ``vector``: sin from :mod:`mcsps_ros.core.vmath`)."""
-    s = vsin(th - centre) if vector else math.sin(th - centre)
-    return -s * s * inv_two_s_sq
+def acrobot_centre_trig(centres):
+    """``(2, n)`` array of cos and sin of an angle axis's RBF centres (rad), computed with libm.
 
-
-@njit(cache=True, error_model="numpy", inline="always")
-def acrobot_angle_factor(th, centre, inv_two_s_sq, vector=False):
-    """exp(-sin^2(th - centre) / (2 s^2)): one angle axis of the acrobot's RBFs (``th`` in rad).
-
-    ``vector``: sin and exp from :mod:`mcsps_ros.core.vmath`.
+    The policy's angle factors take these instead of the centres: sin(th - c) = sin th cos c - cos th sin c.
     """
-    a = acrobot_angle_exponent(th, centre, inv_two_s_sq, vector)
+    centres = np.asarray(centres, dtype=np.float64)
+    return np.stack((np.cos(centres), np.sin(centres)))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_angle_exponent(sin_th, cos_th, cos_c, sin_c, inv_two_s_sq):
+    """-sin^2(th - c) / (2 s^2) from sin th, cos th and the centre's cos c, sin c (rad).
+
+    sin(th - c) = sin th cos c - cos th sin c: the state's sine and cosine serve every centre and the
+    plant's step (:func:`~mcsps_ros.core.plants.acrobot_trig`), so a step needs no sine per centre.
+    """
+    d = sin_th * cos_c - cos_th * sin_c
+    return -d * d * inv_two_s_sq
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_angle_factor(sin_th, cos_th, cos_c, sin_c, inv_two_s_sq, vector=False):
+    """exp(-sin^2(th - c) / (2 s^2)): one angle axis of the acrobot's RBFs (see :func:`acrobot_angle_exponent`).
+
+    ``vector``: exp from :mod:`mcsps_ros.core.vmath`.
+    """
+    a = acrobot_angle_exponent(sin_th, cos_th, cos_c, sin_c, inv_two_s_sq)
     return vexp(a) if vector else math.exp(a)
 
 
@@ -234,34 +247,49 @@ def acrobot_squash(acc, vector=False):
 
 
 @njit(cache=True, error_model="numpy")
-def acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch, vector=False):
+def acrobot_torque(params, th1, th2, dth1, dth2, trig1, trig2, m3, m4, inv_two_s_sq, gain, scratch, vector=False):
     """Torque in [-2, 2] N m for the pre-step state (paper equation 6, corrected).
+
+    :func:`acrobot_torque_trig` with the state's sines and cosines from
+    :func:`~mcsps_ros.core.plants.acrobot_trig`. ``trig1``, ``trig2``: cos and sin of the
+    angle centres (:func:`acrobot_centre_trig`); ``m3``, ``m4``: the velocity centres (rad/s).
+    """
+    s1, c1, s2, c2 = acrobot_trig(th1, th2, vector)
+    return acrobot_torque_trig(params, th1, th2, dth1, dth2, s1, c1, s2, c2, trig1, trig2, m3, m4, inv_two_s_sq,
+                               gain, scratch, vector)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def acrobot_torque_trig(params, th1, th2, dth1, dth2, s1, c1, s2, c2, trig1, trig2, m3, m4, inv_two_s_sq, gain,
+                        scratch, vector=False):
+    """:func:`acrobot_torque` given ``(s1, c1, s2, c2)``, the sines and cosines of th1 and th2.
 
     Inside the goal box: tau = clip(-K . (th1 - pi/2, th2, th1_dot, th2_dot), -2, 2).
     Elsewhere: tau = 2 tanh(p0 + sum_j p_j exp(-sin^2(th1 - m1)/(2 s1^2)
     - sin^2(th2 - m2)/(2 s2^2) - (th1_dot - m3)^2/(2 s3^2) - (th2_dot - m4)^2/(2 s4^2)))
     over the grid m1 x m2 x m3 x m4 (m1 outer), as a product of per-axis
-    exponentials. ``inv_two_s_sq[k]`` is 1 / (2 s_k^2); ``scratch`` holds
-    len(m2) + len(m3) + len(m4) floats. ``vector``: sin, exp and tanh from
+    exponentials; sin(th - m) = sin th cos m - cos th sin m (:func:`acrobot_angle_exponent`).
+    ``inv_two_s_sq[k]`` is 1 / (2 s_k^2); ``scratch`` holds
+    len(m2) + len(m3) + len(m4) floats. ``vector``: exp and tanh from
     :mod:`mcsps_ros.core.vmath`. The sums run in this order (``inner`` over the
     last axis from 0.0, then ``acc``): the lane kernel
     (:func:`mcsps_ros.core.rollout.acrobot_lanes`) repeats it operation for operation.
     """
     if acrobot_in_goal(th1, th2, dth1, dth2):
         return acrobot_lqr_torque(th1, th2, dth1, dth2, gain[0], gain[1], gain[2], gain[3])
-    n2 = m2.shape[0]
+    n2 = trig2.shape[1]
     n3 = m3.shape[0]
     n4 = m4.shape[0]
     for k in range(n2):
-        scratch[k] = acrobot_angle_factor(th2, m2[k], inv_two_s_sq[1], vector)
+        scratch[k] = acrobot_angle_factor(s2, c2, trig2[0, k], trig2[1, k], inv_two_s_sq[1], vector)
     for k in range(n3):
         scratch[n2 + k] = rbf_factor(dth1, m3[k], inv_two_s_sq[2], vector)
     for k in range(n4):
         scratch[n2 + n3 + k] = rbf_factor(dth2, m4[k], inv_two_s_sq[3], vector)
     acc = params[0]
     j = 1
-    for a in range(m1.shape[0]):
-        e1 = acrobot_angle_factor(th1, m1[a], inv_two_s_sq[0], vector)
+    for a in range(trig1.shape[1]):
+        e1 = acrobot_angle_factor(s1, c1, trig1[0, a], trig1[1, a], inv_two_s_sq[0], vector)
         for b in range(n2):
             e12 = e1 * scratch[b]
             for c in range(n3):
@@ -353,14 +381,18 @@ class AcrobotRBFLQRPolicy:
         self.gain = check_parameters(np.ravel(gain), 4, "LQR gain")
         self.n_parameters = 1 + int(np.prod([c.size for c in self.centres]))
         self._scratch = np.empty(sum(c.size for c in self.centres[1:]))
+        # cos and sin of the angle centres, the form the angle factors take (acrobot_angle_exponent).
+        self.centre_trig = (acrobot_centre_trig(self.centres[0]), acrobot_centre_trig(self.centres[1]))
         self.vector = bool(vector)  # sin/exp/tanh from mcsps_ros.core.vmath (the kernels' "vector" maths)
 
     def torque(self, params, state):
         """Torque in N m for the 4-component ``state``."""
-        c = self.centres
         return float(acrobot_torque(params, float(state[0]), float(state[1]), float(state[2]), float(state[3]),
-                                    c[0], c[1], c[2], c[3], self.inv_two_s_sq, self.gain, self._scratch,
-                                    self.vector))
+                                    *self.kernel_grid(), self.inv_two_s_sq, self.gain, self._scratch, self.vector))
+
+    def kernel_grid(self):
+        """``(trig1, trig2, m3, m4)``: the centres as :func:`acrobot_torque` takes them."""
+        return self.centre_trig[0], self.centre_trig[1], self.centres[2], self.centres[3]
 
 
 def _check_bounds(bounds):

@@ -343,14 +343,15 @@ class AcrobotProblem(Problem):
         states, commands, applied, rewards = self._buffers(n_pol, record)
         pol = self.policy
         c = pol.centres
+        grid = pol.kernel_grid()
         if not record and n_pol >= ACRO_LANE_MIN_POLICIES and c[1].size == c[2].size == c[3].size == 4:
             # One episode per policy (deterministic): the lanes run over policies. The same bits.
             chunks = max(1, min(numba.get_num_threads(), n_pol // ACRO_LANES))
-            acrobot_rollout_lanes(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, chunks,
-                                  totals, steps, cutoffs, self.vector)
+            acrobot_rollout_lanes(params, *grid, pol.inv_two_s_sq, pol.gain, self.max_steps, chunks, totals, steps,
+                                  cutoffs, self.vector)
         else:
-            acrobot_batch(params, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain, self.max_steps, record, totals,
-                          steps, states, commands, applied, rewards, cutoffs, self.vector)
+            acrobot_batch(params, *grid, pol.inv_two_s_sq, pol.gain, self.max_steps, record, totals, steps, states,
+                          commands, applied, rewards, cutoffs, self.vector)
         # Deterministic: all M trajectories of a policy are the same one; recorded arrays keep M = 1.
         m = episodes.shape[1]
         result = _result(totals[:, None], steps[:, None], record, states, commands, applied, rewards)
@@ -374,7 +375,7 @@ class AcrobotProblem(Problem):
         states, applied, rewards = [s], [], []
         scratch = np.empty(sum(a.size for a in c[1:]))
         for _ in range(self.max_steps):
-            tau = policies.acrobot_torque.py_func(params, *s, c[0], c[1], c[2], c[3], pol.inv_two_s_sq, pol.gain,
+            tau = policies.acrobot_torque.py_func(params, *s, *pol.kernel_grid(), pol.inv_two_s_sq, pol.gain,
                                                   scratch, self.vector)
             *s, r, _done = plants.acrobot_step.py_func(*s, tau, self.vector)
             states.append(tuple(s))

@@ -20,10 +20,10 @@ import llvmlite.binding as llvm
 import numpy as np
 from numba import literally, njit, prange
 
-from .plants import (ACRO_INITIAL_STATE, CAR_THRUST, acrobot_step, mountain_car_initial_state, mountain_car_step,
-                     pendulum_force, pendulum_initial_state, pendulum_step)
+from .plants import (ACRO_INITIAL_STATE, CAR_THRUST, acrobot_step_trig, acrobot_trig, mountain_car_initial_state,
+                     mountain_car_step, pendulum_force, pendulum_initial_state, pendulum_step)
 from .plants import acrobot_in_goal
-from .policies import acrobot_torque, gibbs_choice, gibbs_rbf_action, rbf_factor, rbf_scale, softmax_weights
+from .policies import acrobot_torque_trig, gibbs_choice, gibbs_rbf_action, rbf_factor, rbf_scale, softmax_weights
 from .policies import acrobot_angle_exponent, acrobot_lqr_torque, acrobot_squash
 from .rng import PURPOSE_ACTION, PURPOSE_NOISE, stream_base, stream_uniform
 from .vmath import vexp
@@ -103,7 +103,7 @@ def acrobot_hopeless(total, steps_left, cutoff):
 
 
 @njit(cache=True)
-def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, states, commands, applied,
+def acrobot_episode(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record, states, commands, applied,
                     rewards, scratch, cutoff, vector=False):
     """One acrobot episode from (3pi/2, 0, 0, 0); deterministic. Returns ``(total_reward, steps)``.
 
@@ -122,8 +122,10 @@ def acrobot_episode(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, recor
     total = 0.0
     steps = 0
     while steps < max_steps:
-        torque = acrobot_torque(params, th1, th2, dth1, dth2, m1, m2, m3, m4, inv_two_s_sq, gain, scratch, vector)
-        th1, th2, dth1, dth2, reward, done = acrobot_step(th1, th2, dth1, dth2, torque, vector)
+        s1, c1, s2, c2 = acrobot_trig(th1, th2, vector)
+        torque = acrobot_torque_trig(params, th1, th2, dth1, dth2, s1, c1, s2, c2, trig1, trig2, m3, m4,
+                                     inv_two_s_sq, gain, scratch, vector)
+        th1, th2, dth1, dth2, reward, done = acrobot_step_trig(th1, th2, dth1, dth2, s1, c1, s2, c2, torque)
         total += reward
         if record:
             states[steps + 1, 0] = th1
@@ -169,7 +171,7 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
 
 
 @njit(cache=True, parallel=True)
-def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states, commands,
+def acrobot_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states, commands,
                   applied, rewards, cutoffs, vector=False):
     """One (deterministic) acrobot episode per row of ``params``, in parallel (recording as in gibbs_batch).
 
@@ -178,13 +180,13 @@ def acrobot_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
     for i in prange(params.shape[0]):
         p = np.int64(i)
         r = p if record else 0
-        scratch = np.empty(m2.shape[0] + m3.shape[0] + m4.shape[0])
+        scratch = np.empty(trig2.shape[1] + m3.shape[0] + m4.shape[0])
         if vector:
-            totals[p], steps[p] = acrobot_episode(params[p], m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
+            totals[p], steps[p] = acrobot_episode(params[p], trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record,
                                                   states[r], commands[r], applied[r], rewards[r], scratch,
                                                   cutoffs[p], True)
         else:
-            totals[p], steps[p] = acrobot_episode(params[p], m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, record,
+            totals[p], steps[p] = acrobot_episode(params[p], trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record,
                                                   states[r], commands[r], applied[r], rewards[r], scratch,
                                                   cutoffs[p], False)
 
@@ -530,13 +532,14 @@ ACRO_INTERLEAVE = 4
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _exp(x, vector):
-    """e**x from libm or :func:`~mcsps_ros.core.vmath.vexp`, as :func:`~mcsps_ros.core.policies.acrobot_angle_factor` takes it."""
+    """e**x from libm or :func:`~mcsps_ros.core.vmath.vexp`, as
+    :func:`~mcsps_ros.core.policies.acrobot_angle_factor` takes it."""
     return vexp(x) if vector else math.exp(x)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _inner4(lane_params, j, i, f4):
-    """acrobot_torque's ``inner`` for lane ``i``: (((0 + p_j f4_0) + p_j+1 f4_1) + ...) over 4 centres."""
+    """acrobot_torque_trig's ``inner`` for lane ``i``: (((0 + p_j f4_0) + p_j+1 f4_1) + ...) over 4 centres."""
     inner = 0.0
     inner += lane_params[j, i] * f4[0, i]
     inner += lane_params[j + 1, i] * f4[1, i]
@@ -559,14 +562,16 @@ def _load_acrobot_lane(i, p, params, lane_params, th1, th2, dth1, dth2, total, l
 
 
 @njit(cache=True, error_model="numpy")
-def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs, vector):
+def acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
+                  vector):
     """Acrobot episodes of policies ``first..last-1``, ``ACRO_LANES`` at a time, side by side in lanes.
 
     The same IEEE operations in the same order as :func:`acrobot_episode`
-    (:func:`~mcsps_ros.core.policies.acrobot_torque` then
-    :func:`~mcsps_ros.core.plants.acrobot_step`, whose scalar ``@njit`` pieces are
+    (:func:`~mcsps_ros.core.plants.acrobot_trig`, then
+    :func:`~mcsps_ros.core.policies.acrobot_torque_trig` and
+    :func:`~mcsps_ros.core.plants.acrobot_step_trig`, whose scalar ``@njit`` pieces are
     inlined here), written as loops whose innermost loop runs over the lanes
-    so that LLVM vectorises them: per-axis RBF factors (``f1..f4``, axis by
+    so that LLVM vectorises them: the state's sines and cosines, per-axis RBF factors (``f1..f4``, axis by
     axis), then ``acc`` from the bias over the grid in the scalar order
     (``inner`` from 0.0 over the last axis, its 4 centres written out; the
     third axis's 4 too), then the torque (LQR and 2 tanh both computed, the
@@ -587,11 +592,11 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
     Call it through :func:`acrobot_rollout_lanes`.
     """
     literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
-    if m2.shape[0] != 4 or m3.shape[0] != 4 or m4.shape[0] != 4:
+    if trig2.shape[1] != 4 or m3.shape[0] != 4 or m4.shape[0] != 4:
         raise ValueError("acrobot_lanes needs 4 centres on axes 2, 3 and 4")
     W = ACRO_LANES
-    n1 = m1.shape[0]
-    n2 = m2.shape[0]
+    n1 = trig1.shape[1]
+    n2 = trig2.shape[1]
     n_par = params.shape[1]
     th1 = np.empty(W)
     th2 = np.empty(W)
@@ -606,6 +611,10 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
     cut = np.empty(W)
     policy = np.empty(W, dtype=np.int64)
     acc = np.empty(W)
+    sin1 = np.empty(W)  # acrobot_trig of the pre-step state, shared by the policy and the step
+    cos1 = np.empty(W)
+    sin2 = np.empty(W)
+    cos2 = np.empty(W)
     f1 = np.empty((n1, W))
     f2 = np.empty((n2, W))
     f3 = np.empty((4, W))
@@ -635,19 +644,21 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
             live[i] = False
     active = min(W, last - first)
     while active > 0:
-        # RBF factors of the pre-step state, one axis at a time (acrobot_torque's scratch and e1).
+        for i in range(W):
+            sin1[i], cos1[i], sin2[i], cos2[i] = acrobot_trig(th1[i], th2[i], vector)
+        # RBF factors of the pre-step state, one axis at a time (acrobot_torque_trig's scratch and e1).
         # The angle factors in two passes (exponent, then exp): the same operations, and two short
         # loops that keep their constants in registers run faster than one long one.
         for a in range(n1):
-            c = m1[a]
+            cc, sc = trig1[0, a], trig1[1, a]
             for i in range(W):
-                f1[a, i] = acrobot_angle_exponent(th1[i], c, inv0, vector)
+                f1[a, i] = acrobot_angle_exponent(sin1[i], cos1[i], cc, sc, inv0)
             for i in range(W):
                 f1[a, i] = _exp(f1[a, i], vector)
         for a in range(n2):
-            c = m2[a]
+            cc, sc = trig2[0, a], trig2[1, a]
             for i in range(W):
-                f2[a, i] = acrobot_angle_exponent(th2[i], c, inv1, vector)
+                f2[a, i] = acrobot_angle_exponent(sin2[i], cos2[i], cc, sc, inv1)
             for i in range(W):
                 f2[a, i] = _exp(f2[a, i], vector)
         for a in range(4):
@@ -658,7 +669,7 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
             c = m4[a]
             for i in range(W):
                 f4[a, i] = rbf_factor(dth2[i], c, inv3, vector)
-        # acc = p0 + sum over (a, bb, c) of ((e1 e2) e3) inner, in acrobot_torque's order.
+        # acc = p0 + sum over (a, bb, c) of ((e1 e2) e3) inner, in acrobot_torque_trig's order.
         for i in range(W):
             acc[i] = lane_params[0, i]
         j = 1
@@ -680,7 +691,8 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
             lqr = acrobot_lqr_torque(a1, a2, v1, v2, g0, g1, g2, g3)
             swing = acrobot_squash(acc[i], vector)
             torque = lqr if acrobot_in_goal(a1, a2, v1, v2) else swing
-            n_a1, n_a2, n_v1, n_v2, reward, done = acrobot_step(a1, a2, v1, v2, torque, vector)
+            n_a1, n_a2, n_v1, n_v2, reward, done = acrobot_step_trig(a1, a2, v1, v2, sin1[i], cos1[i], sin2[i],
+                                                                     cos2[i], torque)
             th1[i] = n_a1
             th2[i] = n_a2
             dth1[i] = n_v1
@@ -705,7 +717,7 @@ def acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, 
 
 
 @njit(cache=True, parallel=True)
-def acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
+def acrobot_lanes_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
                         vector):
     """:func:`acrobot_batch` without recording, in lanes: ``chunks`` ranges of policies in parallel."""
     n = params.shape[0]
@@ -715,14 +727,14 @@ def acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, c
         if last <= first:
             continue
         if vector:
-            acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
+            acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
                           True)
         else:
-            acrobot_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
+            acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
                           False)
 
 
-def acrobot_rollout_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
+def acrobot_rollout_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
                           vector):
     """:func:`acrobot_lanes_batch`, compiled (on its first call, unless cached) with LLVM's loop
     interleave count forced to ``ACRO_INTERLEAVE``.
@@ -736,7 +748,7 @@ def acrobot_rollout_lanes(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps,
     """
     llvm.set_option("", f"-force-vector-interleave={ACRO_INTERLEAVE}")
     try:
-        acrobot_lanes_batch(params, m1, m2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
+        acrobot_lanes_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
                             vector)
     finally:
         llvm.set_option("", "-force-vector-interleave=0")
