@@ -9,7 +9,7 @@ from numba import njit
 
 from mcsps_ros.core import problems
 from mcsps_ros.core.plants import mountain_car_step, pendulum_step
-from mcsps_ros.core.policies import gibbs_rbf_action
+from mcsps_ros.core.policies import gibbs_rbf_action, softmax_weights
 from mcsps_ros.core.problems import make_problem
 from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.core.vmath import vcos, vexp, vsin, vtanh, whole_to_int
@@ -67,6 +67,31 @@ def test_whole_to_int_is_the_integer_of_a_whole_float():
     out = np.empty(x.size, dtype=np.int64)
     _whole_to_int_all(x, out)
     np.testing.assert_array_equal(out, x.astype(np.int64))
+
+
+@njit
+def _softmax_rows(logits, vector, out):
+    for i in range(logits.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = softmax_weights(logits[i, 0], logits[i, 1], logits[i, 2], vector)
+
+
+def test_vector_softmax_skips_only_the_top_exponential():
+    # The vector softmax evaluates two exponentials, not three: each weight must still be 1.0 at the top
+    # (every tied top included) and vexp(l - top) elsewhere, bit for bit, as the per-logit rule gives.
+    rng = np.random.default_rng(7)
+    logits = rng.normal(0.0, 30.0, (30000, 3))
+    logits[:10000] = np.round(logits[:10000] / 20.0)  # many equal logits, two- and three-way ties
+    logits[10000:12000, 1] = logits[10000:12000, 0]
+    logits[12000:14000, 2] = logits[12000:14000, 1]
+    out = np.empty_like(logits)
+    _softmax_rows(logits, True, out)
+    top = logits.max(axis=1, keepdims=True)
+    expected = np.empty_like(logits)
+    for i, j in np.ndindex(*logits.shape):
+        expected[i, j] = 1.0 if logits[i, j] == top[i, 0] else vexp(logits[i, j] - top[i, 0])
+    np.testing.assert_array_equal(out, expected)
+    assert ((out == 1.0).sum(axis=1) >= 1).all()
+    assert ((logits == top).sum(axis=1) >= 2).sum() > 3000  # the sample has ties to get wrong
 
 
 def test_vector_exp_edges():

@@ -92,8 +92,19 @@ def softmax_weights(l0, l1, l2, vector=False):
     top = max(l0, max(l1, l2))
     # The top weight is exp(0) = 1 exactly; skipping that call changes no bit (vexp(0) is 1 too).
     if vector:
-        return (1.0 if l0 == top else vexp(l0 - top), 1.0 if l1 == top else vexp(l1 - top),
-                1.0 if l2 == top else vexp(l2 - top))
+        # Lanes compute both sides of a select, so skip the top's exponential by which logit it is:
+        # x and y are the other two (a tie at the top gives vexp(0) = 1, as the scalar branch does).
+        first = l0 == top
+        second = l1 == top
+        x = l1 if first else l0
+        y = l2 if first or second else l1
+        ex = vexp(x - top)
+        ey = vexp(y - top)
+        if first:
+            return 1.0, ex, ey
+        if second:
+            return ex, 1.0, ey
+        return ex, ey, 1.0
     e0 = 1.0 if l0 == top else math.exp(l0 - top)
     e1 = 1.0 if l1 == top else math.exp(l1 - top)
     e2 = 1.0 if l2 == top else math.exp(l2 - top)
