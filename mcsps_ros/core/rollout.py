@@ -171,8 +171,8 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
 
 
 @njit(cache=True, parallel=True)
-def acrobot_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states, commands,
-                  applied, rewards, cutoffs, vector=False):
+def acrobot_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states,
+                  commands, applied, rewards, cutoffs, vector=False):
     """One (deterministic) acrobot episode per row of ``params``, in parallel (recording as in gibbs_batch).
 
     ``cutoffs[p]``: :func:`acrobot_episode`'s cutoff of row ``p`` (``-inf`` runs it whole).
@@ -182,12 +182,12 @@ def acrobot_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, r
         r = p if record else 0
         scratch = np.empty(trig2.shape[1] + m3.shape[0] + m4.shape[0])
         if vector:
-            totals[p], steps[p] = acrobot_episode(params[p], trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record,
-                                                  states[r], commands[r], applied[r], rewards[r], scratch,
+            totals[p], steps[p] = acrobot_episode(params[p], trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps,
+                                                  record, states[r], commands[r], applied[r], rewards[r], scratch,
                                                   cutoffs[p], True)
         else:
-            totals[p], steps[p] = acrobot_episode(params[p], trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record,
-                                                  states[r], commands[r], applied[r], rewards[r], scratch,
+            totals[p], steps[p] = acrobot_episode(params[p], trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps,
+                                                  record, states[r], commands[r], applied[r], rewards[r], scratch,
                                                   cutoffs[p], False)
 
 
@@ -348,7 +348,6 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     given_starts = starts.shape[0] == episodes.size
     n0 = centres0.shape[0]
     n1 = centres1.shape[0]
-    stride = 1 + n0 * n1
     w = min(lanes, last - first)
     block = LANE_BLOCK if vector else 1
     width = -(-w // block) * block  # idle lanes pad the loops to whole vectors
@@ -727,11 +726,11 @@ def acrobot_lanes_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_st
         if last <= first:
             continue
         if vector:
-            acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
-                          True)
+            acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps,
+                          cutoffs, True)
         else:
-            acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps, cutoffs,
-                          False)
+            acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps,
+                          cutoffs, False)
 
 
 def acrobot_rollout_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
@@ -748,7 +747,7 @@ def acrobot_rollout_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_
     """
     llvm.set_option("", f"-force-vector-interleave={ACRO_INTERLEAVE}")
     try:
-        acrobot_lanes_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
-                            vector)
+        acrobot_lanes_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps,
+                            cutoffs, vector)
     finally:
         llvm.set_option("", "-force-vector-interleave=0")
