@@ -346,8 +346,6 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     literally(record)  # likewise: without recording, the lane loops are those of the unrecorded kernel
     n_traj = episodes.shape[1]
     given_starts = starts.shape[0] == episodes.size
-    n0 = centres0.shape[0]
-    n1 = centres1.shape[0]
     w = min(lanes, last - first)
     block = LANE_BLOCK if vector else 1
     width = -(-w // block) * block  # idle lanes pad the loops to whole vectors
