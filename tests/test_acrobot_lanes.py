@@ -162,7 +162,7 @@ def test_episode_through_the_per_step_interface_of_the_nodes(maths):
 
 def test_vector_and_libm_agree_per_transition():
     # docs/kernels.md: from the same state, the two maths give torques within 1e-12 N m and next states
-    # within 1e-13 (measured: 3e-14 and 2e-15); whole episodes part ways (the swing-up is chaotic).
+    # within 1e-13 (measured: 5.6e-14 and 1.8e-15); whole episodes part ways (the swing-up is chaotic).
     libm = make_problem("acrobot")
     vector = make_problem("acrobot", maths="vector")
     rows = _seed0_rows()[GOAL_ROWS]
