@@ -346,8 +346,12 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
         client.subscribe(training)
         # The server takes a subscription in its own time: the run starts once the bridge has logged all three.
         bridge_err = Path(tmp_path, "bridge.err")
-        assert probe.wait(lambda: all(f"a client subscribed to {t}" in bridge_err.read_text() for t in training),
-                          30.0), bridge_err.read_text()
+
+        def all_subscribed():
+            text = bridge_err.read_text()  # once per check, not once per topic
+            return all(f"a client subscribed to {t}" in text for t in training)
+
+        assert probe.wait(all_subscribed, 30.0), bridge_err.read_text()
         # Latched data goes with its publisher's process, and a batch run of this size can end before the
         # bridge has matched the optimizer. Through the ros evaluator the run waits for the pair (discovery),
         # and M = 5 episodes per estimate keep it going for seconds after that.
