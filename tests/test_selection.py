@@ -31,6 +31,31 @@ def tied_search(balancing_policy, retest=40):
     return search
 
 
+def eager_race(problem, best_positions, candidates, key, first_episode, per, rounds):
+    """The race as the rule says, every candidate left running every round (the reference of ``_Race``).
+
+    Returns (winner's index in candidates, rounds run, its fitness sum, its metric sum, trajectories run).
+    """
+    fitness_sum = np.zeros(len(candidates))
+    metric_sum = np.zeros(len(candidates))
+    alive = np.arange(len(candidates))
+    done, used = 0, 0
+    while True:
+        episodes = np.arange(first_episode + done * per, first_episode + (done + 1) * per)[None, :]
+        rollouts = problem.rollout(best_positions[[candidates[k] for k in alive]],
+                                   np.repeat(episodes, alive.size, axis=0), key)
+        fitness_sum[alive] += problem.fitness(rollouts) * per
+        metric_sum[alive] += problem.metric(rollouts) * per
+        used += alive.size * per
+        done += 1
+        mean = fitness_sum[alive] / (done * per)
+        alive = alive[mean == mean.max()]
+        if alive.size == 1 or done == rounds:
+            break
+    pick = int(alive[0])
+    return pick, done, fitness_sum[pick], metric_sum[pick], used
+
+
 def test_candidates_are_the_ties_and_the_close_ones_best_estimate_first(balancing_policy):
     search = tied_search(balancing_policy)
     assert search.problem.selection_tolerance == 1e-3
@@ -59,12 +84,66 @@ def test_selection_picks_the_best_of_the_tied_candidates(balancing_policy):
 def test_tied_candidates_race_for_all_rounds_and_the_first_wins(balancing_policy):
     search = tied_search(balancing_policy, retest=10)
     search.swarm.best_positions[[0, 2]] = balancing_policy  # three identical candidates: a tie every round
+    first = search.retester.next_episode
     sel = search.final_selection(rounds=3, confirm_trajectories=7)
     assert sel.rounds == 3 and sel.index == 0
-    # Round 1: 4 candidates; the zero policy (particle 7) drops out; rounds 2 and 3: the 3 tied ones.
-    assert sel.trajectories_used == 4 * 10 + 2 * 3 * 10 + 7
+    # Round 1: 4 candidates; the zero policy (particle 7) drops out. Rounds 2 and 3 are decided by the 3
+    # tied ones; all balance, so round 2 runs the leader and one runner-up (two left: the race goes on),
+    # the last round the leader alone.
+    assert sel.trajectories_used == 4 * 10 + 2 * 10 + 10 + 7
+    assert eager_race(search.problem, search.swarm.best_positions, sel.candidates, search.retester.key,
+                      first, 10, 3)[4] == 4 * 10 + 2 * 3 * 10
     one = tied_search(balancing_policy, retest=10).final_selection(rounds=3)
     assert one.rounds == 1  # a single best after the first round ends the race
+
+
+@pytest.fixture(scope="module")
+def mixed_policies(balancing_policy):
+    """Pendulum policies from bad to perfect (personal bests of short searches, and a balancing one), and
+    whether each balanced all of 50 episodes."""
+    problem = make_problem("pendulum", maths="vector")
+    pool = [balancing_policy]
+    for seed, iterations, best in ((2, 6, 2), (3, 10, 1), (4, 20, 4)):
+        s = MonteCarloSwarmPolicySearch(problem, seed=seed, retest_trajectories=5)
+        s.run(iterations)
+        pool.extend(s.swarm.best_positions[np.argsort(-s.swarm.best_fitness)[:best]])
+    pool = np.array(pool)
+    balanced = problem.rollout(pool, np.repeat(np.arange(50)[None, :], len(pool), axis=0), 99).steps == 3000
+    return pool, balanced.all(axis=1)
+
+
+def test_race_runs_fewer_episodes_to_the_outcome_of_running_them_all(mixed_policies):
+    # Eight candidates that all store the perfect 0, drawn from policies that balance always, often or
+    # never; few episodes a round and many rounds, so leaders fall in later rounds, the runners-up behind
+    # them catch up on the rounds they skipped, and some races end with nobody balancing every episode.
+    pool, perfect = mixed_policies
+    assert 0 < perfect.sum() < len(pool)
+    rng = np.random.default_rng(5)
+    seen = {"leader fell": 0, "nobody left at 0": 0, "fewer run": 0}
+    for case in range(32):
+        search = MonteCarloSwarmPolicySearch(make_problem("pendulum", maths="vector"), seed=case,
+                                             retest_trajectories=2)
+        search.step()
+        swarm = search.swarm
+        swarm.best_fitness[:] = -1.0
+        swarm.best_fitness[:8] = 0.0
+        # Every other case without the perfect ones, so that every leader falls sooner or later.
+        choices = np.flatnonzero(~perfect) if case % 2 else np.arange(len(pool))
+        swarm.best_positions[:8] = pool[rng.choice(choices, 8)]
+        first = search.retester.next_episode
+        sel = search.final_selection(rounds=8, confirm_trajectories=5)
+        assert sel.candidates == list(range(8))
+        pick, rounds, fitness, metric, used = eager_race(search.problem, swarm.best_positions, sel.candidates,
+                                                         search.retester.key, first, 2, 8)
+        n = rounds * 2
+        assert (sel.index, sel.rounds, sel.fitness, sel.selection_metric) == (pick, rounds, fitness / n, metric / n)
+        assert sel.trajectories_used - 5 <= used
+        # The confirmation follows the rounds' episodes, as when every candidate runs every round.
+        assert search.retester.next_episode == first + 2 * rounds + 5
+        seen["leader fell"] += sel.index != sel.candidates[int(np.argmax(sel.candidate_fitness))]
+        seen["nobody left at 0"] += max(sel.candidate_fitness) == 0 > sel.fitness
+        seen["fewer run"] += sel.trajectories_used - 5 < used
+    assert min(seen.values()) >= 2, seen
 
 
 def test_selection_uses_the_same_fresh_episodes_for_every_candidate(balancing_policy):

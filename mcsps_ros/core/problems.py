@@ -63,6 +63,9 @@ class Problem:
     # Final selection (:meth:`MonteCarloSwarmPolicySearch.final_selection`): personal bests whose stored
     # estimate is within this many fitness units of the best's are "close to" it. Subclasses set it.
     selection_tolerance = 0.0
+    # The largest fitness (equation 4) a trajectory can score, if there is one: a selection candidate
+    # whose mean reaches it is among the best for sure, which spares the race episodes. None: unknown.
+    max_fitness = None
 
     def __init__(self, plant, policy):
         self.plant = plant
@@ -267,6 +270,7 @@ class PendulumProblem(_GibbsProblem):
     # per_step: a single trajectory that falls at step T >= 1000 scores -1/T >= -1e-3, "close to" the
     # perfect 0; sum: -1 or 0, so only ties (set in __init__).
     selection_tolerance = 1e-3
+    max_fitness = 0.0  # a balanced episode, in either fitness mode; a fall scores below it
 
     def __init__(self, fitness="per_step", centres=None, sigma=1.0, bounds=(-100.0, 100.0), maths="libm"):
         if fitness not in PENDULUM_FITNESS_MODES:

@@ -207,12 +207,104 @@ class FinalSelection:
     candidates: list          # particle indices re-tested, best stored estimate first
     candidate_fitness: list   # their mean fitness over the first round's trajectories
     rounds: int               # rounds of the race run
-    trajectories_used: int    # selection + confirmation trajectories (not training, not re-test)
+    trajectories_used: int    # selection + confirmation trajectories run (not training, not re-test)
 
     def as_dict(self):
         d = asdict(self)
         d["position"] = self.position.tolist()
         return d
+
+
+class _Race:
+    """The rounds of :meth:`MonteCarloSwarmPolicySearch.final_selection`, running only the episodes that decide them.
+
+    The rule: after round r, of the candidates left, those whose mean fitness over rounds 1..r equals
+    the best such mean stay; the race ends with one left or after ``rounds`` rounds; the first left wins.
+    Every candidate runs round 1 (its fitness is reported). If one then reaches the problem's
+    ``max_fitness`` (the pendulum's 0: every episode balanced), the candidates left after round r are
+    exactly those at that mean in every round so far, in their order. So only the first of them and
+    whether there is a second decide the race: candidates are run in order, each only until it falls
+    behind, until two are found (one in the last round). Those not yet run in a round run it later, on
+    the same episodes, if the ones ahead fall behind; once nobody is left at ``max_fitness``, every
+    candidate left runs every round. The winner, its sums and the rounds are those of running every
+    candidate every round, bit for bit (an episode's result does not depend on its batch); fewer
+    trajectories run.
+    """
+
+    def __init__(self, search, candidates, per, rounds):
+        self.problem, self.retester = search.problem, search.retester
+        self.positions = search.swarm.best_positions[candidates]
+        self.per, self.rounds = per, rounds
+        n = len(candidates)
+        self.fitness_sum = np.zeros(n)
+        self.metric_sum = np.zeros(n)
+        self.done = np.zeros(n, dtype=np.int64)  # rounds run, per candidate
+        self.fell = np.zeros(n, dtype=np.int64)  # the round a candidate fell below max_fitness (0: not yet)
+        self.episodes = []  # each round's (1, per) re-test episodes, drawn when the round starts
+        self.used = 0
+        self.first_round = None
+
+    def _run_to(self, ks, r):
+        # Candidates ks up to round r, one round at a time: their sums add in round order.
+        ks = np.asarray(ks, dtype=np.int64)
+        for q in range(int(self.done[ks].min()), r):
+            behind = ks[self.done[ks] == q]
+            rollouts = self.problem.rollout(self.positions[behind], np.repeat(self.episodes[q], behind.size, axis=0),
+                                            self.retester.key)
+            self.fitness_sum[behind] += self.problem.fitness(rollouts) * self.per
+            self.metric_sum[behind] += self.problem.metric(rollouts) * self.per
+            self.done[behind] = q + 1
+            self.used += behind.size * self.per
+
+    def _mean(self, ks, r):
+        return self.fitness_sum[ks] / (r * self.per)
+
+    def _at_top(self, pool, r, top, wanted):
+        """The first ``wanted`` of ``pool`` at mean ``top`` in every round up to ``r``, and ``pool`` without
+        those that fell below it (each run only until it does)."""
+        found = []
+        for i, k in enumerate(pool):
+            if len(found) == wanted:
+                return found, np.concatenate((found, pool[i:])).astype(np.int64)
+            while self.done[k] < r:
+                self._run_to([k], self.done[k] + 1)
+                mean = self._mean(k, self.done[k])
+                if mean > top:
+                    raise RuntimeError(f"{self.problem.name}: a mean fitness {mean} above max_fitness {top}")
+                if mean != top:
+                    self.fell[k] = self.done[k]
+                    break
+            else:
+                found.append(k)
+        return found, np.array(found, dtype=np.int64)
+
+    def run(self):
+        """``(winner's index in candidates, rounds run, fitness sums, metric sums)``."""
+        everyone = np.arange(len(self.positions))
+        self.episodes.append(self.retester._next_episodes(1, self.per))
+        self._run_to(everyone, 1)
+        self.first_round = [float(v) for v in self.fitness_sum / self.per]
+        mean = self._mean(everyone, 1)
+        alive = everyone[mean == mean.max()]  # order kept: ties stay in stored-estimate order
+        top = self.problem.max_fitness
+        lazy = top is not None and mean.max() == top
+        r = 1
+        while alive.size > 1 and r < self.rounds:
+            r += 1
+            self.episodes.append(self.retester._next_episodes(1, self.per))
+            if lazy:
+                start = alive
+                found, alive = self._at_top(start, r, top, 1 if r == self.rounds else 2)
+                if found:
+                    continue  # alive[0] leads; one found (all of the pool run) ends the race
+                # Nobody at top after round r: those left after round r - 1 fell in round r, so have run it.
+                alive = start[self.fell[start] == r]
+                lazy = False
+            else:
+                self._run_to(alive, r)
+            mean = self._mean(alive, r)
+            alive = alive[mean == mean.max()]
+        return int(alive[0]), r, self.fitness_sum, self.metric_sum
 
 
 class MonteCarloSwarmPolicySearch:
@@ -341,7 +433,10 @@ class MonteCarloSwarmPolicySearch:
         or after ``rounds`` rounds (default 4); the first remaining candidate
         (best stored estimate, then lowest index) wins. So perfect-looking
         policies are compared on up to ``rounds x trajectories`` episodes,
-        while clearly worse ones drop out after the first round. The winner is
+        while clearly worse ones drop out after the first round. After the
+        first round only the episodes that decide the race run (:class:`_Race`:
+        with the pendulum's known best fitness, mostly the leader and one
+        runner-up); the outcome is that of running them all. The winner is
         then re-tested on ``confirm_trajectories`` (default: the re-test
         count) further fresh episodes, an unbiased figure. Episodes follow
         those the run's re-tests used, so the same seed and history give the
@@ -360,25 +455,9 @@ class MonteCarloSwarmPolicySearch:
         candidates = self.selection_candidates(tolerance, max_candidates)
         if not self.problem.noisy:
             per, confirm, rounds = 1, 1, 1  # deterministic: one trajectory is the exact value
-        fitness_sum = np.zeros(len(candidates))
-        metric_sum = np.zeros(len(candidates))
-        alive = np.arange(len(candidates))
-        used, first_round, done_rounds = 0, None, 0
-        while True:
-            positions = self.swarm.best_positions[[candidates[k] for k in alive]]
-            episodes = self.retester._next_episodes(1, per)
-            rollouts = self.problem.rollout(positions, np.repeat(episodes, alive.size, axis=0), self.retester.key)
-            fitness_sum[alive] += self.problem.fitness(rollouts) * per
-            metric_sum[alive] += self.problem.metric(rollouts) * per
-            used += alive.size * per
-            done_rounds += 1
-            if first_round is None:
-                first_round = [float(v) for v in fitness_sum / per]
-            mean = fitness_sum[alive] / (done_rounds * per)
-            alive = alive[mean == mean.max()]  # order kept: ties stay in stored-estimate order
-            if alive.size == 1 or done_rounds == rounds:
-                break
-        pick = int(alive[0])
+        race = _Race(self, candidates, per, rounds)
+        pick, done_rounds, fitness_sum, metric_sum = race.run()
+        first_round, used = race.first_round, race.used
         chosen = candidates[pick]
         position = self.swarm.best_positions[chosen].copy()
         confirmed = self.problem.rollout(position, self.retester._next_episodes(1, confirm), self.retester.key)
