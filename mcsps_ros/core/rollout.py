@@ -302,7 +302,9 @@ def _move_lane(j, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_pa
 # (docs/kernels.md, "Recording in lanes", for the figures). On 640 recorded 3000-step pendulum episodes
 # (one core, 512-bit vectors, 2026-12-16) tapes of 16 / 64 / 128 / 256 entries gave 20.8 / 25.1 / 24.9 /
 # 25.5 M steps/s against 20.9 copying every step. A compile-time constant: the lane loop's stores then
-# have a known stride, and LLVM vectorises it (with a length chosen at run time it did not).
+# have a known stride, and LLVM vectorises it (with a length chosen at run time it did not). The tapes
+# are entry-major, tape[entry, lane]: a step's stores are contiguous, where lane-major ones were a
+# scatter, which AVX2 has no instruction for (4-12 % faster recorded lanes there, docs/kernels.md).
 TAPE_STEPS = 64
 
 
@@ -317,11 +319,11 @@ def _flush_lane(i, last_entry, tape_from, ep, step, tape_s0, tape_s1, tape_act, 
     row = ep[i]
     t = step[i] - 1 - (last_entry - tape_from[i])
     for k in range(tape_from[i], last_entry + 1):
-        states[row, t + 1, 0] = tape_s0[i, k]
-        states[row, t + 1, 1] = tape_s1[i, k]
-        commands[row, t] = tape_act[i, k]
-        applied[row, t] = tape_frc[i, k]
-        rewards[row, t] = tape_rew[i, k]
+        states[row, t + 1, 0] = tape_s0[k, i]
+        states[row, t + 1, 1] = tape_s1[k, i]
+        commands[row, t] = tape_act[k, i]
+        applied[row, t] = tape_frc[k, i]
+        rewards[row, t] = tape_rew[k, i]
         t += 1
 
 
@@ -360,11 +362,11 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     base_n = np.zeros(width, dtype=np.uint64)
     tape_len = TAPE_STEPS if record else 1
     # Recording: per step and lane the post-step state, action, applied force and reward (docstring).
-    tape_s0 = np.zeros((width, tape_len))
-    tape_s1 = np.zeros((width, tape_len))
-    tape_act = np.zeros((width, tape_len))
-    tape_frc = np.zeros((width, tape_len))
-    tape_rew = np.zeros((width, tape_len))
+    tape_s0 = np.zeros((tape_len, width))
+    tape_s1 = np.zeros((tape_len, width))
+    tape_act = np.zeros((tape_len, width))
+    tape_frc = np.zeros((tape_len, width))
+    tape_rew = np.zeros((tape_len, width))
     tape_from = np.zeros(width, dtype=np.int64)  # a lane's first entry not yet copied
     tb = 0  # the tape entry this step writes
     lane_params = np.zeros((params.shape[1], width))  # lane-major copy: the lane loops read it contiguously
@@ -405,11 +407,11 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 done[i] = d
                 step[i] += 1
                 if record:
-                    tape_s0[i, tb] = n0_
-                    tape_s1[i, tb] = n1_
-                    tape_act[i, tb] = action
-                    tape_frc[i, tb] = force
-                    tape_rew[i, tb] = r
+                    tape_s0[tb, i] = n0_
+                    tape_s1[tb, i] = n1_
+                    tape_act[tb, i] = action
+                    tape_frc[tb, i] = force
+                    tape_rew[tb, i] = r
         else:
             for i in range(looped):
                 q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
@@ -428,11 +430,11 @@ def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_
                 done[i] = d
                 step[i] += 1
                 if record:
-                    tape_s0[i, tb] = n0_
-                    tape_s1[i, tb] = n1_
-                    tape_act[i, tb] = action
-                    tape_frc[i, tb] = CAR_THRUST * action
-                    tape_rew[i, tb] = r
+                    tape_s0[tb, i] = n0_
+                    tape_s1[tb, i] = n1_
+                    tape_act[tb, i] = action
+                    tape_frc[tb, i] = CAR_THRUST * action
+                    tape_rew[tb, i] = r
         # Scalar pass: finished lanes report and take the next episode; when none is left, the last live
         # lane moves into the finished one's slot, so the live lanes stay in front and the lane loops
         # shrink with them (a lane's arithmetic does not depend on its slot).
