@@ -91,7 +91,7 @@ def separate_processes(problem, params, episodes, key, namespace, cpu=-1, n_pair
     ``namespace``.
     """
     if n_pairs is None:
-        namespaces, pairs = [namespace], None
+        pairs = None
         commands = [[sys.executable, "-m", f"mcsps_ros.nodes.{name}", "--ros-args", "-r", f"__ns:={namespace}",
                      "-p", f"benchmark:={problem.name}", "-p", f"cpu:={cpu}", *extra]
                     for name, extra in (("simulator", ["-p", "mode:=lockstep"]), ("controller", []))]

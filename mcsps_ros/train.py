@@ -115,7 +115,7 @@ def main(argv=None):
     except KeyboardInterrupt:
         # The file stays whole whenever the interruption came; write the last whole iteration if it is not yet.
         saved = checkpointer.flush() if checkpointer is not None else None
-        where = ("" if checkpointer is None else f"; no checkpoint written" if checkpointer.written is None
+        where = ("" if checkpointer is None else "; no checkpoint written" if checkpointer.written is None
                  else f"; {args.checkpoint} holds iteration {checkpointer.written}")
         done = f"after iteration {search.history[-1].iteration}" if search.history else "before iteration 0"
         print(f"train: interrupted by {caught[0] if caught else 'SIGINT'} {done}{where}"

@@ -13,7 +13,6 @@ import time
 import uuid
 import warnings
 
-import pytest
 import rclpy
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node

@@ -101,7 +101,7 @@ class SimulatorNode(Node):
 
     def _advance(self, command):
         """One plant step under ``command`` (the action or torque) at the current (key, episode, step)."""
-        before, before_ns = self.state, self.sim_ns
+        before_ns = self.sim_ns
         self.state, reward, done, applied = self.plant.step(self.state, command, self.key, self.episode,
                                                             self.step_index)
         self.step_index += 1
