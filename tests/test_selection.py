@@ -127,7 +127,7 @@ def test_race_runs_fewer_episodes_to_the_outcome_of_running_them_all(mixed_polic
         swarm = search.swarm
         swarm.best_fitness[:] = -1.0
         swarm.best_fitness[:8] = 0.0
-        # Every other case without the perfect ones, so that every leader falls sooner or later.
+        # Every other case without the perfect ones, so that leaders fall.
         choices = np.flatnonzero(~perfect) if case % 2 else np.arange(len(pool))
         swarm.best_positions[:8] = pool[rng.choice(choices, 8)]
         first = search.retester.next_episode
@@ -136,7 +136,8 @@ def test_race_runs_fewer_episodes_to_the_outcome_of_running_them_all(mixed_polic
         pick, rounds, fitness, metric, used = eager_race(search.problem, swarm.best_positions, sel.candidates,
                                                          search.retester.key, first, 2, 8)
         n = rounds * 2
-        assert (sel.index, sel.rounds, sel.fitness, sel.selection_metric) == (pick, rounds, fitness / n, metric / n)
+        assert (sel.index, sel.rounds, sel.fitness, sel.selection_metric) == (sel.candidates[pick], rounds,
+                                                                              fitness / n, metric / n)
         assert sel.trajectories_used - 5 <= used
         # The confirmation follows the rounds' episodes, as when every candidate runs every round.
         assert search.retester.next_episode == first + 2 * rounds + 5
