@@ -1,7 +1,7 @@
 """Reproduce the paper's experiments: reduced by default (minutes on 2 cores), paper scale with ``--full``.
 
-    python benchmarks/reproduce.py                      # reduced: about 100 s on 2 AVX-512 cores, 205-240 s on AVX2 (README)
-    python benchmarks/reproduce.py --full               # paper scale: estimated 1.5 h on 2 AVX-512 cores (README)
+    python benchmarks/reproduce.py                      # reduced: 108 s on 2 AVX-512 cores, 196-202 s on AVX2 (README)
+    python benchmarks/reproduce.py --full               # paper scale: 5041 s (1.40 h) on 2 AVX-512 cores (README)
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
     python benchmarks/reproduce.py --full --scheduler tcp://HOST:8786 --resume   # on a Dask cluster; continue
