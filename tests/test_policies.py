@@ -1,9 +1,14 @@
 """Gibbs RBF and acrobot RBF/LQR policies: features, probabilities, the toss, LQR gain, bad input."""
 
 import math
+import os
+import platform
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from mcsps_ros.core.plants import acrobot_trig
 from mcsps_ros.core.policies import (AcrobotRBFLQRPolicy, GibbsRBFPolicy, acrobot_angle_exponent, acrobot_centre_trig,
@@ -83,6 +88,59 @@ def test_lqrd_gain_matches_published_k():
     k = lqrd_gain(a, b, np.eye(4), np.eye(1), 0.01).ravel()
     np.testing.assert_allclose(k, PUBLISHED_K, atol=1e-4)
     np.testing.assert_allclose(AcrobotRBFLQRPolicy().gain, PUBLISHED_K, atol=1e-4)
+
+
+def scipy_lqrd_gain(a, b, q, r, dt):
+    """The same gain through scipy and BLAS (the route of earlier releases): a reference to ~1e-11."""
+    n, m = b.shape
+    az = np.zeros((n + m, n + m))
+    az[:n, :n], az[:n, n:] = a, b
+    e = scipy.linalg.expm(np.block([[-az.T, scipy.linalg.block_diag(q, r)], [np.zeros_like(az), az]]) * dt)
+    phi = e[n + m:, n + m:]
+    w = phi.T @ e[:n + m, n + m:]
+    ad, bd, qd, nd, rd = phi[:n, :n], phi[:n, n:], w[:n, :n], w[:n, n:], w[n:, n:]
+    p = scipy.linalg.solve_discrete_are(ad, bd, qd, rd, s=nd)
+    return np.linalg.solve(rd + bd.T @ p @ bd, bd.T @ p @ ad + nd.T)
+
+
+@pytest.mark.parametrize("q, r, dt", [(np.eye(4), np.eye(1), 0.01), (np.diag([10.0, 5.0, 1.0, 0.5]), 3 * np.eye(1), 0.05),
+                                      (np.eye(4), np.eye(1), 0.2)])
+def test_lqrd_gain_equals_scipy_route(q, r, dt):
+    a, b = acrobot_linearisation()
+    k = lqrd_gain(a, b, q, r, dt)
+    assert k.shape == (1, 4)
+    np.testing.assert_allclose(k, scipy_lqrd_gain(a, b, q, r, dt), rtol=1e-9)
+
+
+def test_lqrd_gain_of_a_two_input_plant_equals_scipy_route():
+    a = np.array([[0.0, 1.0, 0.0], [2.0, -0.5, 1.0], [0.0, 0.0, -1.0]])
+    b = np.array([[0.0, 0.0], [1.0, 0.5], [0.0, 1.0]])
+    k = lqrd_gain(a, b, np.eye(3), np.diag([1.0, 2.0]), 0.1)
+    np.testing.assert_allclose(k, scipy_lqrd_gain(a, b, np.eye(3), np.diag([1.0, 2.0]), 0.1), rtol=1e-9)
+
+
+def test_lqrd_gain_rejects_an_unstabilisable_plant():
+    # The unstable second state has no input and no coupling: no gain stabilises it.
+    a, b = np.diag([0.0, 1.0]), np.array([[1.0], [0.0]])
+    with pytest.raises(ValueError, match="lqrd_gain"):
+        lqrd_gain(a, b, np.eye(2), np.eye(1), 0.1)
+
+
+@pytest.mark.skipif(platform.machine() != "x86_64", reason="OpenBLAS core type names of x86-64")
+def test_acrobot_gain_bits_do_not_depend_on_the_blas_kernels():
+    # OpenBLAS picks its kernels by CPU; forcing other core types stands in for other machines. With numpy's
+    # matrix routines the gain differed in its last 17 bits between Haswell and SkylakeX kernels.
+    script = ("from mcsps_ros.core.policies import AcrobotRBFLQRPolicy as P, acrobot_linearisation as L; "
+              "p = P(); a, b = L(); print(p.gain.tobytes().hex(), a.tobytes().hex(), b.tobytes().hex(), "
+              "p.centre_trig[0].tobytes().hex())")
+    outputs = set()
+    for core in ("Prescott", "Sandybridge", "Haswell"):
+        env = dict(os.environ, OPENBLAS_CORETYPE=core)
+        done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+        outputs.add(done.stdout)
+    outputs.add(" ".join(x.tobytes().hex() for x in (AcrobotRBFLQRPolicy().gain, *acrobot_linearisation(),
+                                                     AcrobotRBFLQRPolicy().centre_trig[0])) + "\n")
+    assert len(outputs) == 1
 
 
 def test_acrobot_switches_to_lqr_in_the_goal_box():

@@ -7,11 +7,12 @@ parameter bounds) and validate parameter vectors.
 """
 
 import math
+from fractions import Fraction
 
 import numpy as np
-import scipy.linalg
 from numba import njit
 
+from .lqr import lqrd_gain
 from .plants import (ACRO_DT, ACRO_GRAVITY, ACRO_I1, ACRO_I2, ACRO_L1, ACRO_LC1, ACRO_LC2, ACRO_M1,
                      ACRO_M2, ACRO_MAX_TORQUE, CAR_V_MAX, CAR_X_MAX, CAR_X_MIN, acrobot_in_goal, acrobot_trig)
 from .vmath import vexp, vtanh
@@ -219,8 +220,9 @@ def acrobot_centre_trig(centres):
 
     The policy's angle factors take these instead of the centres: sin(th - c) = sin th cos c - cos th sin c.
     """
-    centres = np.asarray(centres, dtype=np.float64)
-    return np.stack((np.cos(centres), np.sin(centres)))
+    centres = np.asarray(centres, dtype=np.float64).ravel()
+    # math's (libm), not numpy's: numpy picks SIMD loops by CPU, which need not give libm's bits.
+    return np.array([[math.cos(c) for c in centres], [math.sin(c) for c in centres]]).reshape(2, centres.size)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -319,45 +321,28 @@ def acrobot_linearisation():
     State (th1 - pi/2, th2, th1_dot, th2_dot). At th1 = pi/2, th2 = 0:
     q_ddot = D^-1 (-dphi/dq dq + (0, tau)), with D the inertia matrix and
     dphi/dq the gravity Jacobian; gives A[2:, :2] = [[12.6, -12.6], [-16.8, 46.2]]
-    and B = (0, 0, -30/7, 96/7) for the paper's constants.
+    and B = (0, 0, -30/7, 96/7) for the paper's constants. D^-1 and the products are exact
+    rationals of the float64 constants, rounded once: no BLAS, so the same bits on every machine.
     """
-    d11 = ACRO_M1 * ACRO_LC1 ** 2 + ACRO_M2 * (ACRO_L1 ** 2 + ACRO_LC2 ** 2 + 2 * ACRO_L1 * ACRO_LC2) + ACRO_I1 + ACRO_I2
-    d12 = ACRO_M2 * (ACRO_LC2 ** 2 + ACRO_L1 * ACRO_LC2) + ACRO_I2
-    d22 = ACRO_M2 * ACRO_LC2 ** 2 + ACRO_I2
-    inertia_inv = np.linalg.inv(np.array([[d11, d12], [d12, d22]]))
-    # d(phi)/dq at upright: sin(pi/2) = 1 and cos terms vanish.
-    g1 = (ACRO_M1 * ACRO_LC1 + ACRO_M2 * ACRO_L1) * ACRO_GRAVITY
-    g2 = ACRO_M2 * ACRO_LC2 * ACRO_GRAVITY
-    dphi = -np.array([[g1 + g2, g2], [g2, g2]])
+    f = Fraction
+    d11 = f(ACRO_M1) * f(ACRO_LC1) ** 2 + f(ACRO_M2) * (f(ACRO_L1) ** 2 + f(ACRO_LC2) ** 2
+                                                        + 2 * f(ACRO_L1) * f(ACRO_LC2)) + f(ACRO_I1) + f(ACRO_I2)
+    d12 = f(ACRO_M2) * (f(ACRO_LC2) ** 2 + f(ACRO_L1) * f(ACRO_LC2)) + f(ACRO_I2)
+    d22 = f(ACRO_M2) * f(ACRO_LC2) ** 2 + f(ACRO_I2)
+    det = d11 * d22 - d12 * d12
+    inertia_inv = ((d22 / det, -d12 / det), (-d12 / det, d11 / det))
+    # -d(phi)/dq at upright: sin(pi/2) = 1 and the cos terms vanish.
+    g1 = (f(ACRO_M1) * f(ACRO_LC1) + f(ACRO_M2) * f(ACRO_L1)) * f(ACRO_GRAVITY)
+    g2 = f(ACRO_M2) * f(ACRO_LC2) * f(ACRO_GRAVITY)
+    stiffness = ((g1 + g2, g2), (g2, g2))
     a = np.zeros((4, 4))
     a[0, 2] = a[1, 3] = 1.0
-    a[2:, :2] = inertia_inv @ (-dphi)
+    for i in range(2):
+        for j in range(2):
+            a[2 + i, j] = float(inertia_inv[i][0] * stiffness[0][j] + inertia_inv[i][1] * stiffness[1][j])
     b = np.zeros((4, 1))
-    b[2:, 0] = inertia_inv @ np.array([0.0, 1.0])
+    b[2:, 0] = [float(inertia_inv[0][1]), float(inertia_inv[1][1])]
     return a, b
-
-
-def lqrd_gain(a, b, q, r, dt):
-    """Discrete LQR gain K (u = -K x) for a continuous plant sampled with zero-order hold.
-
-    As MATLAB's ``lqrd``: the discrete plant is the ZOH map and the discrete
-    cost is the continuous cost integrated over one sample, which adds a
-    state-input cross term N. Van Loan's block exponential gives
-    [[Qd, N], [N', Rd]] exactly; then the discrete Riccati equation.
-    """
-    n, m = b.shape
-    az = np.zeros((n + m, n + m))
-    az[:n, :n] = a
-    az[:n, n:] = b
-    cost = scipy.linalg.block_diag(q, r)
-    van_loan = np.block([[-az.T, cost], [np.zeros_like(az), az]]) * dt
-    e = scipy.linalg.expm(van_loan)
-    phi = e[n + m:, n + m:]
-    w = phi.T @ e[:n + m, n + m:]
-    ad, bd = phi[:n, :n], phi[:n, n:]
-    qd, nd, rd = w[:n, :n], w[:n, n:], w[n:, n:]
-    p = scipy.linalg.solve_discrete_are(ad, bd, qd, rd, s=nd)
-    return np.linalg.solve(rd + bd.T @ p @ bd, bd.T @ p @ ad + nd.T)
 
 
 class AcrobotRBFLQRPolicy:
