@@ -220,3 +220,14 @@ def test_bad_parameter_vectors_are_rejected(params, message):
 def test_bad_policy_configuration_is_rejected(kwargs, message):
     with pytest.raises(ValueError, match=message):
         GibbsRBFPolicy.for_pendulum(**kwargs)
+
+
+@pytest.mark.parametrize("args, match", [
+    ((np.eye(4), np.ones((4, 1)), np.eye(4), np.eye(1), 0.0), "sample time"),
+    ((np.eye(4), np.ones((4, 1)), np.eye(4), np.eye(1), float("nan")), "sample time"),
+    ((np.eye(4), np.ones((4, 1)), np.eye(3), np.eye(1), 0.01), "do not fit"),
+    ((np.full((4, 4), np.inf), np.ones((4, 1)), np.eye(4), np.eye(1), 0.01), "finite"),
+])
+def test_lqrd_gain_rejects_bad_input(args, match):
+    with pytest.raises(ValueError, match=match):
+        lqrd_gain(*args)

@@ -8,6 +8,7 @@ is rounded to float64 once, so any machine gives the same bits (tested under sev
 The matrices are small (the acrobot: 4 states, 1 input); the gain takes a few tens of milliseconds.
 """
 
+import math
 from decimal import Decimal, DecimalException, localcontext
 
 import numpy as np
@@ -127,6 +128,13 @@ def lqrd_gain(a, b, q, r, dt):
     """
     a, b = np.atleast_2d(a), np.atleast_2d(b)
     n, m = b.shape
+    if a.shape != (n, n) or np.shape(q) != (n, n) or np.atleast_2d(r).shape != (m, m):
+        raise ValueError(f"lqrd_gain: A {a.shape}, B {b.shape}, Q {np.shape(q)} and R {np.shape(r)} do not fit "
+                         f"{n} states and {m} inputs")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"lqrd_gain: the sample time must be a positive number of seconds, got {dt!r}")
+    if not all(np.isfinite(x).all() for x in (a, b, q, r)):
+        raise ValueError("lqrd_gain: A, B, Q and R must be finite")
     with localcontext() as ctx:
         ctx.prec = _DIGITS
         az = _zeros(n + m, n + m)
