@@ -2,7 +2,7 @@
 
 numpy's and scipy's matrix routines call the machine's BLAS and LAPACK, whose kernels (chosen per CPU
 at run time) sum in different orders: the acrobot's gain computed with them differed in its last 17 bits
-between OpenBLAS's SkylakeX (AVX-512) and Haswell or Zen (AVX2) kernels, and so did a few of 300
+between OpenBLAS's SkylakeX (AVX-512) and Haswell or Zen (AVX2) kernels, and so did at least one of 300
 paper-scale acrobot histories between an AVX-512 and an AVX2 machine. Here every
 operation is Python's software :mod:`decimal` on the exact values of the float64 inputs, and the result
 is rounded to float64 once, so any machine gives the same bits (tested under several OpenBLAS core types).
