@@ -88,6 +88,7 @@ def test_lqrd_gain_matches_published_k():
     k = lqrd_gain(a, b, np.eye(4), np.eye(1), 0.01).ravel()
     np.testing.assert_allclose(k, PUBLISHED_K, atol=1e-4)
     np.testing.assert_allclose(AcrobotRBFLQRPolicy().gain, PUBLISHED_K, atol=1e-4)
+    np.testing.assert_array_equal(AcrobotRBFLQRPolicy().gain, k)  # the policy's (cached) default is this gain
 
 
 def scipy_lqrd_gain(a, b, q, r, dt):
@@ -138,8 +139,9 @@ def test_acrobot_gain_bits_do_not_depend_on_the_blas_kernels():
         env = dict(os.environ, OPENBLAS_CORETYPE=core)
         done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
         outputs.add(done.stdout)
-    outputs.add(" ".join(x.tobytes().hex() for x in (AcrobotRBFLQRPolicy().gain, *acrobot_linearisation(),
-                                                     AcrobotRBFLQRPolicy().centre_trig[0])) + "\n")
+    policy = AcrobotRBFLQRPolicy()
+    outputs.add(" ".join(x.tobytes().hex() for x in (policy.gain, *acrobot_linearisation(), policy.centre_trig[0]))
+                + "\n")
     assert len(outputs) == 1
 
 

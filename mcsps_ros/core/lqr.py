@@ -6,7 +6,8 @@ between OpenBLAS's SkylakeX (AVX-512) and Haswell or Zen (AVX2) kernels, and so 
 paper-scale acrobot histories between an AVX-512 and an AVX2 machine. Here every
 operation is Python's software :mod:`decimal` on the exact values of the float64 inputs, and the result
 is rounded to float64 once, so any machine gives the same bits (tested under several OpenBLAS core types).
-The matrices are small (the acrobot: 4 states, 1 input); the gain takes a few tens of milliseconds.
+The matrices are small (the acrobot: 4 states, 1 input); the gain takes about 12 ms (scipy: 0.6 ms), so
+the default acrobot policy computes it once per process.
 """
 
 import math

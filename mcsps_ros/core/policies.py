@@ -6,6 +6,7 @@ plain-Python reference; the classes hold configuration (centres, widths,
 parameter bounds) and validate parameter vectors.
 """
 
+import functools
 import math
 from fractions import Fraction
 
@@ -345,6 +346,17 @@ def acrobot_linearisation():
     return a, b
 
 
+@functools.cache
+def _default_acrobot_gain():
+    """:func:`lqrd_gain` of the linearised acrobot, Q = I, R = 1, dt = ACRO_DT, as a tuple.
+
+    Computed once per process: the decimal arithmetic takes about 12 ms, and ``experiment`` builds a
+    policy per trial.
+    """
+    a, b = acrobot_linearisation()
+    return tuple(lqrd_gain(a, b, np.eye(4), np.eye(1), ACRO_DT).ravel())
+
+
 class AcrobotRBFLQRPolicy:
     """The acrobot controller: 2 tanh(RBF) swing-up, LQR inside the goal box (paper 3.3).
 
@@ -372,8 +384,7 @@ class AcrobotRBFLQRPolicy:
         self.inv_two_s_sq = 1.0 / (2.0 * self.widths ** 2)
         self.bounds = _check_bounds(bounds)
         if gain is None:
-            a, b = acrobot_linearisation()
-            gain = lqrd_gain(a, b, np.eye(4), np.eye(1), ACRO_DT)
+            gain = np.array(_default_acrobot_gain())
         self.gain = check_parameters(np.ravel(gain), 4, "LQR gain")
         self.n_parameters = 1 + int(np.prod([c.size for c in self.centres]))
         self._scratch = np.empty(sum(c.size for c in self.centres[1:]))
