@@ -1,6 +1,6 @@
 """What the nodes share: QoS profiles, validated parameters, the spin loop and ``main``.
 
-rclpy on these machines (``../shared/reference/ros-from-wheels.md``): the
+rclpy from the PyPI wheels (``docs/install.md``): the
 ``EventsExecutor`` driven by ``spin_once(timeout)`` loops is the fast and
 interruptible option; ``spin()``, ``spin_until_future_complete`` in loops and
 the ``MultiThreadedExecutor`` are not used anywhere.
@@ -194,7 +194,7 @@ def run_node(prog, make_node, argv=None, body=None, own_arguments=False):
     ``node.close()``, if the node has one, runs before the node is destroyed.
     """
     argv = sys.argv if argv is None else argv
-    signals.install()  # first: from here on a signal is only recorded (see .signals)
+    restore_signals = signals.install(prog)  # first: from here on a signal is only recorded (see .signals)
     if not own_arguments:
         doc = sys.modules[make_node.__module__].__doc__ or prog  # the node module's docstring, first paragraph
         summary = " ".join(doc.strip().split("\n\n")[0].replace("``", "").split())
@@ -254,6 +254,7 @@ def run_node(prog, make_node, argv=None, body=None, own_arguments=False):
         finally:
             _bound_shutdown()
             rclpy.try_shutdown()
+            restore_signals()
     return status
 
 

@@ -1,7 +1,6 @@
 """How the nodes stop on SIGINT / SIGTERM: the handler only records the signal; the main loop stops.
 
-Why not rclpy's own handlers (checked on these wheels, see
-``../shared/reference/ros-from-wheels.md``): Python's default SIGINT handler
+Why not rclpy's own handlers (checked on the rclpy wheels): Python's default SIGINT handler
 raises ``KeyboardInterrupt`` wherever the main thread is, including inside a
 Python callback that rclpy's C++ called (a service, a timer, an event
 handler), where pybind11 cannot propagate it: ``terminate called after
@@ -10,67 +9,38 @@ handlers shut the context down from another thread at once, so a callback
 running at that moment fails in its next ``publish`` and the executor logs a
 FATAL traceback.
 
-Here :func:`install` (called first thing in a node's ``main``, before
-``rclpy.init``, which is then told to install no handlers) puts in a handler
-that appends the signal to a list and returns: it never raises, so no
-callback, write or C++ call is ever cut. :class:`StoppingExecutor` raises
-:class:`Interrupted` from its ``spin_once`` once a signal has arrived, in
-plain Python between two callbacks, so every spin loop ends there; the node
+The one signal mechanism is :mod:`mcsps_ros.stopping` (no ROS import): its
+handler, put in by the console scripts' entry module before any heavy import
+and again by ``run_node`` before ``rclpy.init`` (which is then told to install
+no handlers), only records the signal, so no callback, write or C++ call is
+ever cut; a second signal forces an exit (130). :class:`StoppingExecutor`
+raises :class:`Interrupted` from its ``spin_once`` once a signal has arrived,
+in plain Python between two callbacks, so every spin loop ends there; the node
 then closes what it writes and the context is shut down after that.
 Long computations outside the executor poll :func:`received`.
-
-Not covered: the half second between the interpreter's start and ``main``
-(imports), where Python's defaults still apply.
 """
-
-import signal
 
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 
-SIGNALS = (signal.SIGINT, signal.SIGTERM)
-_received = []  # signal numbers, in arrival order
+from .. import stopping
+from ..stopping import SIGNALS, received, signal_name
 
 
-class Interrupted(ExternalShutdownException):
+class Interrupted(stopping.Stopped, ExternalShutdownException):
     """A SIGINT / SIGTERM asked the node to stop (an ``ExternalShutdownException``, as rclpy's would be)."""
 
-    def __init__(self, signum):
-        self.signum = signum
-        self.signal_name = signal_name(signum)
-        super().__init__(f"interrupted by {self.signal_name}")
 
-
-def _record(signum, frame):
-    _received.append(signum)  # nothing else: this may run inside any callback or write
-
-
-def install():
-    """Record SIGINT and SIGTERM from now on instead of acting on them (ignored signals stay ignored).
-
-    Call before ``rclpy.init(signal_handler_options=SignalHandlerOptions.NO)``, from the main thread of a
-    program (the handlers stay for the rest of the process); forgets signals recorded before.
-    """
-    _received.clear()
-    for sig in SIGNALS:
-        if signal.getsignal(sig) is not signal.SIG_IGN:  # a background job of a shell ignores SIGINT
-            signal.signal(sig, _record)
-
-
-def received():
-    """The first SIGINT / SIGTERM received since :func:`install`, or ``None``."""
-    return _received[0] if _received else None
-
-
-def signal_name(signum):
-    """``"SIGINT"`` for ``signal.SIGINT``, and so on."""
-    return signal.Signals(signum).name
+def install(prog):
+    """:func:`mcsps_ros.stopping.install`: record SIGINT and SIGTERM from now on (see there)."""
+    return stopping.install(prog)
 
 
 def check():
     """Raise :class:`Interrupted` if a signal has been received."""
-    if _received:
-        raise Interrupted(_received[0])
+    signum = received()
+    if signum is not None:
+        raise Interrupted(signum)
 
 
 class StoppingExecutor:

@@ -177,7 +177,7 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
 
     # As in the nodes (.nodes.signals): a signal is only recorded, and the loop stops between two publishes;
     # rclpy's own handler would shut the context down under a publish in progress.
-    signals.install()
+    restore_signals = signals.install("replay")
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("replay")
     try:
@@ -212,6 +212,7 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+        restore_signals()  # a publish() called in-process leaves its caller's handlers as they were
 
 
 def build_parser():
