@@ -26,10 +26,10 @@ import time
 from mcsps_ros.reproduction import experiment, report
 from mcsps_ros.reproduction.results import FILENAME, format_headline, headline, load_results
 
-# (run name, experiment arguments). Reduced sizes follow issue 4's suggestion; the
+# (run name, experiment arguments). Reduced sizes run in minutes on 2 cores; the
 # gradient gets a 20,000-trajectory budget (the swarm's 200 iterations use 10,025) and a re-test every
 # 50 steps (500 trajectories: its 500-trajectory re-tests would otherwise cost more than its training).
-# The pendulum run also records the final selection (issue 10): it runs after each trial's search, so the
+# The pendulum run also records the final selection (docs/algorithm.md): it runs after each trial's search, so the
 # history (the paper's pick) is the same as without it, and the headline and summary get an extra row.
 REDUCED = [
     ("pendulum", ["--benchmark", "pendulum", "--trials", "20", "--final-selection"]),

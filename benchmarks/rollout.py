@@ -13,7 +13,7 @@ steps/s of each kernel measured in this run:
   ``vector`` maths (:mod:`mcsps_ros.core.vmath`, SIMD);
 
 with the ratio to ``scalar`` measured in the same run, the ratio to the
-issue's targets (issue 10, one core, batch >= 256: pendulum and mountain car
+project's targets (one core, batch >= 256: pendulum and mountain car
 30 M/s, acrobot 12 M/s) and the peak resident memory of the process so far.
 Below those sizes the lanes are not used (``lanes`` then measures the
 default path, the scalar kernel). Every figure is measured in this

@@ -1,4 +1,4 @@
-"""The plants and policies written out a second time, from ../shared/reference/benchmarks.md, for the tests.
+"""The plants and policies written out a second time, from docs/benchmarks.md, for the tests.
 
 Plain float math (and numpy for the acrobot's 2x2 solve and its 256 basis
 functions), sharing no code with mcsps_ros.core.plants or mcsps_ros.core.policies: every

@@ -1,4 +1,4 @@
-"""The acrobot's lane kernel and vector maths (issue 10, section 1): the same bits on every path.
+"""The acrobot's lane kernel and vector maths: the same bits on every path.
 
 Policies: uniform random parameters (the benchmark's own choice) and three rows of seed 0 that swing
 the acrobot into the goal box (found by rolling out 1000 random rows once), so that the LQR side of

@@ -1,4 +1,4 @@
-"""Checkpoints (issue 11, section 3): a run stopped and continued from its checkpoint ends with the bits of an
+"""Checkpoints: a run stopped and continued from its checkpoint ends with the bits of an
 uninterrupted run, in the core, through `train` killed with SIGKILL, and through the optimizer node with the batch
 and the ros evaluator; the file is always whole; a checkpoint of another configuration is refused.
 

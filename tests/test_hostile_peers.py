@@ -2,7 +2,7 @@
 
 A simulator, a controller and an optimizer with the ros evaluator train as
 three processes while this test publishes on every topic one of them
-subscribes to: first the messages that used to stop a node (issue 8), then
+subscribes to: first the messages that used to stop a node (an earlier release), then
 at least 1,000 random well-formed messages of each type from hypothesis,
 edge values included. No node may exit or print a traceback, each must log
 what it dropped, and every progress message of the run must equal the batch
@@ -56,7 +56,7 @@ EVENTS = st.builds(lambda text: String(data=text), st.one_of(TEXT, st.builds(jso
 
 
 def issue_8_cases():
-    """The messages that stopped a node before (issue 8, item 2), per topic."""
+    """The messages that stopped a node in an earlier release, per topic."""
     empty = JointState()
     no_positions = joint_state(0, 0, "mcsps:1:2:3", ["pole"], [], [0.0], [])
     no_velocities = joint_state(0, 0, "mcsps:1:2:3", ["pole"], [0.0], [], [])

@@ -29,7 +29,7 @@ def test_state_tags_parse_or_are_foreign(frame_id, want):
 
 
 @pytest.mark.parametrize("frame_id", [
-    "mcsps:99999999999999999999:0:0",          # the OverflowError of issue 8
+    "mcsps:99999999999999999999:0:0",          # an OverflowError once
     "mcsps:9223372036854775808:0:0",           # 2**63
     "mcsps:1:2", "mcsps:1:2:3:4", "mcsps:1:2:3:done", "mcsps:-1:2:3", "mcsps:+1:2:3", "mcsps:1:2: 3",
     "mcsps:١:2:3",                             # Arabic-Indic digit: int() would take it

@@ -1,4 +1,4 @@
-"""Trials in lockstep (issue 10, section 2): one kernel call for many runs, each run's bits as alone."""
+"""Trials in lockstep: one kernel call for many runs, each run's bits as alone."""
 
 import json
 

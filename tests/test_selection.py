@@ -1,4 +1,4 @@
-"""The final selection (issue 10, section 3): the best of the tied personal bests, on fresh re-test episodes."""
+"""The final selection: the best of the tied personal bests, on fresh re-test episodes."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The lane kernels and the vector maths (issue 10, section 1): accuracy, and the same bits on every path."""
+"""The lane kernels and the vector maths: accuracy, and the same bits on every path."""
 
 import math
 

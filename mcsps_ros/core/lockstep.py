@@ -1,4 +1,4 @@
-"""Runs in lockstep: the rollout requests of many runs served by one kernel call per round (issue 10, section 2).
+"""Runs in lockstep: the rollout requests of many runs served by one kernel call per round.
 
 A run (a swarm search, a policy gradient, a whole ``experiment`` trial)
 is written as a request generator: it yields a

@@ -6,7 +6,7 @@ callable from plain Python through ``.py_func`` as the reference in tests)
 and a small class that documents the task Gymnasium-style and offers a
 per-step interface for the ROS simulator node.
 
-Episode loop shared by all three (``../shared/reference/benchmarks.md``):
+Episode loop shared by all three (``docs/benchmarks.md``):
 draw the initial state; then until the step cap or termination choose the
 action from the pre-step state, apply the transition, compute reward and
 termination from the post-step state, count the step.

@@ -31,9 +31,8 @@ MATHS = ("libm", "vector")
 # the padded lanes cost more than they gain (benchmarks/rollout.py, docs/kernels.md).
 LANE_MIN_EPISODES = LANE_BLOCK
 # Acrobot batches of at least this many unrecorded policies run in its lane kernel, whose blocks of
-# ACRO_LANES pad the rest with zero policies. Measured with vector maths, 512-bit vectors, one core
-# (2026-12-16): 6 policies run at 2.5 M steps/s in lanes against 1.9 M/s one at a time, 4 at 1.6 against
-# 1.9, 25 (a swarm sweep asked at once) at 10.6 against 1.9.
+# ACRO_LANES pad the rest with zero policies: from 6 policies the lanes beat one policy at a time, at 4
+# they lose (docs/kernels.md, "Small batches and lanes that end early", has the figures).
 ACRO_LANE_MIN_POLICIES = 6
 
 

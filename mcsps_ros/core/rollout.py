@@ -299,9 +299,8 @@ def _move_lane(j, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_pa
 # Recorded Gibbs lanes keep each lane's last steps on a tape of this many entries per lane and copy a
 # lane's run of entries into its episode's rows when the episode ends or the tape is full: runs of
 # consecutive stores, where a copy of every step into up to 256 rows touched 5 x 256 pages per step
-# (docs/kernels.md, "Recording in lanes", for the figures). On 640 recorded 3000-step pendulum episodes
-# (one core, 512-bit vectors, 2026-12-16) tapes of 16 / 64 / 128 / 256 entries gave 20.8 / 25.1 / 24.9 /
-# 25.5 M steps/s against 20.9 copying every step. A compile-time constant: the lane loop's stores then
+# (docs/kernels.md, "Recording in lanes", for the figures, and for tapes of 16 to 256 entries: 64 is
+# within 2 % of the best and much faster than 16). A compile-time constant: the lane loop's stores then
 # have a known stride, and LLVM vectorises it (with a length chosen at run time it did not). The tapes
 # are entry-major, tape[entry, lane]: a step's stores are contiguous, where lane-major ones were a
 # scatter, which AVX2 has no instruction for (4-12 % faster recorded lanes there, docs/kernels.md).

@@ -420,7 +420,7 @@ class MonteCarloSwarmPolicySearch:
 
     def final_selection(self, tolerance=None, max_candidates=SELECTION_CANDIDATES, trajectories=None,
                         confirm_trajectories=None, rounds=SELECTION_ROUNDS):
-        """Re-test the personal bests close to the swarm's best and return the best of them (issue 10, section 3).
+        """Re-test the personal bests close to the swarm's best and return the best of them.
 
         With M = 1 many personal bests store the maximal estimate (a single
         3000-step pendulum trajectory scores 0), so the swarm's best is one of
@@ -489,7 +489,7 @@ class MonteCarloSwarmPolicySearch:
                 break
         return self.history
 
-    # -- checkpoints (issue 11, section 3) ----------------------------------------------------------
+    # -- checkpoints --------------------------------------------------------------------------------
     def configuration(self):
         """What a checkpoint must share with this search to continue it (JSON-able, compared field by field).
 

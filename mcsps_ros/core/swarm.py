@@ -13,12 +13,11 @@ nothing it reads (its neighbourhood's best and that best's position).
 holds; the first that would have moved otherwise, and all after it, are
 undone (positions and generator), to be asked again. So the swarm's history
 is the one-at-a-time history bit for bit, whatever d; the rows told but not
-kept are the price (``tell`` returns how many rows it used). Measured on
-the paper's problems, 2026-12-16: on the deterministic acrobot 1-6 % of rows
-are wasted for d = 8-25; on the pendulum, whose re-estimates move the
-stored estimates at every step, 8 % for d = 4 and 25 % for d = 8.
+kept are the price (``tell`` returns how many rows it used): few on the
+deterministic acrobot, more on the pendulum, whose re-estimates move the
+stored estimates at every step (docs/kernels.md, "Asking a sweep ahead").
 
-Defaults (``../shared/reference/swarm.md``): 25 particles on a 5 x 5 von
+Defaults (``docs/algorithm.md``): 25 particles on a 5 x 5 von
 Neumann torus, Clerc-Kennedy constriction (w = 0.729844, c1 = c2 = 1.496180),
 zero initial velocity, uniform initial positions, confinement to the box,
 asynchronous updates, and re-estimation of the personal best on noisy

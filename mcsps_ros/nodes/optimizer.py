@@ -306,7 +306,7 @@ class OptimizerNode(Node):
         self.get_logger().info(f"wrote {path} ({episodes} episodes of the final best policy)")
         return 0
 
-    # -- checkpoints (issue 11, section 3) --------------------------------------------------------------
+    # -- checkpoints ------------------------------------------------------------------------------------
     def open_checkpoint(self):
         """The :class:`~mcsps_ros.recording.checkpoint.Checkpointer` of ``checkpoint_path`` (``None``: not asked for).
 

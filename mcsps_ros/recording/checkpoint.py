@@ -1,4 +1,4 @@
-"""Checkpoints of a search: written atomically between iterations, continued bit for bit (issue 11, section 3).
+"""Checkpoints of a search: written atomically between iterations, continued bit for bit.
 
 A checkpoint is one JSON file::
 

@@ -1,6 +1,6 @@
 """``experiment``: N independent trials of the paper's protocol, in parallel, into one results file.
 
-Protocol (``../shared/reference/swarm.md``, "Protocol of the paper's
+Protocol (``docs/algorithm.md``, "Protocol of the paper's
 figures"): each trial runs MCSPS (or the policy gradient of
 :mod:`mcsps_ros.core.gradient`) from its own seed for a number of iterations and
 re-tests the best on fresh trajectories after every iteration. Defaults are
@@ -299,10 +299,9 @@ def default_lockstep(trials, workers):
 
     Larger groups fill the lane kernels (a round of the asynchronous swarm asks 1-2 episodes per trial);
     more than one group per worker keeps the workers busy to the end of a run (a group ends with its
-    slowest trial) and an interrupt loses less. Measured on the reduced pendulum run
-    (``benchmarks/reproduce.py --only pendulum --maths vector --lockstep K``, 2 quiet cores, 2026-12-16):
-    50 s with groups of 3 (4 per worker; rounds of 3-6 episodes, under the lane kernel's 8), 32 s with
-    groups of 5 (this default), 28 s with one group of 10 per worker.
+    slowest trial) and an interrupt loses less. On the reduced pendulum run groups of 3 (rounds of 3-6
+    episodes, under the lane kernel's 8) took about 1.6 times as long as groups of 5 (this default), one
+    group of 10 per worker a little less (docs/performance.md, "Lockstep groups").
     Runs of up to 2 trials per worker run one trial per group, as before lockstep.
     The number of groups is a multiple of the workers and the groups are as equal as they can be: 300
     trials on 2 workers make 6 groups of 50 (3 per worker), not 64, 64, 64, 64 and 44, which kept one

@@ -65,7 +65,7 @@ PENDULUM_TARGET = 3000.0
 LOWER_IS_BETTER = ("mountain_car",)
 # A softer line, 99 % of the cap, for policies that drop one re-test trajectory in a hundred.
 PENDULUM_NEAR = 2970.0
-# Issue 10's line for the final selection: >= 2990 balancing steps (99.7 % of the cap).
+# The final selection's line: >= 2990 balancing steps (99.7 % of the cap).
 PENDULUM_SELECTION_LINE = 2990.0
 
 
