@@ -129,7 +129,7 @@ def main(argv=None):
           f"trajectories), {history[-1].trajectories_used} trajectories, {total:.1f} s")
     if args.final_selection:
         sel = search.final_selection()
-        print(f"final selection: particle {sel.index} of {len(sel.candidates)} candidates, {problem.metric_name} "
+        print(f"final selection: {sel.choice()}, {problem.metric_name} "
               f"{sel.metric:.1f} (mean over {retest} further fresh trajectories), {sel.trajectories_used} "
               f"selection trajectories")
     return 0

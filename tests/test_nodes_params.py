@@ -2,6 +2,7 @@
 
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -26,6 +27,16 @@ def set_request(value, kind=Parameter.Type.DOUBLE_ARRAY):
     return request
 
 
+def documented_refusals():
+    """The ``reason="..."`` texts msg_docs/controller.md quotes for a swap refused (wrong length, non-finite)."""
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "msg_docs", "controller.md")
+    with open(path) as f:
+        text = " ".join(f.read().split())  # the quotes are wrapped across lines
+    reasons = re.findall(r'reason="([^"]*)"', text)
+    assert len(reasons) == 2, reasons
+    return reasons
+
+
 def test_controller_refuses_bad_swaps_and_keeps_the_old_policy(ros, tmp_path):
     ns = unique_namespace()
     problem = make_problem("pendulum")
@@ -42,13 +53,15 @@ def test_controller_refuses_bad_swaps_and_keeps_the_old_policy(ros, tmp_path):
         good = np.random.default_rng(3).uniform(-3.0, 3.0, problem.n_parameters)
         assert call(ros, setter, set_request(good.tolist())).results[0].successful
 
+        # The reasons, word for word as msg_docs/controller.md quotes them (read from it, so they cannot drift).
+        wrong_length, non_finite = documented_refusals()
         refusals = {
-            "expects 30 parameters": set_request([1.0] * 29),
-            "must be finite": set_request([1.0] * 10 + [math.inf] + [0.0] * 19),
+            wrong_length: set_request([1.0] * 29),
+            non_finite: set_request([1.0] * 10 + [math.inf] + [0.0] * 19),
         }
         for why, request in refusals.items():
             result = call(ros, setter, request).results[0]
-            assert not result.successful and why in result.reason, result.reason
+            assert not result.successful and result.reason == why, (result.reason, why)
         # A different type is refused by rclpy itself (the parameter stays a double array).
         wrong_type = call(ros, setter, set_request("fast", Parameter.Type.STRING)).results[0]
         assert not wrong_type.successful
@@ -56,7 +69,7 @@ def test_controller_refuses_bad_swaps_and_keeps_the_old_policy(ros, tmp_path):
         # Both outcomes are logged by the controller.
         assert probe.wait(lambda: "policy swapped (1 swaps so far)" in output(proc)[1]
                           and "policy swap refused, the old policy keeps running" in output(proc)[1]
-                          and "expects 30 parameters" in output(proc)[1], TIMEOUT), output(proc)
+                          and wrong_length in output(proc)[1], TIMEOUT), output(proc)
 
         request = GetParameters.Request(names=[topics.POLICY_PARAMETER])
         held = np.array(call(ros, getter, request).values[0].double_array_value)

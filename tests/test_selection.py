@@ -1,5 +1,7 @@
 """The final selection: the best of the tied personal bests, on fresh re-test episodes."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -267,6 +269,21 @@ def test_experiment_refuses_selection_for_the_gradient():
         experiment.make_config(args)
 
 
+def choice_text(sel):
+    """The log lines' words for the winner and the number of tied personal bests that raced."""
+    if len(sel.candidates) == 1:
+        return f"particle {sel.index}, the only candidate"
+    return f"particle {sel.index} of {len(sel.candidates)} candidates"
+
+
+def test_the_choice_is_said_in_words_that_fit_the_count(balancing_policy):
+    search = tied_search(balancing_policy)
+    sel = search.final_selection()
+    assert len(sel.candidates) > 1 and sel.choice() == f"particle {sel.index} of {len(sel.candidates)} candidates"
+    alone = dataclasses.replace(sel, candidates=[sel.index], candidate_fitness=sel.candidate_fitness[:1])
+    assert alone.choice() == f"particle {sel.index}, the only candidate"
+
+
 def test_optimizer_node_logs_and_records_the_selected_policy(tmp_path):
     from ros_helpers import run_node_cmd, unique_namespace
 
@@ -281,7 +298,8 @@ def test_optimizer_node_logs_and_records_the_selected_policy(tmp_path):
     search.run(3)
     sel = search.final_selection()
     assert (f"final best: balancing_steps {sel.metric:.1f} (mean over 5 fresh trajectories)" in res.stderr
-            and f"final selection: particle {sel.index} of {len(sel.candidates)} candidates" in res.stderr), res.stderr
+            and f"final selection: {choice_text(sel)}, {sel.trajectories_used} selection trajectories"
+            in res.stderr), res.stderr
     rec = read_recording(bag)
     np.testing.assert_array_equal(rec.policies[0], sel.position)
     assert rec.metadata["best_metric"] == sel.metric

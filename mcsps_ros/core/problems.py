@@ -80,14 +80,16 @@ class Problem:
             p = np.asarray(params, dtype=np.float64)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{self.name} policy parameters are not numbers: {exc}") from None
-        if p.ndim == 1:
+        vector = p.ndim == 1
+        if vector:
             p = p[None, :]
         if p.ndim != 2:
             raise ValueError(f"{self.name}: parameters must be a vector or a (P, D) array, got shape {p.shape}")
         if p.shape[1] != self.n_parameters or not np.all(np.isfinite(p)):
-            # Name the first offending row with the policy's own message.
+            # Name the first offending row with the policy's own message (a single vector has no rows).
             bad = 0 if p.shape[1] != self.n_parameters else int(np.flatnonzero(~np.isfinite(p).all(axis=1))[0])
-            policies.check_parameters(p[bad], self.n_parameters, f"{self.name} policy (row {bad})")
+            policies.check_parameters(p[bad], self.n_parameters,
+                                      f"{self.name} policy" if vector else f"{self.name} policy (row {bad})")
         return np.ascontiguousarray(p)
 
     # Whether rollout() can stop an episode early on its row's cutoff (see rollout()).

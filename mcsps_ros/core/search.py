@@ -214,6 +214,12 @@ class FinalSelection:
         d["position"] = self.position.tolist()
         return d
 
+    def choice(self):
+        """Which particle won and how many tied personal bests raced, as the log lines say it:
+        ``particle 17, the only candidate`` or ``particle 17 of 3 candidates``."""
+        n = len(self.candidates)
+        return f"particle {self.index}, the only candidate" if n == 1 else f"particle {self.index} of {n} candidates"
+
 
 class _Race:
     """The rounds of :meth:`MonteCarloSwarmPolicySearch.final_selection`, running only the episodes that decide them.

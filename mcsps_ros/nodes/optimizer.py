@@ -243,8 +243,7 @@ class OptimizerNode(Node):
         if p["final_selection"]:
             sel = self.search.final_selection()
             metric, position = sel.metric, sel.position
-            chosen = (f", final selection: particle {sel.index} of {len(sel.candidates)} candidates, "
-                      f"{sel.trajectories_used} selection trajectories")
+            chosen = f", final selection: {sel.choice()}, {sel.trajectories_used} selection trajectories"
             self.publish_best(position)
         self.get_logger().info(
             f"final best: {self.problem.metric_name} {metric:.1f} (mean over {p['retest_trajectories']} "
