@@ -13,11 +13,13 @@ Run on a quiet machine (``ROS_DOMAIN_ID`` as you like; every run uses its own na
 
     python benchmarks/realtime_rate.py            # all four
     python benchmarks/realtime_rate.py --rate
+    python benchmarks/realtime_rate.py --json docs/data/realtime_rate.json   # also as one JSON document
 
 Prints each measurement with its ratio to the target and exits 1 if any is outside its bound.
 """
 
 import argparse
+import contextlib
 import os
 import signal
 import subprocess
@@ -27,6 +29,11 @@ import time
 import uuid
 
 import numpy as np
+
+import run_info
+
+# Every measurement of this run, for --json.
+MEASURED = []
 
 TOLERANCE = 0.05
 
@@ -87,6 +94,8 @@ class Receiver:
 def report(what, measured, target, low, high, unit=""):
     ratio = measured / target
     ok = low <= ratio <= high
+    MEASURED.append({"check": what, "measured": round(measured, 4), "target": target, "unit": unit.strip(),
+                     "bounds": [low, high], "ratio": round(ratio, 4), "ok": ok})
     print(f"{what}: {measured:.4g}{unit} (target {target:.4g}{unit}, ratio {ratio:.3f}, bound "
           f"[{low:g}, {high:g}]) {'ok' if ok else 'OUT OF BOUNDS'}")
     return ok
@@ -198,7 +207,19 @@ def main(argv=None):
     checks = {"rate": check_rate, "replay": check_replay, "protocol": check_protocol, "stall": check_stall}
     for name in checks:
         p.add_argument(f"--{name}", action="store_true", help=f"run the {name} check only (combinable)")
+    run_info.add_json_argument(p)
     args = p.parse_args(argv)
+    if args.json == "-":  # the document alone on stdout
+        with contextlib.redirect_stdout(sys.stderr):
+            status = run_checks(checks, args)
+    else:
+        status = run_checks(checks, args)
+    if args.json:
+        run_info.write(run_info.document("realtime_rate", MEASURED, argv), args.json)
+    return status
+
+
+def run_checks(checks, args):
     chosen = [name for name in checks if getattr(args, name)] or list(checks)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     ok = True

@@ -4,6 +4,7 @@
     python benchmarks/reproduce.py --full               # paper scale: 5041 s (1.40 h) on 2 AVX-512 cores (README)
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
+    python benchmarks/reproduce.py --quiet --json docs/data/reproduce.json   # headlines and times as JSON
     python benchmarks/reproduce.py --full --scheduler tcp://HOST:8786 --resume   # on a Dask cluster; continue
 
 Each run is one ``experiment`` invocation (the equivalent command is printed; ``--maths vector``
@@ -14,7 +15,9 @@ iteration at which they got there (and, for the pendulum run, the same shares
 for the final selection's choice), mean steps to goal at epoch 50 for the
 mountain car, mean and best steps in the goal box for the acrobot, wall time
 and training trajectories, the swarm-vs-gradient table and the
-personal-best ablation table.
+personal-best ablation table. ``--json [PATH]`` also writes the run as one JSON document
+(``benchmarks/run_info.py``: machine, date, command, commit; a row per run with its experiment
+arguments, wall time and headline), from which ``scripts/write_tables.py`` writes docs/results.md.
 """
 
 import argparse
@@ -23,6 +26,7 @@ import os
 import sys
 import time
 
+import run_info
 from mcsps_ros.reproduction import experiment, report
 from mcsps_ros.reproduction.results import FILENAME, format_headline, headline, load_results
 
@@ -99,7 +103,16 @@ def main(argv=None):
                         "the two are equally reproducible, and differ: docs/kernels.md)")
     p.add_argument("--report-only", action="store_true", help="do not run; redraw from OUT")
     p.add_argument("--quiet", action="store_true")
+    run_info.add_json_argument(p)
     args = p.parse_args(argv)
+    if args.json == "-":  # the document alone on stdout; the usual output goes to stderr
+        with contextlib.redirect_stdout(sys.stderr):
+            return reproduce(p, args, argv)
+    return reproduce(p, args, argv)
+
+
+def reproduce(p, args, argv):
+    """Run (or, with --report-only, only redraw) and report; returns the exit status."""
     runs = FULL if args.full else REDUCED
     if args.only:
         unknown = set(args.only) - {name for name, _ in runs}
@@ -108,6 +121,7 @@ def main(argv=None):
         runs = [(n, a) for n, a in runs if n in args.only]
     total = time.perf_counter()
     paths = []
+    rows = []  # --json: one per run
     # One pool of workers for every run (they import numba and load the kernels once), unless the trials
     # run on a cluster or in this process.
     local = not (args.report_only or args.scheduler) and args.workers > 1
@@ -120,23 +134,33 @@ def main(argv=None):
                 path, seconds = run(name, run_argv, args.out, args.seed, args.workers, not args.quiet,
                                     args.scheduler, args.resume, args.lockstep, args.maths, pool)
                 paths.append(path)
-                print(format_headline(headline(load_results(path))), flush=True)
+                summary = headline(load_results(path))
+                rows.append({"run": name, "experiment": run_argv, "wall_seconds": round(seconds, 1),
+                             "headline": summary})
+                print(format_headline(summary), flush=True)
     except experiment.RequestError as exc:  # e.g. --resume on files of another configuration
         p.error(str(exc))
     except KeyboardInterrupt:
         print("\nreproduce: interrupted; the finished trials of the current run are kept (--resume continues)",
               file=sys.stderr)
         return 130
+    total_seconds = time.perf_counter() - total
     if not args.report_only:
         where = f"the Dask cluster at {args.scheduler}" if args.scheduler else f"{args.workers} workers"
-        print(f"\nall runs: {time.perf_counter() - total:.0f} s wall on {where}")
+        print(f"\nall runs: {total_seconds:.0f} s wall on {where}")
     figures = args.figures or os.path.join(args.out, "figures")
     start = time.perf_counter()
     written = report.draw([p for p in paths if os.path.exists(p)], figures)
     print(f"\n== figures ({time.perf_counter() - start:.0f} s): {', '.join(os.path.basename(w) for w in written)}"
           f" in {figures}\n")
+    figures_seconds = time.perf_counter() - start
     with open(written[-1], encoding="utf-8") as f:
         print(f.read())
+    if args.json and not args.report_only:
+        run_info.write(run_info.document("reproduce", rows, argv, scale="full" if args.full else "reduced",
+                                         seed=args.seed, workers=args.workers, maths=args.maths,
+                                         scheduler=args.scheduler, all_runs_seconds=round(total_seconds, 1),
+                                         figures_seconds=round(figures_seconds, 1)), args.json)
     return 0
 
 

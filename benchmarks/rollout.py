@@ -25,7 +25,7 @@ episodes last 3000 steps instead of falling in ~10; the mountain car
 and acrobot use random parameters (episodes run 1500 and 2000 steps).
 
     python benchmarks/rollout.py            # table
-    python benchmarks/rollout.py --json     # one JSON object per line
+    python benchmarks/rollout.py --json docs/data/rollout.json   # the run as one JSON document
     python benchmarks/rollout.py --clock cpu --cores 1   # steps per CPU-second (a loaded machine)
     python benchmarks/rollout.py --record --plants pendulum --batches 640   # recorded, as the gradient runs them
 
@@ -41,12 +41,12 @@ still shared); with more threads it is steps per CPU-second, not per second.
 """
 
 import argparse
-import json
 import os
 import resource
 import sys
 import time
 
+import run_info
 from mcsps_ros.core.cpu import wide_vector_environ
 
 
@@ -153,19 +153,21 @@ def main(argv=None):
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                         help="wall: steps per second (default); cpu: steps per CPU-second of this process")
     parser.add_argument("--record", action="store_true", help="recorded rollouts (per-step arrays kept)")
-    parser.add_argument("--json", action="store_true", help="one JSON object per line")
+    run_info.add_json_argument(parser)
     args = parser.parse_args(argv)
+    # With --json the table goes to stderr (progress), the document to stdout or the file.
+    out = sys.stderr if args.json else sys.stdout
+    rows = []
 
     all_cores = numba.config.NUMBA_NUM_THREADS
     cores_list = args.cores or sorted({1, all_cores})
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
-    if not args.json:
-        features = os.environ.get("NUMBA_CPU_FEATURES", "")
-        width = "512-bit vectors preferred" if "-prefer-256-bit" in features.split(",") else "numba's CPU defaults"
-        print(f"numba {numba.__version__}, {all_cores} threads available, float64, {args.clock} clock, {width}"
-              + (", recorded" if args.record else ""))
-        print(f"{'plant':13s} {'kernel':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs scalar':>9s} "
-              f"{'vs target':>9s} {'peak MB':>8s}")
+    features = os.environ.get("NUMBA_CPU_FEATURES", "")
+    width = "512-bit vectors preferred" if "-prefer-256-bit" in features.split(",") else "numba's CPU defaults"
+    print(f"numba {numba.__version__}, {all_cores} threads available, float64, {args.clock} clock, {width}"
+          + (", recorded" if args.record else ""), file=out)
+    print(f"{'plant':13s} {'kernel':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs scalar':>9s} "
+          f"{'vs target':>9s} {'peak MB':>8s}", file=out)
     for name in args.plants:
         params = benchmark_policy(make_problem(name))
         kernels = [k for k in KERNELS[name] if k in args.kernels]
@@ -187,12 +189,15 @@ def main(argv=None):
                         row["record"] = True
                     if scalar is not None:
                         row["vs_scalar"] = round(rate / scalar, 3)
-                    if args.json:
-                        print(json.dumps(row), flush=True)
-                    else:
-                        ratio = f"{rate / scalar:8.2f}x" if scalar else f"{'-':>9s}"
-                        print(f"{name:13s} {kernel:13s} {batch:6d} {cores:5d} {rate:12,.0f} {ratio} "
-                              f"{rate / TARGET[name]:8.2f}x {row['peak_rss_mb']:8.1f}", flush=True)
+                    row["vs_target"] = round(rate / TARGET[name], 3)
+                    rows.append(row)
+                    ratio = f"{rate / scalar:8.2f}x" if scalar else f"{'-':>9s}"
+                    print(f"{name:13s} {kernel:13s} {batch:6d} {cores:5d} {rate:12,.0f} {ratio} "
+                          f"{rate / TARGET[name]:8.2f}x {row['peak_rss_mb']:8.1f}", file=out, flush=True)
+    if args.json:
+        run_info.write(run_info.document("rollout", rows, argv, numba=numba.__version__,
+                                         targets_steps_per_s=TARGET, clock=args.clock,
+                                         vector_width=args.vector_width, record=args.record), args.json)
     return 0
 
 

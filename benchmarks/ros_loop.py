@@ -19,6 +19,7 @@ Every step is a round trip (state -> controller -> command -> simulator) plus
 the reward, applied force and /clock messages. Run::
 
     python benchmarks/ros_loop.py [--episodes 5] [--benchmark pendulum] [--pairs 1,2,4]
+    python benchmarks/ros_loop.py --json docs/data/ros_loop.json   # also as one JSON document
 
 It checks that all give the same returns and step counts, and prints steps/s,
 how many times faster the batch engine is and, for the fleet, the speed-up
@@ -27,6 +28,7 @@ machine.
 """
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
@@ -36,6 +38,8 @@ import numpy as np
 import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+
+import run_info
 
 from mcsps_ros.core.problems import make_problem
 from mcsps_ros.core.rng import rollout_key
@@ -130,7 +134,17 @@ def main(argv=None):
     parser.add_argument("--cpu", type=int, default=0, help="CPU of the pinned setup")
     parser.add_argument("--pairs", default="1,2,4", help="fleet sizes to time (comma-separated; empty: none)")
     parser.add_argument("--fleet-episodes", type=int, default=8, help="timed episodes per fleet size")
+    run_info.add_json_argument(parser)
     args = parser.parse_args(argv)
+    if args.json == "-":  # the document alone on stdout
+        with contextlib.redirect_stdout(sys.stderr):
+            return measure(args, argv)
+    return measure(args, argv)
+
+
+def measure(args, argv):
+    """Time every setup, print the tables (and write the --json document); returns the exit status."""
+    measured = []  # --json rows
 
     problem = make_problem(args.benchmark)
     params = trained_policy(problem)
@@ -176,6 +190,8 @@ def main(argv=None):
         same = np.array_equal(result.steps, batch.steps) and np.allclose(result.totals, batch.totals)
         rate = steps / seconds
         print(f"{name:50s} {rate:12,.0f} {batch_rate / rate:13,.0f}" + ("" if same else "  MISMATCH"))
+        measured.append({"setup": name, "steps_per_s": round(rate), "batch_over_this": round(batch_rate / rate, 1),
+                         "same_returns": bool(same)})
         status |= not same
     if fleet_rows:
         fleet_steps = int(fleet_batch.steps.sum())
@@ -188,8 +204,13 @@ def main(argv=None):
             single = single or (rate if name.startswith("ROS, a fleet of 1 ") else None)
             ratio = f"{rate / single:13.2f}" if single else f"{'':13s}"
             print(f"{name:50s} {rate:12,.0f} {ratio}" + ("" if same else "  MISMATCH"))
+            measured.append({"setup": name, "steps_per_s": round(rate), "fleet": True,
+                             "vs_one_pair": round(rate / single, 3) if single else None, "same_returns": bool(same)})
             status |= not same
     print(f"(machine: {os.cpu_count()} CPUs)")
+    if args.json:
+        run_info.write(run_info.document("ros_loop", measured, argv, plant=args.benchmark, episodes=len(timed),
+                                         steps=steps, fleet_episodes=args.fleet_episodes), args.json)
     return int(status)
 
 
