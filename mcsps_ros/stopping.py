@@ -8,16 +8,20 @@ stopping is safe, closes what it writes, and exits with its documented status.
 Two cases exit at once instead (status :data:`EXIT_FORCED`, 130), with one
 line on stderr and ``os._exit``, so nothing in Python runs after it:
 
-- a **second** signal (``<prog>: second SIGINT: exiting now``): the user
-  insists, for instance while the first is only recorded during a long
-  computation or a blocking call;
+- a **second** signal (``<prog>: second SIGINT: exiting now``) at least
+  :data:`SAME_REQUEST_SECONDS` after the first: the user insists, for
+  instance while the first is only recorded during a long computation or a
+  blocking call (one sooner is the first one relayed: ``ros2 launch`` and
+  ``fleet`` pass the terminal's Ctrl-C on to their children, which got it
+  already);
 - the **first** signal inside :func:`prompt_exit` (``<prog>: SIGINT while
   <what>: exiting``), around work that writes nothing, such as compiling the
   kernels, which polls nothing for a minute.
 
 A forced exit waits for the end of a :func:`deferred_exit` block (an atomic
 write's last steps), so even then a file is either whole under its final
-name or absent.
+name or absent. Inside :func:`raising`, the first signal raises
+``KeyboardInterrupt`` instead (pure Python loops that poll nothing).
 
 Ignored signals stay ignored (a background job of a shell ignores SIGINT).
 Handlers run in the main thread, between two bytecodes; the exit line goes
@@ -29,15 +33,21 @@ import contextlib
 import os
 import signal
 import sys
+import time
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 EXIT_FORCED = 130  # status of a forced exit (second signal, or a signal inside prompt_exit)
+# A signal this soon after the first is the same request relayed, not a second one: on Ctrl-C the terminal
+# signals the whole process group and a supervisor in it (ros2 launch, fleet) then signals its children again.
+SAME_REQUEST_SECONDS = 1.0
 
 _received = []     # signal numbers, in arrival order
+_arrivals = []     # their time.monotonic() at arrival
 _prog = ["mcsps_ros"]  # the program name the exit lines start with
 _prompt = []       # what prompt_exit blocks are doing, innermost last
 _deferred = [0]    # depth of deferred_exit blocks
 _pending = []      # the exit line of a forced exit waiting for the deferred_exit blocks to end
+_raising = [0]     # depth of raising blocks
 
 
 class Stopped(Exception):
@@ -70,17 +80,29 @@ def _exit_now(line):
         os._exit(EXIT_FORCED)
 
 
-def _record(signum, frame):
+def record(signum, frame=None):
+    """The handler: record ``signum``; exit if that is forced (see the module's docstring); raise inside
+    :func:`raising` for the first. Programs with handlers of their own call it to count a signal the same way."""
+    now = time.monotonic()
     _received.append(signum)  # nothing else unless the exit is forced: this may run inside any callback or write
+    _arrivals.append(now)
     if _prompt:
         _exit_now(f"{_prog[0]}: {signal_name(signum)} while {_prompt[-1]}: exiting")
-    elif len(_received) >= 2:
-        _exit_now(f"{_prog[0]}: second {signal_name(signum)}: exiting now")
+    elif len(_received) >= 2 and now - _arrivals[0] >= SAME_REQUEST_SECONDS:
+        force_exit(signum)
+    elif _raising[0] and len(_received) == 1:
+        raise KeyboardInterrupt
+
+
+def force_exit(signum):
+    """Exit now as on a second signal: ``<prog>: second <SIGNAL>: exiting now``, status 130 (after the
+    :func:`deferred_exit` blocks in progress)."""
+    _exit_now(f"{_prog[0]}: second {signal_name(signum)}: exiting now")
 
 
 def installed():
     """True if this module's handler is in place for SIGINT or SIGTERM."""
-    return any(signal.getsignal(sig) is _record for sig in SIGNALS)
+    return any(signal.getsignal(sig) is record for sig in SIGNALS)
 
 
 def install(prog):
@@ -97,17 +119,19 @@ def install(prog):
     if installed():
         return lambda: None
     _received.clear()
+    _arrivals.clear()
     previous = {}
     for sig in SIGNALS:
         before = signal.getsignal(sig)
         if before is not signal.SIG_IGN:  # ignored stays ignored
             previous[sig] = before
-            signal.signal(sig, _record)
+            signal.signal(sig, record)
 
     def restore():
         for sig, before in previous.items():
             signal.signal(sig, signal.SIG_DFL if before is None else before)
         _received.clear()
+        _arrivals.clear()
     return restore
 
 
@@ -141,6 +165,25 @@ def prompt_exit(what: str):
 
 
 @contextlib.contextmanager
+def raising():
+    """While inside, the first signal raises ``KeyboardInterrupt`` where the main thread is; a second one exits.
+
+    For pure Python programs that poll nothing (``train``'s search loop,
+    ``report``) and whose files are written atomically (an interrupted write
+    removes its temporary): Python's own behaviour for SIGINT, extended to
+    SIGTERM. :func:`received` says which signal it was. A signal recorded
+    before the block is entered raises at its start.
+    """
+    if _received and installed():
+        raise KeyboardInterrupt
+    _raising[0] += 1
+    try:
+        yield
+    finally:
+        _raising[0] -= 1
+
+
+@contextlib.contextmanager
 def deferred_exit():
     """A forced exit (second signal, :func:`prompt_exit`) arriving inside waits for the block's end.
 
@@ -156,5 +199,5 @@ def deferred_exit():
             _exit_now(_pending[0])
 
 
-__all__ = ["SIGNALS", "EXIT_FORCED", "Stopped", "signal_name", "installed", "install", "received", "check",
-           "prompt_exit", "deferred_exit"]
+__all__ = ["SIGNALS", "EXIT_FORCED", "SAME_REQUEST_SECONDS", "Stopped", "signal_name", "installed", "install",
+           "received", "check", "record", "force_exit", "prompt_exit", "raising", "deferred_exit"]

@@ -6,11 +6,18 @@ M = 1 trajectory per estimate, the best re-tested on 500 fresh trajectories.
 exists (:mod:`mcsps_ros.recording.checkpoint`).
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import train as _entry
+
+    raise SystemExit(_entry())
+
+
 import argparse
 import os
 import signal
 import sys
 
+from . import stopping
 from .core.problems import PROBLEMS, PROTOCOL, make_problem
 from .core.search import MonteCarloSwarmPolicySearch
 from .core.swarm import PERSONAL_BEST_MODES, UPDATES
@@ -89,6 +96,8 @@ def main(argv=None):
     if resumed is not None:
         print(f"resuming from {args.checkpoint} at iteration {resumed}", flush=True)
 
+    selecting = False
+
     def report(r):
         # Snapshot first: once a line is printed, Ctrl-C keeps that iteration.
         if checkpointer is not None:
@@ -100,40 +109,36 @@ def main(argv=None):
             print(f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  "
                   f"{problem.metric_name} {r.best_metric:8.1f}  trajectories {r.trajectories_used}")
 
-    caught = []
-
-    def interrupt(signum, frame):
-        # SIGTERM (a supervisor, `timeout`, `kill`) ends the run as Ctrl-C does; a second signal waits for
-        # the clean-up of the first (the checkpoint is written atomically either way).
-        if not caught:
-            caught.append(signal.Signals(signum).name)
-            raise KeyboardInterrupt
-
-    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    # SIGINT or SIGTERM (a supervisor, `timeout`, `kill`) raises KeyboardInterrupt in the search loop (the
+    # checkpoint is written atomically either way); a second one exits at once (mcsps_ros.stopping).
+    restore_signals = stopping.install("train")
     try:
-        history = search.run(iterations, report)
+        with stopping.raising():
+            history = search.run(iterations, report)
+            total = sum(r.seconds for r in history)
+            print(f"final best: {problem.metric_name} {history[-1].best_metric:.1f} (mean over {retest} fresh "
+                  f"trajectories), {history[-1].trajectories_used} trajectories, {total:.1f} s")
+            if args.final_selection:
+                selecting = True
+                sel = search.final_selection()
+                print(f"final selection: {sel.choice()}, {problem.metric_name} "
+                      f"{sel.metric:.1f} (mean over {retest} further fresh trajectories), {sel.trajectories_used} "
+                      f"selection trajectories")
     except KeyboardInterrupt:
-        # The file stays whole whenever the interruption came; write the last whole iteration if it is not yet.
-        saved = checkpointer.flush() if checkpointer is not None else None
+        # The file stays whole whenever the interruption came; write the last whole iteration if it is not yet
+        # (a second signal waits for that write).
+        with stopping.deferred_exit():
+            saved = checkpointer.flush() if checkpointer is not None else None
         where = ("" if checkpointer is None else "; no checkpoint written" if checkpointer.written is None
                  else f"; {args.checkpoint} holds iteration {checkpointer.written}")
-        done = f"after iteration {search.history[-1].iteration}" if search.history else "before iteration 0"
-        print(f"train: interrupted by {caught[0] if caught else 'SIGINT'} {done}{where}"
-              f"{' (written now)' if saved is not None else ''}", file=sys.stderr)
+        done = (f"after iteration {search.history[-1].iteration}" if search.history else "before iteration 0")
+        if selecting:
+            done = "during the final selection"
+        name = stopping.signal_name(stopping.received() or signal.SIGINT)
+        print(f"train: interrupted by {name} {done}{where}{' (written now)' if saved is not None else ''}",
+              file=sys.stderr)
         return 130
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    total = sum(r.seconds for r in history)
-    print(f"final best: {problem.metric_name} {history[-1].best_metric:.1f} (mean over {retest} fresh "
-          f"trajectories), {history[-1].trajectories_used} trajectories, {total:.1f} s")
-    if args.final_selection:
-        sel = search.final_selection()
-        print(f"final selection: {sel.choice()}, {problem.metric_name} "
-              f"{sel.metric:.1f} (mean over {retest} further fresh trajectories), {sel.trajectories_used} "
-              f"selection trajectories")
+        restore_signals()
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

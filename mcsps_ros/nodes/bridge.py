@@ -18,6 +18,12 @@ Usage::
 Needs foxglove-sdk (``pip install 'mcsps_ros[foxglove]'``). See ``msg_docs/bridge.md``.
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import bridge as _entry
+
+    raise SystemExit(_entry())
+
+
 import argparse
 import sys
 import threading
@@ -160,6 +166,3 @@ def main(argv=None):
         return 1
     return run_node("bridge", lambda: BridgeNode(args.host, args.port), argv, own_arguments=True)
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -192,9 +192,21 @@ def run_node(prog, make_node, argv=None, body=None, own_arguments=False):
     SIGINT / SIGTERM at any moment after this starts (a line logged saying
     when): 130 with a ``body``, 0 without (a node that only serves stops so).
     ``node.close()``, if the node has one, runs before the node is destroyed.
+
+    Called in-process, it leaves the process as it found it: the signal
+    handlers of the caller are back and the clean-up bound
+    (:func:`_bound_shutdown`) is off when it returns.
     """
     argv = sys.argv if argv is None else argv
     restore_signals = signals.install(prog)  # first: from here on a signal is only recorded (see .signals)
+    try:
+        return _run_node(prog, make_node, argv, body, own_arguments)
+    finally:
+        faulthandler.cancel_dump_traceback_later()  # the bound covers this call only (mcsps_ros.entry: the exit)
+        restore_signals()
+
+
+def _run_node(prog, make_node, argv, body, own_arguments):
     if not own_arguments:
         doc = sys.modules[make_node.__module__].__doc__ or prog  # the node module's docstring, first paragraph
         summary = " ".join(doc.strip().split("\n\n")[0].replace("``", "").split())
@@ -254,7 +266,6 @@ def run_node(prog, make_node, argv=None, body=None, own_arguments=False):
         finally:
             _bound_shutdown()
             rclpy.try_shutdown()
-            restore_signals()
     return status
 
 
@@ -265,10 +276,10 @@ SHUTDOWN_LIMIT = 20.0
 def _bound_shutdown():
     """In :data:`SHUTDOWN_LIMIT` s, print every thread's stack on stderr and exit with status 1.
 
-    A controller was once seen stuck for good after its SIGINT line, in node or middleware clean-up
-    (where is not known): a stop must not hang. faulthandler's watchdog is a C thread, so it fires even
-    if the stuck call holds the GIL, and the stacks say where it was. A second call restarts the one
-    timer; it ends with the process.
+    A stop must not hang in node or middleware clean-up. faulthandler's watchdog is a C thread, so it
+    fires even if the stuck call holds the GIL, and the stacks say where it was. A second call restarts
+    the one timer; :func:`run_node` cancels it when it returns, and the console scripts
+    (:mod:`mcsps_ros.entry`) arm it once more for the interpreter's exit.
     """
     faulthandler.dump_traceback_later(SHUTDOWN_LIMIT, exit=True)
 

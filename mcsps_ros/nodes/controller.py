@@ -20,6 +20,12 @@ CDR bytes (:mod:`.cdr`): rclpy's message objects would cost most of a
 lockstep step.
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import controller as _entry
+
+    raise SystemExit(_entry())
+
+
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -93,6 +99,3 @@ class ControllerNode(Node):
 def main(argv=None):
     return run_node("controller", ControllerNode, argv)
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

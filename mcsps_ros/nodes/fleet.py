@@ -13,6 +13,12 @@ and list all namespaces in ``pairs``. SIGINT or SIGTERM stops every pair (exit 0
 exits on its own is reported and the others keep running; when none is left the fleet exits 1.
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import fleet as _entry
+
+    raise SystemExit(_entry())
+
+
 import argparse
 import os
 import signal
@@ -20,6 +26,7 @@ import subprocess
 import sys
 import time
 
+from .. import stopping
 from ..core.problems import PROBLEMS
 
 NODES = ("simulator", "controller")
@@ -69,14 +76,16 @@ def main(argv=None):
     if any(c not in allowed for c in cpus):
         parser.error(f"--cpus {args.cpus}: this process may only use CPUs {sorted(allowed)}")
 
-    stopping = []
+    # In before any child exists: a signal from now on stops the children instead of killing us mid-start; a
+    # second one exits at once (mcsps_ros.stopping).
+    restore_signals = stopping.install("fleet")
+    try:
+        return _supervise(args, cpus)
+    finally:
+        restore_signals()
 
-    def stop(signum, frame):
-        stopping.append(signum)
 
-    # Set before any child exists: a signal from now on stops the children instead of killing us mid-start.
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+def _supervise(args, cpus):
     pairs = {}
     for i in range(args.first, args.first + args.pairs):
         ns, commands = pair_commands(i, args.benchmark, args.prefix, cpus[i % len(cpus)] if cpus else None)
@@ -86,7 +95,7 @@ def main(argv=None):
           f"  optimizer --ros-args -p evaluator:=ros -p benchmark:={args.benchmark} -p \"pairs:=[{names}]\"",
           flush=True)
     alive = dict(pairs)
-    while alive and not stopping:
+    while alive and stopping.received() is None:
         for ns, procs in list(alive.items()):
             codes = [p.poll() for p in procs]
             if any(c is not None for c in codes):
@@ -104,8 +113,8 @@ def main(argv=None):
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-    if stopping:
-        print(f"fleet: stopped {len(pairs)} pair(s) ({signal.Signals(stopping[0]).name})", file=sys.stderr)
+    if stopping.received() is not None:
+        print(f"fleet: stopped {len(pairs)} pair(s) ({stopping.signal_name(stopping.received())})", file=sys.stderr)
         return 0
     print("fleet: no pair is left", file=sys.stderr)
     return 1
@@ -116,6 +125,3 @@ def _interrupt(procs):
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

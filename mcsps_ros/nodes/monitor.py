@@ -10,6 +10,12 @@ arrive. Usage::
     monitor --ros-args -r __ns:=/other       # another optimizer's namespace
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import monitor as _entry
+
+    raise SystemExit(_entry())
+
+
 import argparse
 import math
 import sys
@@ -92,6 +98,3 @@ def main(argv=None):
     status = run_node("monitor", MonitorNode, argv, body=watch, own_arguments=True)
     return 0 if status == 130 else status
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

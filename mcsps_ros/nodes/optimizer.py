@@ -23,6 +23,12 @@ the iteration, the wait for the last best to be taken, or the MCAP write,
 whose unfinished file is removed).
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import optimizer as _entry
+
+    raise SystemExit(_entry())
+
+
 import json
 import os
 import time
@@ -342,6 +348,3 @@ class OptimizerNode(Node):
 def main(argv=None):
     return run_node("optimizer", OptimizerNode, argv, body=lambda node, executor: node.run(executor))
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -23,6 +23,12 @@ Recording (``record_path``): each step and event is written to the file
 before it is published, so whatever a subscriber has seen is in the file.
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import simulator as _entry
+
+    raise SystemExit(_entry())
+
+
 import json
 
 from rclpy.node import Node
@@ -199,6 +205,3 @@ class SimulatorNode(Node):
 def main(argv=None):
     return run_node("simulator", SimulatorNode, argv)
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

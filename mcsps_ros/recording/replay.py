@@ -18,6 +18,12 @@ named here), checks every message decodes as its type first, and refuses a
 file with any other type.
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import replay as _entry
+
+    raise SystemExit(_entry())
+
+
 import argparse
 import importlib
 import sys
@@ -259,6 +265,3 @@ def main(argv=None):
         return 1
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

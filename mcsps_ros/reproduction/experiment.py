@@ -51,6 +51,12 @@ the run that made it (``--trials`` may grow), finished trials kept, missing
 ones run.
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import experiment as _entry
+
+    raise SystemExit(_entry())
+
+
 import argparse
 import contextlib
 import multiprocessing
@@ -62,6 +68,7 @@ import uuid
 
 import numpy as np
 
+from .. import stopping
 from ..core.cpu import wide_vector_environ
 from ..core.gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
 from ..core.lockstep import run_lockstep
@@ -486,25 +493,32 @@ class _Interrupts:
         self.previous = {}
 
     def _handler(self, signum, frame):
-        if self.critical or self.fired:  # a second Ctrl-C does not cut the clean-up after the first
+        stopping.record(signum)  # counted as everywhere: a second Ctrl-C exits at once, after a write in progress
+        if self.critical or self.fired:  # a first one does not cut the write in progress, nor the clean-up
             self.pending = True
         else:
             self.fired = True
             raise KeyboardInterrupt
 
     def __enter__(self):
+        self.restore = stopping.install("experiment")  # counts from here, or since the start (mcsps_ros.entry)
+        if stopping.received() is not None:  # nothing is written yet
+            self.restore()
+            raise KeyboardInterrupt
         self.previous = {s: signal.signal(s, self._handler) for s in self.signals}
         return self
 
     def __exit__(self, *exc):
         for s, h in self.previous.items():
             signal.signal(s, h)
+        self.restore()
 
     @contextlib.contextmanager
     def deferred(self):
         self.critical = True
         try:
-            yield
+            with stopping.deferred_exit():
+                yield
         finally:
             self.critical = False
             if self.pending and not self.fired:
@@ -571,7 +585,8 @@ def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite
         finally:
             interrupts.critical = True  # the footer is written whatever arrives now
             if writer is not None:
-                writer.close(interrupted)
+                with stopping.deferred_exit():
+                    writer.close(interrupted)
             if client is not None:
                 client.close()
     return path, interrupted
@@ -617,6 +632,3 @@ def main(argv=None):
     print(f"results: {path}")
     return 130 if interrupted else 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -23,6 +23,12 @@ simulate the stored parameter vectors (deterministic given the results
 file); nothing is optimised again.
 """
 
+if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
+    from mcsps_ros.entry import report as _entry
+
+    raise SystemExit(_entry())
+
+
 import argparse
 import math
 import os
@@ -359,6 +365,3 @@ def main(argv=None):
         print(f.read())
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
