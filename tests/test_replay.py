@@ -18,6 +18,8 @@ from mcsps_ros.core.problems import make_problem
 from mcsps_ros.recording.bag import CHANNELS, DEFINITIONS, FORMAT, read_recording, record_best_policy
 from mcsps_ros.recording.replay import PUBLISHABLE, png_size
 
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
+
 SPEED = 4.0
 
 
@@ -381,3 +383,95 @@ def test_the_plot_shows_the_acrobots_angles_without_wrap_jumps(tmp_path):
     plt.close(fig)
     assert np.max(np.abs(np.diff(plotted))) < 1.0  # one 0.01 s step never turns the arm by a radian
     np.testing.assert_allclose(np.mod(plotted, 2 * np.pi), np.mod(th1, 2 * np.pi), atol=1e-9)
+
+
+# -- listeners started before and during the wait get every message ----------------------------------------
+# A subscriber as ``ros2 topic echo TOPIC TYPE`` makes one when no publisher exists yet: its default profile,
+# sensor_data (best effort, volatile, keep last 5). It prints one JSON line per state.
+ECHO_LIKE = r"""
+import json, signal, sys
+import rclpy
+from rclpy.qos import qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState
+
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+node = rclpy.create_node("echo_like")
+stop = []
+signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+node.create_subscription(JointState, sys.argv[1], lambda m: print(json.dumps(list(m.position) + list(m.velocity)),
+                                                                   flush=True), qos_profile_sensor_data)
+print("subscribed", file=sys.stderr, flush=True)
+while not stop:
+    rclpy.spin_once(node, timeout_sec=0.05)
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def wait_for_line(stream, text, seen, proc):
+    """Read ``stream`` until a line containing ``text`` (EOF first: the process ended, fail with its output)."""
+    for line in stream:
+        seen.append(line)
+        if text in line:
+            return
+    raise AssertionError(f"{proc.args} ended before printing {text!r}: {''.join(seen)}")
+
+
+def test_subscribers_started_before_and_while_replay_waits_get_every_state(tmp_path, short_recording):
+    """``--subscribers 2``: one subscriber up before replay starts, one started only once replay says it is
+    waiting (discovered seconds late, as a slow start or a lost discovery announcement makes it); replay
+    publishes nothing until both have matched, so both get every recorded state, in order, bit for bit."""
+    path, recording = short_recording
+    namespace = f"/replay_{uuid.uuid4().hex[:8]}"
+    script = tmp_path / "echo_like.py"
+    script.write_text(ECHO_LIKE)
+    env = {**os.environ, "RCUTILS_LOGGING_BUFFERED_STREAM": "0"}
+    expected = [list(row) for e in recording.episodes for row in e.states]
+    echoes, replay, seen = [], None, []
+    outputs = [tmp_path / f"echo{i}.jsonl" for i in range(2)]
+
+    def start_echo(i):
+        proc = subprocess.Popen([sys.executable, str(script), f"{namespace}/state"], stdout=open(outputs[i], "w"),
+                                stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+        echoes.append(proc)
+        wait_for_line(proc.stderr, "subscribed", seen, proc)
+
+    def received(i):
+        return [json.loads(line) for line in outputs[i].read_text().splitlines()]
+
+    try:
+        start_echo(0)
+        replay = subprocess.Popen(replay_command(str(path), "--speed", "2", "--namespace", namespace,
+                                                 "--subscribers", "2"),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                  start_new_session=True)
+        wait_for_line(replay.stderr, "waiting for 2 subscriber(s)", seen, replay)
+        start_echo(1)
+        wait_for_line(replay.stderr, "replaying", seen, replay)
+        assert "to 2 state subscriber(s)" in seen[-1], seen
+        _, rest = replay.communicate(timeout=120)   # a hang guard; replay exits once it has sent everything
+        assert replay.returncode == 0, "".join(seen) + rest
+        deadline = time.monotonic() + 60   # a hang guard: the last best-effort messages may still be in flight
+        while any(len(received(i)) < len(expected) for i in range(2)) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        for proc in echoes + ([replay] if replay else []):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in echoes + ([replay] if replay else []):
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    for i in range(2):
+        assert received(i) == expected, (i, len(received(i)), len(expected))
+
+
+def test_bad_waiting_options_are_refused(short_recording):
+    path, _ = short_recording
+    for option, value, text in (("--subscribers", "-1", "--subscribers must be >= 0"),
+                                ("--wait-for-subscribers", "nan", "--wait-for-subscribers must be a number")):
+        result = subprocess.run(replay_command(str(path), option, value), capture_output=True, text=True,
+                                timeout=60)
+        assert result.returncode == 2 and text in result.stderr, result.stderr

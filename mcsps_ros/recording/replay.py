@@ -1,12 +1,15 @@
 """``replay``: republish an mcsps_ros MCAP recording on its ROS topics, or render it to a PNG.
 
-    replay FILE [--speed X] [--namespace NS] [--wait-for-subscribers S]
+    replay FILE [--speed X] [--namespace NS] [--wait-for-subscribers S | --subscribers N]
     replay FILE --png OUT.png
 
 Publishing sends every recorded message (the stored cdr bytes, unchanged) at
 its recorded time divided by ``--speed``, ``/clock`` included, on the
 recorded topics (or under ``--namespace``), with the recorded QoS (so
-``best_policy`` stays latched while replay runs), then exits 0. ``--png``
+``best_policy`` stays latched while replay runs), then exits 0. A message
+sent before a subscription has matched never reaches it, so replay first
+waits up to S s (default 5) for a state subscriber, or with ``--subscribers
+N`` until N have matched, however long discovery takes. ``--png``
 draws one panel per quantity (state components, command, applied
 force/torque, reward) against simulated time, without ROS. A missing,
 truncated, foreign or malformed file prints one error line and exits 2;
@@ -151,27 +154,51 @@ def remap(topic, recorded_namespace, namespace):
     return topic_name(namespace, topic[len(old) + 1:])
 
 
-def _wait_for_listeners(publishers, state, timeout, settle=0.3):
-    """Wait up to ``timeout`` s for a state subscriber, then until no topic's subscriber count has
-    changed for ``settle`` s: a listener's subscriptions are discovered one at a time, and a reward
-    or /clock subscription matched after the start would miss the first messages."""
+# Fast DDS announces a new participant a few times in its first half second, then every 3 s: a subscriber
+# that was running before replay is normally matched well within this, even on a loaded machine, but one lost
+# announcement costs a whole period.
+DEFAULT_WAIT_S = 5.0
+SETTLE_S = 0.3       # the subscription counts must hold this long: a listener's topics match one at a time
+SETTLE_CAP_S = 2.0   # ... but a subscription the graph shows that never matches (other type, QoS) waits no longer
+
+
+def _wait_for_listeners(node, publishers, state, timeout, subscribers=0):
+    """Wait before the first publish, so that a subscriber started before replay misses nothing: a message
+    sent before a subscription has matched never reaches it (a volatile reader, which is what
+    ``ros2 topic echo`` started before the publisher asks for, gets no history).
+
+    With ``subscribers`` = N > 0, wait (without a time limit; SIGINT / SIGTERM end it) until N subscriptions
+    to the state topic have matched; otherwise wait up to ``timeout`` s for the first. Then wait until every
+    subscription the ROS graph shows on each replayed topic has matched and no count has changed for
+    :data:`SETTLE_S` (at most :data:`SETTLE_CAP_S`). Returns the number of matched state subscriptions, or
+    ``None`` if a signal came."""
+    from ..nodes import signals
+
     deadline = time.monotonic() + timeout
-    while state.get_subscription_count() == 0 and time.monotonic() < deadline:
-        time.sleep(0.05)
+    while True:
+        if signals.received() is not None:
+            return None
+        matched = state.get_subscription_count()
+        if (matched >= subscribers > 0) or (subscribers <= 0 and (matched > 0 or time.monotonic() >= deadline)):
+            break
+        time.sleep(0.02)
     counts, stable_since = None, time.monotonic()
-    while time.monotonic() < deadline:
-        now = [p.get_subscription_count() for p in publishers.values()]
+    cap = stable_since + SETTLE_CAP_S
+    while time.monotonic() < cap and signals.received() is None:
+        now = [(p.get_subscription_count(), node.count_subscribers(p.topic_name)) for p in publishers.values()]
         if now != counts:
             counts, stable_since = now, time.monotonic()
-        elif time.monotonic() - stable_since >= settle:
-            return
-        time.sleep(0.05)
+        elif time.monotonic() - stable_since >= SETTLE_S and all(m >= g for m, g in now):
+            break
+        time.sleep(0.02)
+    return None if signals.received() is not None else state.get_subscription_count()
 
 
-def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=2.0, args=None, source="replay"):
+def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=DEFAULT_WAIT_S, args=None,
+            source="replay", subscribers=0):
     """Publish ``messages`` (:class:`~mcsps_ros.recording.bag.RawMessage`, file order, :data:`PUBLISHABLE`
-    types) at ``speed`` x the recorded rate. Waits up to ``wait_for_subscribers`` s for a subscriber to
-    the state topic (and for the listeners' other subscriptions to settle) first.
+    types) at ``speed`` x the recorded rate. First waits for listeners (:func:`_wait_for_listeners`): until
+    ``subscribers`` state subscriptions have matched if > 0, else up to ``wait_for_subscribers`` s for one.
     Returns ``False`` if interrupted (SIGINT / SIGTERM), ``True`` once everything was sent;
     :class:`RecordingError` (naming ``source``) for a topic ROS refuses."""
     import rclpy
@@ -196,13 +223,24 @@ def publish(metadata, messages, speed=1.0, namespace=None, wait_for_subscribers=
                 except (NameValidationException, ValueError) as exc:
                     raise RecordingError(f"{source}: cannot publish on topic {topic!r}: "
                                          f"{' '.join(str(exc).split())}") from None
-        _wait_for_listeners(publishers, publishers[topic_name(metadata["namespace"], STATE)], wait_for_subscribers)
+        state = publishers[topic_name(metadata["namespace"], STATE)]
+        if subscribers > 0:
+            node.get_logger().info(f"waiting for {subscribers} subscriber(s) on {state.topic_name}")
+        matched = _wait_for_listeners(node, publishers, state, wait_for_subscribers, subscribers)
+        if matched is None:
+            node.get_logger().info(f"{signals.signal_name(signals.received())}: stopping the replay")
+            return False
+        if matched == 0:
+            node.get_logger().warning(
+                f"no subscriber on {state.topic_name} within {wait_for_subscribers:g} s: replaying anyway (one "
+                f"that matches later misses the first messages; --subscribers N waits for N)")
         # Stable sort: messages written at the same time keep their recorded order.
         ordered = sorted(messages, key=lambda m: m.log_time)
         first = ordered[0].log_time
         start = time.monotonic()
         node.get_logger().info(f"replaying {len(ordered)} messages over "
-                               f"{(ordered[-1].log_time - first) / 1e9 / speed:.2f} s (speed {speed:g})")
+                               f"{(ordered[-1].log_time - first) / 1e9 / speed:.2f} s (speed {speed:g}) "
+                               f"to {matched} state subscriber(s)")
         for m in ordered:
             due = start + (m.log_time - first) / 1e9 / speed
             while time.monotonic() < due and signals.received() is None:
@@ -226,8 +264,11 @@ def build_parser():
     parser.add_argument("file", help="an mcsps_ros recording (.mcap)")
     parser.add_argument("--speed", type=float, default=1.0, help="playback rate, x recorded (default 1)")
     parser.add_argument("--namespace", default=None, help="publish under this namespace instead of the recorded one")
-    parser.add_argument("--wait-for-subscribers", type=float, default=2.0, metavar="S",
-                        help="wait up to S seconds for a state subscriber before starting (default 2)")
+    parser.add_argument("--wait-for-subscribers", type=float, default=DEFAULT_WAIT_S, metavar="S",
+                        help=f"wait up to S seconds for a state subscriber before starting (default {DEFAULT_WAIT_S:g})")
+    parser.add_argument("--subscribers", type=int, default=0, metavar="N",
+                        help="instead, wait (with no time limit) until N subscribers of the state topic have "
+                             "matched, so that none of them misses the first messages (default 0: do not)")
     parser.add_argument("--png", metavar="OUT", help="render the trajectory to this PNG instead of publishing")
     return parser
 
@@ -240,6 +281,10 @@ def main(argv=None):
     opts = parser.parse_args(argv[:len(argv) - len(ros_args)])
     if not np.isfinite(opts.speed) or opts.speed <= 0:
         parser.error(f"--speed must be a positive number, got {opts.speed}")
+    if not np.isfinite(opts.wait_for_subscribers) or opts.wait_for_subscribers < 0:
+        parser.error(f"--wait-for-subscribers must be a number of seconds >= 0, got {opts.wait_for_subscribers}")
+    if opts.subscribers < 0:
+        parser.error(f"--subscribers must be >= 0, got {opts.subscribers}")
     try:
         if opts.png:
             recording = read_recording(opts.file)
@@ -254,7 +299,8 @@ def main(argv=None):
         recording = read_recording(opts.file)
         check_publishable(recording)
         if not publish(recording.metadata, recording.messages, opts.speed, opts.namespace,
-                       opts.wait_for_subscribers, args=["replay"] + ros_args, source=opts.file):
+                       opts.wait_for_subscribers, args=["replay"] + ros_args, source=opts.file,
+                       subscribers=opts.subscribers):
             return EXIT_INTERRUPTED
     except RecordingError as exc:
         print(f"replay: error: {exc}", file=sys.stderr)
