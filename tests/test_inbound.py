@@ -160,3 +160,29 @@ def test_drops_are_counted_and_logged_at_most_once_per_period():
     now_logs = inbound.DropLog(logger, period=0.0)
     inbound.guarded(now_logs, "reset", lambda m: 1 / 0)(None)  # a bug is a logged drop too, never a raise
     assert "ZeroDivisionError" in logger.lines[-1]
+
+
+def test_a_costly_reason_is_worked_out_only_when_it_is_logged():
+    logger = Logger()
+    drops = inbound.DropLog(logger, period=3600.0)
+    asked = []
+
+    def reason():
+        asked.append(1)
+        return "who published it"
+
+    for _ in range(50):
+        drops("episode", reason)
+    assert drops.dropped == {"episode": 50} and asked == [1]
+    assert logger.lines == ["dropped 1 message(s) on episode: who published it"]
+
+
+def test_an_episode_return_is_the_simulators_running_sum_bit_for_bit():
+    # Summed left to right in float64 from 0.0: neither math.fsum (exact) nor any reordering.
+    rewards = [1e16, 1.0, -1e16, 0.1, 0.2]
+    running = 0.0
+    for r in rewards:
+        running += r
+    assert inbound.episode_return(rewards) == running == 0.30000000000000004
+    assert math.fsum(rewards) != running
+    assert inbound.episode_return([]) == 0.0

@@ -10,7 +10,7 @@ from rosgraph_msgs.msg import Clock
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String, UInt64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
 
 from mcsps_ros import topics
 from mcsps_ros.core.problems import make_problem
@@ -239,6 +239,7 @@ def test_a_pair_has_the_first_timeout_until_it_has_served_an_episode(ros):
     mute.create_subscription(UInt64MultiArray, topics.RESET, lambda msg: None, STREAM_QOS)
     mute.create_publisher(JointState, topics.STATE, STREAM_QOS)
     mute.create_publisher(String, topics.EPISODE, STREAM_QOS)
+    mute.create_publisher(Float64, topics.REWARD, STREAM_QOS)
     probe = Probe(ros, ns, {})
     problem = make_problem("pendulum")
     try:

@@ -205,12 +205,23 @@ def float64(data, what):
     return value
 
 
+def episode_return(rewards):
+    """An episode's return from its per-step rewards as the simulator sums them: 0.0, then ``+= reward`` in
+    step order, in float64 (not ``math.fsum`` nor a pairwise sum: the last bits must be the simulator's)."""
+    total = 0.0
+    for reward in rewards:
+        total += reward
+    return total
+
+
 class DropLog:
     """Counts dropped messages per topic and logs them, at most once per ``period`` seconds and topic.
 
     ``dropped[topic]`` is the running total (tests and end-of-episode
     reports read it); each warning names the topic, the latest reason and how
-    many were dropped since the previous warning.
+    many were dropped since the previous warning. ``reason`` is the text, or
+    a function returning it (called only when a warning is written: for
+    reasons that cost a graph query).
     """
 
     def __init__(self, logger, period=LOG_PERIOD):
@@ -227,7 +238,7 @@ class DropLog:
         if now - self._last.get(topic, -math.inf) >= self.period:
             count = self._unreported.pop(topic)
             self._last[topic] = now
-            self.logger.warning(f"dropped {count} message(s) on {topic}: {reason}")
+            self.logger.warning(f"dropped {count} message(s) on {topic}: {reason() if callable(reason) else reason}")
 
 
 def guarded(drops, topic, callback):

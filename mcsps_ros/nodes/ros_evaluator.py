@@ -4,7 +4,9 @@
 each episode through ROS: it swaps the policy into the controller
 (SetParameters on ``policy_parameters``), starts the seeded episode on the
 simulator's ``reset`` topic, lets the pair run in lockstep and takes the
-episode's step count and return from the simulator's ``end`` event.
+episode's step count and return from the simulator's ``end`` event, once
+that event agrees with what the evaluator saw of the episode itself (see
+below).
 Everything else (fitness, metric, parameter checks) is the core problem's,
 and :func:`make_ros_evaluator` wraps it in the core's
 :class:`~mcsps_ros.core.search.MonteCarloEvaluator`, so episodes are numbered,
@@ -18,6 +20,20 @@ one; commands carry the tag of the state they answer, so the simulator never
 applies a stale one. A seeded episode can therefore simply be started again
 whenever it is lost (a reset dropped right after discovery, another node
 resetting the simulator), and the result is the same.
+
+An end event is a claim, not a result: key, episode and request numbers are
+public (every reset carries them), so any node on the domain can publish an
+end event for the live episode. The evaluator takes ``steps`` and ``return``
+only from an end event that its own view of the episode confirms
+(:meth:`Pair._confirms`): the final state of the episode, tagged at step
+``steps``, has arrived on the ``state`` topic, and the last ``steps`` rewards
+received on the ``reward`` topic add up, in order and in float64 from 0.0
+(the simulator's own running sum), to ``return`` bit for bit. End events that
+no such view confirms are dropped with a warning listing the topic's
+publishers (rclpy does not say which one sent a message) and the evaluator
+keeps waiting for the true end; if none comes, the episode is run again as
+after any lost message. docs/ros.md ("Trust model") says what this does and
+does not defend against.
 """
 
 import time
@@ -78,9 +94,14 @@ class RosEvaluationError(RuntimeError):
 class EpisodeRun:
     """One seeded episode through the pair, as a state machine a reader can follow::
 
-        WAITING --start event of this request--> RUNNING --end event of this request--> DONE
+        WAITING --start event of this request--> RUNNING --confirmed end event of this request--> DONE
            ^                                                  |
            +---- restart: new request number, reset sent -----+   (from WAITING or RUNNING)
+
+    End events of this request are candidates (``ends``), from either phase;
+    the pair moves the run to DONE with the first one its view of the episode
+    confirms (:meth:`Pair._confirms`, :meth:`confirm`). A restart drops the
+    candidates left unconfirmed through ``drop_end``.
 
     Restart when the simulator starts an episode nobody here asked for (someone
     else reset it) or after :data:`RESTART_AFTER` seconds without progress (a
@@ -93,20 +114,28 @@ class EpisodeRun:
     """
 
     WAITING, RUNNING, DONE = "waiting for the start", "running", "done"
+    MAX_CANDIDATES = 16  # unconfirmed end events kept per request (a flood of forged ones is dropped oldest first)
 
-    def __init__(self, key, episode, first_request, send_reset, timeout, now):
+    def __init__(self, key, episode, first_request, send_reset, timeout, now, drop_end=None):
         self.key, self.episode = key, episode
         self.first_request = self.request = first_request
         self.send_reset = send_reset
+        self.drop_end = drop_end or (lambda run, end, why: None)
         self.timeout = timeout
         self.phase = self.WAITING
         self.end = None
+        self.ends = []               # end events of the current request, not yet confirmed
+        self.finals = set()          # steps at which a final state of this episode arrived
         self.restarts = 0
         self.steps_seen = 0          # states of this episode after a step (for the error message)
         self.progress_at = self.sent_at = now
         self.send_reset(self.key, self.episode, self.request)
 
     def _restart(self, now):
+        for end in self.ends:
+            self.drop_end(self, end, "the episode's state and reward streams never confirmed it before the "
+                                     "episode was started again")
+        self.ends = []
         self.request += 1
         self.phase = self.WAITING
         self.restarts += 1
@@ -124,14 +153,28 @@ class EpisodeRun:
             if not (ours and request is not None and self.first_request <= request < self.request):
                 if self.phase != self.DONE:
                     self._restart(now)   # the simulator now plays something else: ask again at once
-        elif ours and request == self.request and self.phase == self.RUNNING:
-            self.phase, self.end, self.progress_at = self.DONE, event, now
+        elif ours and request == self.request and self.phase != self.DONE:
+            if len(self.ends) == self.MAX_CANDIDATES:
+                self.drop_end(self, self.ends.pop(0), f"more than {self.MAX_CANDIDATES} end events of one request "
+                                                      f"arrived unconfirmed")
+            self.ends.append(event)
         return False
+
+    def confirm(self, end, now):
+        """``end`` (one of :attr:`ends`) is the episode's result: DONE; the other candidates are dropped."""
+        for other in self.ends:
+            if other is not end:
+                self.drop_end(self, other, f"the episode's state and reward streams confirm another end event: "
+                                           f"{end['steps']} steps, return {end['return']!r}")
+        self.ends = []
+        self.phase, self.end, self.progress_at = self.DONE, end, now
 
     def on_state(self, tag, now):
         if tag is not None and (tag[0], tag[1]) == (self.key, self.episode) and tag[2] > 0:
             self.steps_seen += 1
             self.progress_at = now
+            if tag[3]:
+                self.finals.add(tag[2])
 
     def tick(self, now):
         """Time passes: restart after RESTART_AFTER without progress; True once ``timeout`` has passed."""
@@ -181,12 +224,15 @@ class Pair:
 
         # States arrive serialized and only their tag is read: while an episode runs, the evaluator's
         # process (often on the same cores as the pair) does as little as possible.
+        # Rewards are read in every mode: they are what an end event is checked against (_confirms).
         self.subs = [subscribe(JointState, topics.STATE, self._on_state),
-                     subscribe(String, topics.EPISODE, self._on_episode)]
+                     subscribe(String, topics.EPISODE, self._on_episode),
+                     subscribe(Float64, topics.REWARD, self._on_reward)]
         if record:
             self.subs += [subscribe(JointState, topics.COMMAND, self._on_command),
-                          subscribe(Float64, topics.APPLIED, self._on_applied),
-                          subscribe(Float64, topics.REWARD, self._on_reward)]
+                          subscribe(Float64, topics.APPLIED, self._on_applied)]
+        # Unconfirmed end events: logged like other drops, at most once per period, with the count.
+        self.unconfirmed = inbound.DropLog(node.get_logger())
         self.loaded = None           # parameters the controller holds (as far as we set them)
         self.mismatch = None         # why the simulator cannot serve this evaluator (benchmark, mode)
         self.restarts = 0            # episodes started again (lost resets, other nodes' resets)
@@ -195,6 +241,9 @@ class Pair:
         self.swap = None             # the pending SetParameters (a ResentCall)
         self.run = None              # the EpisodeRun in progress
         self.collected = None        # record=True: per-step values of the current start
+        self.rewards = []            # rewards received since the current job's first reset, in arrival order
+        self.rewards_received = 0    # how many, trimmed ones included
+        self._checked = None         # (candidates, rewards, finals) counts at the last _confirm_end, to skip repeats
 
     def topic(self, name):
         return f"{self.namespace}/{name}"
@@ -245,7 +294,11 @@ class Pair:
 
     def _on_reward(self, serialized):
         if self.run is not None:
-            self.collected["rewards"].append(inbound.float64(serialized, "reward"))
+            self.rewards.append(inbound.float64(serialized, "reward"))
+            self.rewards_received += 1
+            if len(self.rewards) > 2 * self.problem.max_steps:
+                # Only the last max_steps can belong to an end event: a flood of foreign rewards stays bounded.
+                del self.rewards[:-self.problem.max_steps]
 
     # -- readiness --------------------------------------------------------------------------------------
     def ready(self):
@@ -297,8 +350,59 @@ class Pair:
 
     def _begin(self, now):
         _, key, episode, _ = self.job
-        self.collected = {"states": {}, "commands": {}, "applied": [], "rewards": []} if self.record else None
-        self.run = EpisodeRun(int(key), int(episode), self.next_request, self._send_reset, self._patience(), now)
+        self.rewards = []
+        self.rewards_received = 0
+        self._checked = None
+        self.collected = ({"states": {}, "commands": {}, "applied": [], "rewards": self.rewards} if self.record
+                          else None)
+        self.run = EpisodeRun(int(key), int(episode), self.next_request, self._send_reset, self._patience(), now,
+                              self._drop_end)
+
+    # -- end events are checked against what this evaluator saw of the episode --------------------------
+    def _confirms(self, run, end):
+        """Whether this evaluator's own view of ``run`` confirms the end event ``end``.
+
+        The simulator publishes, per step, the new state and then the step's reward, and ends the episode
+        after the last one with ``steps`` and ``return`` = its running sum of the rewards (0.0, then
+        ``+= reward`` per step, in float64). So a true end event has: a final state of this key and
+        episode tagged at step ``steps`` on the state topic, and at least ``steps`` rewards on the reward
+        topic whose last ``steps``, summed the same way, equal ``return`` bit for bit (one writer's
+        messages arrive in order: rewards of an abandoned start come first, nothing of the simulator comes
+        after its end until the next reset). Until all of the run's rewards have arrived the check fails
+        and is tried again as they come.
+        """
+        steps = end["steps"]
+        if steps not in run.finals or len(self.rewards) < steps:
+            return False
+        return inbound.episode_return(self.rewards[-steps:]) == end["return"]
+
+    def _confirm_end(self, now):
+        """Move the run to DONE with the first candidate end event that :meth:`_confirms` (if any)."""
+        run = self.run
+        if run.phase == EpisodeRun.DONE or not run.ends:
+            return
+        seen = (len(run.ends), self.rewards_received, len(run.finals))
+        if seen == self._checked:
+            return  # nothing new since the last check (each one sums up to max_steps rewards)
+        self._checked = seen
+        for end in run.ends:
+            if self._confirms(run, end):
+                run.confirm(end, now)
+                return
+
+    def _drop_end(self, run, end, why):
+        """Log an end event of ``run`` that was not taken (forged, or not confirmed in time), naming the
+        topic's publishers: rclpy hands a subscription no sender, so the culprit is one of them."""
+        topic = self.topic(topics.EPISODE)
+
+        def reason():
+            publishers = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                                 for i in self.node.get_publishers_info_by_topic(topic)})
+            return (f"end event of episode {run.episode} (key {run.key}, request {end.get('request')}) says "
+                    f"{end['steps']} steps, return {end['return']!r}, and is not the episode's result: {why}; "
+                    f"publishers of {topic}: {', '.join(publishers) or 'none'}")
+
+        self.unconfirmed(topic, reason)
 
     def _send_reset(self, key, episode, request):
         self.reset_pub.publish(UInt64MultiArray(data=[key, episode, request]))
@@ -351,6 +455,7 @@ class Pair:
         run = self.run
         if self.mismatch is not None:
             raise RosEvaluationError(self.mismatch)
+        self._confirm_end(now)
         if run.phase == EpisodeRun.DONE and not self._complete() and now - run.progress_at > self.episode_timeout:
             c = self.collected
             raise RosEvaluationError(f"episode {run.episode} (key {run.key}) on {self.name} ended after "
@@ -372,12 +477,8 @@ class Pair:
             self.node.get_logger().warning(f"episode {run.episode} (key {run.key}) on {self.name} was started "
                                            f"{run.restarts + 1} times (a reset or start event was lost, or another "
                                            f"node reset the simulator)")
+        # Confirmed (_confirms): the rewards received sum to this return bit for bit.
         steps, total = int(run.end["steps"]), float(run.end["return"])
-        if self.record:
-            rewards = self.collected["rewards"][:steps]
-            if abs(sum(rewards) - total) > 1e-9 * max(1.0, abs(total)):
-                raise RosEvaluationError(f"episode {run.episode}: rewards sum to {sum(rewards)}, the simulator of "
-                                         f"{self.name} says {total}")
         index, self.job, self.run = self.job[0], None, None
         self.served = True
         return index, total, steps, self.collected
@@ -399,8 +500,8 @@ class RosRollouts:
     the pairs as they become free; a pair that goes silent is dropped with a
     warning naming it and its episode is run again on another (seeded, so the
     result is the same), so the results do not depend on how many pairs there
-    are or which ran what. ``record=True`` also subscribes to the command,
-    applied and reward topics so that rollouts can return the per-step arrays
+    are or which ran what. ``record=True`` also subscribes to the command
+    and applied topics so that rollouts can return the per-step arrays
     like ``problem.rollout(record=True)``. ``first_timeout`` (default
     ``episode_timeout``): the patience of a pair before its first episode is
     done (:class:`Pair`).
