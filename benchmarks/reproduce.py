@@ -1,7 +1,7 @@
 """Reproduce the paper's experiments: reduced by default (minutes on 2 cores), paper scale with ``--full``.
 
-    python benchmarks/reproduce.py                      # reduced: 108 s on 2 AVX-512 cores, 196-202 s on AVX2 (README)
-    python benchmarks/reproduce.py --full               # paper scale: 5041 s (1.40 h) on 2 AVX-512 cores (README)
+    python benchmarks/reproduce.py                      # reduced: minutes on 2 cores (docs/results.md)
+    python benchmarks/reproduce.py --full               # paper scale: about 1.5 h on 2 AVX-512 cores (docs/results.md)
     python benchmarks/reproduce.py --only pendulum acrobot
     python benchmarks/reproduce.py --report-only        # redraw from the results already there
     python benchmarks/reproduce.py --quiet --json docs/data/reproduce.json   # headlines and times as JSON
@@ -47,7 +47,7 @@ REDUCED = [
 # Paper scale (swarm.md, "Protocol of the paper's figures"); the gradient gets the paper's 200,000-trajectory
 # budget and 200 trials. The paper reports no trial count for it (one sentence, "an order of 200.10^3
 # trajectories"); 200 give the share that reaches 3000 to about +-2 % (one standard error at the 93 % of
-# the 128-trial sample), while 1000 would take about 3650 s, 44 % of the whole run (README, "How long the
+# the 128-trial sample), while 1000 would take about 3650 s, 44 % of the whole run (docs/results.md, "How long the
 # reproduction takes").
 FULL = [
     ("pendulum", ["--benchmark", "pendulum", "--final-selection"]),

@@ -1,0 +1,356 @@
+#!/usr/bin/env python3
+"""Write the tables of measured figures in README.md and docs/*.md from the benchmarks' JSON documents.
+
+Every figure in those tables comes from a file in ``docs/data/``, each the ``--json`` output of one
+benchmark run (``benchmarks/run_info.py``: machine, date, command, commit, rows), so a figure can always
+be traced to the run that measured it. A table sits between two marker comments::
+
+    <!-- table:NAME -->
+    ... (rewritten by this script)
+    <!-- /table:NAME -->
+
+and NAME says which table (``TABLES`` below: its data file and how it is drawn). Each table starts with
+one line naming the machine, the date (not in the README, which carries no dates), the commit and the
+command of its run. Usage::
+
+    python scripts/write_tables.py            # rewrite the tables in place
+    python scripts/write_tables.py --check    # exit 1 if a table differs from its data (a hand edit)
+
+A table whose data file does not exist yet says so, with the command that writes it. A data file that is
+not JSON or lacks a field, an unknown table name or an unclosed marker is one line on stderr naming the
+file (and the field or the line) and exit status 2.
+"""
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MARKER = re.compile(r"<!-- table:([a-z0-9_]+) -->\n(.*?)<!-- /table:\1 -->", re.DOTALL)
+OPENING = re.compile(r"<!-- table:([a-z0-9_]+) -->")
+
+
+class TableError(Exception):
+    """A problem with a data file or a page: the message is the one line printed."""
+
+
+# -- reading the data ------------------------------------------------------------------------------------------
+
+RUN_FIELDS = ("benchmark", "format", "machine", "date", "command", "commit", "rows")
+MACHINE_FIELDS = ("cpu", "cores")
+ROW_FIELDS = {
+    "rollout": ("plant", "kernel", "batch", "cores", "steps_per_s"),
+    "ros_loop": ("setup", "steps_per_s", "same_returns"),
+    "reproduce": ("run", "experiment", "wall_seconds", "headline"),
+    "realtime_rate": ("check", "measured", "target", "unit", "bounds", "ok"),
+}
+HEADLINE_FIELDS = ("benchmark", "method", "trials", "final_metric_mean", "final_metric_std", "final_metric_median",
+                   "final_metric_best", "final_metric_worst", "trajectories_final_mean", "iterations")
+
+
+def load(root, name, benchmark):
+    """The JSON document ``docs/data/<name>.json``, checked to be a ``benchmark`` run with every field."""
+    rel = f"docs/data/{name}.json"
+    path = os.path.join(root, rel)
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+    except FileNotFoundError:
+        raise TableError(f"{rel}: missing (write it with the command in docs/performance.md)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise TableError(f"{rel}: not a JSON document ({exc})") from None
+    if not isinstance(doc, dict):
+        raise TableError(f"{rel}: not a JSON object")
+    for field in RUN_FIELDS:
+        if field not in doc:
+            raise TableError(f"{rel}: missing field '{field}'")
+    if doc["benchmark"] != benchmark:
+        raise TableError(f"{rel}: field 'benchmark' is {doc['benchmark']!r}, this table needs {benchmark!r}")
+    if not isinstance(doc["machine"], dict):
+        raise TableError(f"{rel}: field 'machine' is not an object")
+    for field in MACHINE_FIELDS:
+        if field not in doc["machine"]:
+            raise TableError(f"{rel}: missing field 'machine.{field}'")
+    if not isinstance(doc["rows"], list) or not doc["rows"]:
+        raise TableError(f"{rel}: field 'rows' is not a non-empty list")
+    for i, row in enumerate(doc["rows"]):
+        if not isinstance(row, dict):
+            raise TableError(f"{rel}: rows[{i}] is not an object")
+        for field in ROW_FIELDS[benchmark]:
+            if field not in row:
+                raise TableError(f"{rel}: missing field 'rows[{i}].{field}'")
+        if benchmark == "reproduce":
+            for field in HEADLINE_FIELDS:
+                if field not in row["headline"]:
+                    raise TableError(f"{rel}: missing field 'rows[{i}].headline.{field}'")
+    doc["_file"] = rel
+    return doc
+
+
+def provenance(doc, dated=True):
+    """The one line that states a table's machine, date, commit and command (the README's: no date)."""
+    m = doc["machine"]
+    isa = f", {m['vector_isa'].upper().replace('AVX512', 'AVX-512')}" if m.get("vector_isa") else ""
+    when = f" on {doc['date']}" if dated else ""
+    return (f"*Measured on {m['cpu']} ({m['cores']} cores{isa}){when}, commit {doc['commit']}: "
+            f"`{doc['command']}` ([data]({doc['_link']}))*")
+
+
+def table(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def mega(steps_per_s):
+    """Steps/s in millions: one decimal, two below a million."""
+    return f"{steps_per_s / 1e6:.{1 if steps_per_s >= 1e6 else 2}f} M"
+
+
+def number(x, digits=1):
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:,.{digits}f}"
+
+
+def count(share, trials):
+    """A share of trials as 'k of n' (shares of small samples read better as counts)."""
+    return "-" if share is None else f"{round(share * trials)} of {trials}"
+
+
+PLANT = {"pendulum": "pendulum", "mountain_car": "mountain car", "acrobot": "acrobot"}
+KERNELS = ("scalar", "lanes", "lanes-vector")
+
+
+# -- the tables ------------------------------------------------------------------------------------------------
+
+def rollout_table(doc):
+    """Steps/s of every plant, batch and kernel, one column per core count."""
+    cores = sorted({r["cores"] for r in doc["rows"]})
+    by = {(r["plant"], r["batch"], r["kernel"], r["cores"]): r["steps_per_s"] for r in doc["rows"]}
+    out = []
+    for plant in dict.fromkeys(r["plant"] for r in doc["rows"]):
+        for batch in sorted({r["batch"] for r in doc["rows"] if r["plant"] == plant}):
+            for kernel in (k for k in KERNELS if any((plant, batch, k, c) in by for c in cores)):
+                out.append([PLANT.get(plant, plant), batch, kernel]
+                           + [mega(by[plant, batch, kernel, c]) if (plant, batch, kernel, c) in by else "-"
+                              for c in cores])
+    return table(["plant", "episodes per call", "kernel"] + [f"{c} core{'s' * (c > 1)}" for c in cores], out)
+
+
+def rollout_targets_table(doc):
+    targets = doc.get("targets_steps_per_s", {})
+    out = [[PLANT.get(r["plant"], r["plant"]), r["batch"], r["cores"], r["kernel"], mega(r["steps_per_s"]),
+            mega(targets[r["plant"]]) if r["plant"] in targets else "-",
+            f"{r['steps_per_s'] / targets[r['plant']]:.2f}x" if r["plant"] in targets else "-"]
+           for r in doc["rows"]]
+    return table(["plant", "episodes per call", "cores", "kernel", "steps/s", "target", "ratio"], out)
+
+
+def readme_performance_table(doc):
+    """The README's small table: one core, 256 episodes per call, each kernel."""
+    by = {(r["plant"], r["kernel"]): r["steps_per_s"] for r in doc["rows"] if r["batch"] == 256 and r["cores"] == 1}
+    if not by:
+        raise TableError(f"{doc['_file']}: no row with batch 256 on 1 core (the README's performance table)")
+    out = [[PLANT.get(p, p)] + [mega(by[p, k]) if (p, k) in by else "-" for k in KERNELS]
+           for p in dict.fromkeys(p for p, _ in by)]
+    return table(["plant (one core, 256 episodes per call)"] + [f"`{k}`" for k in KERNELS], out)
+
+
+def ros_loop_table(doc):
+    out = [[r["setup"], f"{r['steps_per_s']:,}", number(r.get("batch_over_this"), 0),
+            "yes" if r["same_returns"] else "**no**"] for r in doc["rows"] if not r.get("fleet")]
+    return table(["setup", "steps/s", "batch engine / this", "same returns as the batch engine"], out)
+
+
+def ros_fleet_table(doc):
+    rows = [r for r in doc["rows"] if r.get("fleet")]
+    if not rows:
+        raise TableError(f"{doc['_file']}: no fleet rows (run ros_loop.py with --pairs)")
+    out = [[r["setup"], f"{r['steps_per_s']:,}", number(r.get("vs_one_pair"), 2) + "x",
+            "yes" if r["same_returns"] else "**no**"] for r in rows]
+    return table(["setup", "steps/s", "vs one pair", "same returns"], out)
+
+
+def realtime_rate_table(doc):
+    out = [[r["check"], f"{r['measured']:.4g} {r['unit']}".strip(), f"{r['target']:.4g} {r['unit']}".strip(),
+            f"{r['bounds'][0]:g} to {r['bounds'][1]:g}", "ok" if r["ok"] else "**out of bounds**"]
+           for r in doc["rows"]]
+    return table(["check", "measured", "target", "ratio bounds", "result"], out)
+
+
+METRIC = {"pendulum": "balancing steps", "mountain_car": "steps to goal", "acrobot": "steps in the goal box"}
+
+
+def headline_text(h):
+    """A run's headline in words: the final metric and, for the pendulum, how many reached 3000."""
+    n = h["trials"]
+    text = (f"{METRIC[h['benchmark']]} at iteration {h['iterations']}: {number(h['final_metric_mean'])} "
+            f"+- {number(h['final_metric_std'])} (median {number(h['final_metric_median'])}, best "
+            f"{number(h['final_metric_best'])}, worst {number(h['final_metric_worst'])})")
+    if h["benchmark"] == "pendulum":
+        text += (f"; at 3000 at the end {count(h.get('share_final_at_3000'), n)}; reached 3000 at some re-test "
+                 f"{count(h.get('share_reached_3000'), n)}")
+        if h.get("share_reached_3000"):
+            if h["method"] == "gradient":
+                text += f", after {number(h.get('mean_trajectories_to_3000'), 0)} trajectories on average"
+            else:
+                text += (f", first at iteration {number(h.get('mean_iteration_to_3000'))} on average "
+                         f"({number(h.get('mean_trajectories_to_3000'), 0)} trajectories)")
+    if "selected_metric_mean" in h:
+        text += (f". Final selection: {number(h['selected_metric_mean'])} +- {number(h['selected_metric_std'])}, "
+                 f">= 2990 steps {count(h.get('share_selected_at_2990'), n)} (the paper's pick: "
+                 f"{count(h.get('share_final_at_2990'), n)}), {number(h['selection_trajectories_mean'], 0)} "
+                 f"selection trajectories per trial")
+    return text
+
+
+def reproduce_table(doc):
+    out = []
+    for r in doc["rows"]:
+        h = r["headline"]
+        size = f"{h['trials']} x {h['iterations']}"
+        out.append([f"`{r['run']}`", size, headline_text(h), number(h["trajectories_final_mean"], 0),
+                    f"{r['wall_seconds']:.0f} s"])
+    out.append(["all runs", "", "", "", f"{doc.get('all_runs_seconds', sum(r['wall_seconds'] for r in doc['rows'])):.0f} s"])
+    return table(["run", "trials x iterations", "headline", "training trajectories per trial", "wall"], out)
+
+
+# The paper's own claims (text of the paper, not measured here), by run.
+PAPER = {
+    "pendulum": "every one of 1000 trials balances 3000 steps, after about 50 iterations (1250 trajectories)",
+    "pendulum_gradient": "about 200,000 trajectories to a 3000-step policy",
+    "mountain_car": "a good policy within 50 epochs",
+    "acrobot": "plateaus; some trials close to optimal",
+}
+
+
+def readme_results_table(doc):
+    """The README's small table: the paper's headline against ours, per benchmark."""
+    out = []
+    for r in doc["rows"]:
+        if r["run"] not in PAPER:
+            continue
+        h, n = r["headline"], r["headline"]["trials"]
+        if r["run"] == "pendulum":
+            ours = (f"{count(h.get('share_reached_3000'), n)} trials reach 3000 steps, first at iteration "
+                    f"{number(h.get('mean_iteration_to_3000'))} on average; with the final selection "
+                    f"{count(h.get('share_selected_at_2990'), n)} end at >= 2990")
+        elif r["run"] == "pendulum_gradient":
+            ours = (f"{count(h.get('share_reached_3000'), n)} reach 3000 within "
+                    f"{number(h['trajectories_final_mean'], 0)} trajectories, after "
+                    f"{number(h.get('mean_trajectories_to_3000'), 0)} on average")
+        else:
+            ours = (f"{number(h['final_metric_mean'])} +- {number(h['final_metric_std'])} {METRIC[h['benchmark']]} "
+                    f"at iteration {h['iterations']} (best {number(h['final_metric_best'])})")
+        out.append([PLANT.get(h["benchmark"], h["benchmark"]) + (" (gradient)" if h["method"] == "gradient" else ""),
+                    PAPER[r["run"]], f"{n} trials: {ours}"])
+    return table(["benchmark", "paper", "here (reduced run)"], out)
+
+
+# The command that writes each data file (on a quiet machine).
+COMMANDS = {
+    "rollout": "python benchmarks/rollout.py --json docs/data/rollout.json",
+    "rollout_targets": "python benchmarks/rollout.py --vector-width 512 --batches 256 --cores 1 --kernels lanes-vector "
+                       "--json docs/data/rollout_targets.json",
+    "ros_loop": "python benchmarks/ros_loop.py --json docs/data/ros_loop.json",
+    "realtime_rate": "python benchmarks/realtime_rate.py --json docs/data/realtime_rate.json",
+    "reproduce": "python benchmarks/reproduce.py --quiet --json docs/data/reproduce.json",
+    "reproduce_full": "python benchmarks/reproduce.py --full --quiet --json docs/data/reproduce_full.json",
+}
+
+# NAME: (data file, its benchmark, how to draw it)
+TABLES = {
+    "rollout": ("rollout", "rollout", rollout_table),
+    "rollout_targets": ("rollout_targets", "rollout", rollout_targets_table),
+    "readme_performance": ("rollout", "rollout", readme_performance_table),
+    "ros_loop": ("ros_loop", "ros_loop", ros_loop_table),
+    "ros_fleet": ("ros_loop", "ros_loop", ros_fleet_table),
+    "realtime_rate": ("realtime_rate", "realtime_rate", realtime_rate_table),
+    "reproduce": ("reproduce", "reproduce", reproduce_table),
+    "reproduce_full": ("reproduce_full", "reproduce", reproduce_table),
+    "readme_results": ("reproduce", "reproduce", readme_results_table),
+}
+
+
+# -- the pages -------------------------------------------------------------------------------------------------
+
+def pages(root):
+    found = [os.path.join(root, "README.md")]
+    docs = os.path.join(root, "docs")
+    if os.path.isdir(docs):
+        found += sorted(os.path.join(docs, f) for f in os.listdir(docs) if f.endswith(".md"))
+    return [p for p in found if os.path.exists(p)]
+
+
+def render(root, page_path, text):
+    """``text`` with every table between its markers written from its data, and the tables that changed."""
+    rel = os.path.relpath(page_path, root)
+    opened = [(m.group(1), text.count("\n", 0, m.start()) + 1) for m in OPENING.finditer(text)]
+    closed = {m.group(1) for m in MARKER.finditer(text)}
+    for name, line in opened:
+        if name not in closed:
+            raise TableError(f"{rel}:{line}: table '{name}' has no closing <!-- /table:{name} -->")
+        if name not in TABLES:
+            raise TableError(f"{rel}:{line}: unknown table '{name}' (known: {', '.join(sorted(TABLES))})")
+    cache = {}
+    changed = []
+
+    def draw(match):
+        name = match.group(1)
+        data, benchmark, how = TABLES[name]
+        if not os.path.exists(os.path.join(root, "docs", "data", data + ".json")):
+            # Not measured yet: the table says so, and how (a data file that exists but is wrong is an error).
+            block = (f"<!-- table:{name} -->\n*Not measured yet: `{COMMANDS[data]}`, then "
+                     f"`python scripts/write_tables.py`.*\n<!-- /table:{name} -->")
+            if block != match.group(0):
+                changed.append(f"{rel}: table {name}")
+            return block
+        if data not in cache:
+            cache[data] = load(root, data, benchmark)
+        doc = dict(cache[data])
+        doc["_link"] = os.path.relpath(os.path.join(root, "docs", "data", data + ".json"),
+                                       os.path.dirname(page_path)).replace(os.sep, "/")
+        dated = rel != "README.md"  # the README carries no dates; its tables link their data, which does
+        block = f"<!-- table:{name} -->\n{provenance(doc, dated)}\n\n{how(doc)}\n<!-- /table:{name} -->"
+        if block != match.group(0):
+            changed.append(f"{rel}: table {name}")
+        return block
+
+    return MARKER.sub(draw, text), changed
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--check", action="store_true", help="change nothing; exit 1 if a table differs from its data")
+    p.add_argument("--root", default=ROOT, help="the repository (default: this script's)")
+    args = p.parse_args(argv)
+    stale = []
+    try:
+        for page in pages(args.root):
+            with open(page, encoding="utf-8") as f:
+                old = f.read()
+            new, changed = render(args.root, page, old)
+            stale += changed
+            if new != old:
+                if not args.check:
+                    tmp = page + ".tmp"
+                    with open(tmp, "w", encoding="utf-8") as f:
+                        f.write(new)
+                    os.replace(tmp, page)
+    except TableError as exc:
+        print(f"write_tables: {exc}", file=sys.stderr)
+        return 2
+    if args.check:
+        if stale:
+            print(f"write_tables: {'; '.join(stale)}: differs from docs/data (a hand edit, or new data: run "
+                  f"python scripts/write_tables.py)", file=sys.stderr)
+            return 1
+        return 0
+    print(f"write_tables: rewrote {', '.join(stale)}" if stale else "write_tables: every table up to date")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
