@@ -5,6 +5,7 @@ and the ros evaluator; the file is always whole; a checkpoint of another configu
 ``seconds`` (wall time) is the one history field that is not compared: it is measured, not computed."""
 
 import dataclasses
+import inspect
 import json
 import os
 import random
@@ -152,7 +153,7 @@ def test_the_file_is_json_with_exact_floats_and_no_code(tmp_path):
     path = tmp_path / "ck.json"
     checkpoint.save(path, s)
     doc = json.loads(path.read_text())
-    assert (doc["format"], doc["version"], doc["iteration"]) == ("mcsps_ros.checkpoint", 1, 3)
+    assert (doc["format"], doc["version"], doc["iteration"]) == ("mcsps_ros.checkpoint", 2, 3)
     assert np.array_equal(np.array(doc["state"]["swarm"]["positions"]), s.swarm.positions)
     assert doc["state"]["swarm"]["rng"] == s.swarm.rng.bit_generator.state
     assert [f for f in os.listdir(tmp_path)] == ["ck.json"]  # the temporary file was renamed, not left
@@ -183,9 +184,174 @@ def test_a_malformed_state_leaves_the_search_unchanged(tmp_path):
     checkpoint.write(path, doc)
     other = make_search()
     before = other.swarm.rng.bit_generator.state
-    with pytest.raises(checkpoint.CheckpointError, match="malformed.*positions has shape"):
+    with pytest.raises(checkpoint.CheckpointError, match="malformed: state.swarm.positions must be a list of 25 rows, "
+                                                         "got a list of 24"):
         checkpoint.load_into(path, other)
     assert other.swarm.rng.bit_generator.state == before and other.evaluator.next_episode == 0
+
+
+def saved_state(iterations=2, **swarm):
+    """A search run for ``iterations`` and its checkpoint document, as JSON would give it back."""
+    s = make_search(**swarm)
+    s.run(iterations)
+    return s, json.loads(json.dumps(checkpoint.document(s, s.state())))
+
+
+def set_in(doc, where, value):
+    """Set the field at ``where`` (``state.swarm.pending``, ``state.history[1].seconds``...) of ``doc``."""
+    keys = [int(k) if k.isdigit() else k for k in where.replace("[", ".").replace("]", "").split(".")]
+    target = doc
+    for k in keys[:-1]:
+        target = target[k]
+    if value is DELETE:
+        del target[keys[-1]]
+    else:
+        target[keys[-1]] = value
+
+
+DELETE = object()
+ROW = [0.0] * 30
+
+
+@pytest.mark.parametrize("changes, says", [
+    # The pending ask's particles: in range, integers, once each, and the ones this swarm would ask.
+    ({"state.swarm.pending": [25], "state.swarm.request": [ROW, ROW]}, "state.swarm.pending[0] = 25 is outside 0 .. 24"),
+    ({"state.swarm.pending": [-1], "state.swarm.request": [ROW, ROW]}, "state.swarm.pending[0] = -1 is outside 0 .. 24"),
+    ({"state.swarm.pending": [0, 0], "state.swarm.request": [ROW] * 4}, "state.swarm.pending holds particle 0 twice"),
+    ({"state.swarm.pending": [0.0], "state.swarm.request": [ROW, ROW]},
+     "state.swarm.pending[0] must be an integer particle index, got float 0.0"),
+    ({"state.swarm.pending": [True], "state.swarm.request": [ROW, ROW]},
+     "state.swarm.pending[0] must be an integer particle index, got bool True"),
+    ({"state.swarm.pending": "0", "state.swarm.request": [ROW, ROW]},
+     "state.swarm.pending must be a list of particle indices (with its request), got str '0'"),
+    ({"state.swarm.pending": [3], "state.swarm.request": [ROW, ROW]},
+     "state.swarm.pending is [3]; this swarm's pending ask would be the particle at the cursor (0)"),
+    ({"state.swarm.pending": [0], "state.swarm.request": [ROW]},
+     "state.swarm.request must be a list of 2 rows, got a list of 1"),
+    ({"state.swarm.pending": [0], "state.swarm.request": None},
+     "state.swarm.request must be a list of 2 rows, got NoneType None"),
+    ({"state.swarm.pending": None, "state.swarm.request": [ROW, ROW]},
+     "state.swarm.pending must be a list of particle indices (with its request), got NoneType None"),
+    # Every other field: type, range, shape.
+    ({"state.swarm.cursor": 25}, "state.swarm.cursor = 25 is outside 0 .. 24"),
+    ({"state.swarm.cursor": 1.0}, "state.swarm.cursor must be an integer, got float 1.0"),
+    ({"state.swarm.iteration": "2"}, "state.swarm.iteration must be an integer, got str '2'"),
+    ({"state.swarm.evaluations": -3}, "state.swarm.evaluations must be >= 0, got -3"),
+    ({"state.swarm.initialised": 1}, "state.swarm.initialised must be true or false, got int 1"),
+    ({"state.swarm.size": 24}, "state.swarm is of 24 particles x 30 parameters, this swarm has 25 x 30"),
+    ({"state.swarm.positions[3][4]": 100.5}, "state.swarm.positions[3][4] = 100.5 is outside the search box "
+                                             "[-100.0, 100.0]"),
+    ({"state.swarm.positions[3][4]": "1"}, "state.swarm.positions[3][4] must be a finite number, got str '1'"),
+    ({"state.swarm.velocities[0]": ROW[:29]}, "state.swarm.velocities[0] must be a list of 30 values, got a list "
+                                              "of 29"),
+    ({"state.swarm.best_fitness[2]": None}, "state.swarm.best_fitness[2] must be a finite number, got NoneType None"),
+    ({"state.swarm.best_samples[0]": 0}, "state.swarm.best_samples[0] must be >= 1, got 0"),
+    ({"state.swarm.best_samples[0]": 1.5}, "state.swarm.best_samples[0] must be an integer, got float 1.5"),
+    ({"state.swarm.rng": [1, 2]}, "state.swarm.rng must be a generator state object, got list [1, 2]"),
+    ({"state.swarm.rng.bit_generator": "MT19937"}, "state.swarm.rng is of generator 'MT19937', this swarm's is 'PCG64'"),
+    ({"state.swarm.rng.state": "x"}, "state.swarm.rng is not a PCG64 state"),
+    ({"state.swarm.best_positions": DELETE}, "state.swarm.best_positions is missing"),
+    ({"state.evaluator.next_episode": -1}, "state.evaluator.next_episode must be >= 0, got -1"),
+    ({"state.retester.trajectories_used": 2.5}, "state.retester.trajectories_used must be an integer, got float 2.5"),
+    ({"state.retester": None}, "state.retester must be an object, got NoneType None"),
+    ({"state.retested": {"position": ROW[:3], "metric": 1.0}},
+     "state.retested.position must be a list of 30 values, got a list of 3"),
+    ({"state.retested": {"position": ROW, "metric": "a"}}, "state.retested.metric must be a finite number, got str 'a'"),
+    ({"state.history[1].best_metric": DELETE}, "state.history[1].best_metric is missing"),
+    ({"state.history[1].iteration": 2}, "state.history[1].iteration must be 1, got 2"),
+    ({"state.history[2].best_index": 25}, "state.history[2].best_index = 25 is outside 0 .. 24"),
+    ({"state.history[0].seconds": -1.0}, "state.history[0].seconds must be >= 0.0, got -1.0"),
+    ({"state.history": []}, "state.history holds 0 iterations, state.swarm is at iteration 2"),
+    ({"state.history": None}, "state.history must be a list of iteration records, got NoneType None"),
+    ({"iteration": 3}, "iteration is 3 but state.swarm.iteration is 2"),
+    ({"iteration": 2.0}, "iteration must be an integer, got 2.0"),
+])
+def test_every_field_of_a_checkpoint_is_checked_and_named(tmp_path, changes, says):
+    _, doc = saved_state()
+    for where, value in changes.items():
+        set_in(doc, where, value)
+    path = tmp_path / "ck.json"
+    checkpoint.write(path, doc)
+    other = make_search()
+    before = (other.swarm.rng.bit_generator.state, other.swarm.positions.copy())
+    with pytest.raises(checkpoint.CheckpointError) as exc:
+        checkpoint.load_into(path, other)
+    assert str(exc.value).startswith(f"checkpoint {path} is malformed: {says}"), str(exc.value)
+    assert "\n" not in str(exc.value)
+    # Refused before anything changed.
+    assert other.swarm.rng.bit_generator.state == before[0] and np.array_equal(other.swarm.positions, before[1])
+    assert other.history == [] and other.evaluator.next_episode == 0 and other.swarm.iteration == 0
+
+
+def test_a_valid_pending_ask_is_restored():
+    # The checks refuse what this swarm could not have saved, and nothing it could: a pending ask of the
+    # particle at the cursor, its two rows (new position, personal best) inside the box.
+    s, _ = saved_state()
+    request = s.swarm.ask()
+    state = json.loads(json.dumps(s.swarm.state()))
+    assert state["pending"] == [0] and len(state["request"]) == 2
+    other = make_search()
+    other.swarm.restore(state)
+    assert np.array_equal(other.swarm.ask(), request)
+
+
+def test_a_version_1_checkpoint_is_refused_by_name(tmp_path):
+    _, doc = saved_state()
+    doc["version"] = 1
+    path = tmp_path / "ck.json"
+    checkpoint.write(path, doc)
+    with pytest.raises(checkpoint.CheckpointError, match=f"checkpoint {path} has format version 1; this mcsps_ros "
+                                                         f"reads version 2"):
+        checkpoint.load_into(path, make_search())
+
+
+@pytest.mark.parametrize("benchmark", ["pendulum", "mountain_car", "acrobot"])
+def test_the_configuration_holds_every_option_of_the_problem_and_its_policy(benchmark):
+    problem = make_problem(benchmark)
+    config = MonteCarloSwarmPolicySearch(problem, retest_trajectories=1).configuration()
+    options = {name for owner in (problem, problem.policy)
+               for name in inspect.signature(type(owner).__init__).parameters if name != "self"}
+    assert {k for k in config if k.startswith("problem.")} == {f"problem.{name}" for name in options}
+    assert config["problem.maths"] == "libm"
+    assert config["problem.bounds"] == list(problem.policy.bounds)
+    assert config["problem.centres"] == [list(c) for c in problem.policy.centres]  # every float
+    json.dumps(config, allow_nan=False)  # plain JSON
+
+
+def test_an_option_kept_by_neither_object_is_an_error():
+    # A new constructor option must be stored on the problem or its policy, or the checkpoint could not check it.
+    class Forgetful(type(make_problem("mountain_car"))):
+        def __init__(self, maths="libm", noise=0.1):
+            super().__init__(maths=maths)
+
+    with pytest.raises(AttributeError, match="Forgetful option 'noise' is kept neither on the problem nor on its "
+                                             "policy"):
+        MonteCarloSwarmPolicySearch(Forgetful(), retest_trajectories=1).configuration()
+
+
+@pytest.mark.parametrize("benchmark, options, field", [
+    ("pendulum", {"sigma": 0.5}, "problem.sigma"),
+    ("pendulum", {"centres": ((-0.5, 0.0, 0.5), (-1.0, 0.0, 1.0))}, "problem.centres"),
+    ("pendulum", {"fitness": "sum"}, "problem.fitness"),
+    ("pendulum", {"bounds": (-50.0, 50.0)}, "problem.bounds"),
+    ("mountain_car", {"sigma": 0.25}, "problem.sigma"),
+    ("acrobot", {"widths": (0.25, 0.25, 4.5, 4.5)}, "problem.widths"),
+    ("acrobot", {"maths": "vector"}, "problem.maths"),
+])
+def test_a_checkpoint_of_other_policy_options_is_refused_naming_them(tmp_path, benchmark, options, field):
+    def search(**kw):
+        return MonteCarloSwarmPolicySearch(make_problem(benchmark, **kw), seed=3, retest_trajectories=1, size=4)
+
+    s = search()
+    s.run(1)
+    path = tmp_path / "ck.json"
+    checkpoint.save(path, s)
+    other = search(**options)
+    with pytest.raises(checkpoint.CheckpointMismatch) as exc:
+        checkpoint.load_into(path, other)
+    assert field in [f for f, _, _ in exc.value.fields], exc.value.fields
+    assert f"{field} = " in str(exc.value) and other.history == []
+    assert checkpoint.load_into(path, search()) == 1  # the same options continue
 
 
 def test_the_checkpointer_writes_every_n_the_last_and_on_flush(tmp_path):
@@ -303,7 +469,7 @@ def test_a_writer_killed_at_random_moments_always_leaves_a_whole_file(tmp_path):
         assert doc["state"]["values"][-1] == doc["iteration"] + 59999 / 7
         last = doc["iteration"]
     # A kill may leave its temporary file (never read): nothing else is ever beside the checkpoint.
-    assert all(n == "ck.json" or (n.startswith(".ck.json.") and n.endswith(".tmp")) for n in os.listdir(tmp_path))
+    assert all(n == "ck.json" or (n.startswith(".ck.json.") and n.endswith(".part")) for n in os.listdir(tmp_path))
 
 
 # -- the optimizer node, interrupted and started again -------------------------------------------------------------

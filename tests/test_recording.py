@@ -144,6 +144,11 @@ def test_file_has_what_ros2_bag_play_needs(recorded):
     assert all("offered_qos_profiles" in c.metadata for c in summary.channels.values())
     schemas = {s.name: s for s in summary.schemas.values()}
     assert set(schemas) == set(DEFINITIONS)
+    # One schema record per type: state and command share JointState's, applied and reward Float64's.
+    assert sorted(s.name for s in summary.schemas.values()) == sorted(DEFINITIONS)
+    by_topic = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert by_topic["/robot1/state"] == by_topic["/robot1/command"] == "sensor_msgs/msg/JointState"
+    assert by_topic["/robot1/applied"] == by_topic["/robot1/reward"] == "std_msgs/msg/Float64"
     assert {s.encoding for s in schemas.values()} == {"ros2msg"}
     joint_state = schemas["sensor_msgs/msg/JointState"].data.decode()
     assert "=" * 80 + "\nMSG: std_msgs/Header\n" in joint_state and "MSG: builtin_interfaces/Time" in joint_state
@@ -188,6 +193,38 @@ def test_missing_truncated_and_foreign_files_are_refused(recorded, tmp_path):
         read_recording(tmp_path / "text.mcap")
 
 
+def test_a_missing_file_names_the_temporary_a_killed_recorder_left(tmp_path):
+    rec = McapRecorder(tmp_path / "killed.mcap", "pendulum")  # never closed: as if SIGKILLed while writing
+    rec.write_step(0, [0.0, 0.0])
+    with pytest.raises(RecordingError, match=f"killed.mcap: no such recording \\(an unfinished "
+                                             f"{rec.temporary.name} exists beside it: its recorder was killed\\)"):
+        read_recording(tmp_path / "killed.mcap")
+    rec.abort()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_recorder_that_fails_to_start_leaves_no_temporary(tmp_path):
+    with pytest.raises(TypeError, match="not JSON-serialisable"):
+        McapRecorder(tmp_path / "x.mcap", "pendulum", metadata={"bad": object()})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_two_recorders_of_one_path_never_share_a_file(tmp_path):
+    # Each writes under its own temporary; whichever closes last is the file, whole, and the other's
+    # episodes are not mixed into it.
+    path = tmp_path / "both.mcap"
+    first, second = McapRecorder(path, "mountain_car"), McapRecorder(path, "mountain_car")
+    assert first.temporary != second.temporary
+    first.write_episode(0, 0.05, 0, 1, np.array([[-0.5, 0.0], [-0.49, 0.001]]), [1.0], [0.001], [-1.0])
+    second.write_episode(0, 0.05, 7, 2, np.array([[-0.4, 0.0], [-0.41, -0.001], [-0.42, -0.001]]), [-1.0, -1.0],
+                         [-0.001, -0.001], [-1.0, -1.0])
+    first.close()
+    assert [(e.episode, e.steps) for e in read_recording(path).episodes] == [(0, 1)]
+    second.close()
+    assert [(e.episode, e.key, e.steps) for e in read_recording(path).episodes] == [(7, 2, 2)]
+    assert [p.name for p in tmp_path.iterdir()] == ["both.mcap"]
+
+
 def test_foreign_mcap_is_refused(tmp_path):
     from mcap_ros2.writer import Writer
 
@@ -217,11 +254,14 @@ def test_recorder_refuses_misuse(tmp_path):
         McapRecorder(tmp_path / "a.mcap", "cartpole")
     with pytest.raises(ValueError, match="reserved"):
         McapRecorder(tmp_path / "b.mcap", "pendulum", metadata={"benchmark": "x"})
+    assert list(tmp_path.iterdir()) == []  # refused before any file, temporary or not
     rec = McapRecorder(tmp_path / "c.mcap", "pendulum")
-    assert not (tmp_path / "c.mcap").exists() and (tmp_path / "c.mcap.part").exists()
+    # Written under a temporary name of its own beside the file: .c.mcap.<random>.part
+    assert [p.name for p in tmp_path.iterdir()] == [rec.temporary.name]
+    assert rec.temporary.name.startswith(".c.mcap.") and rec.temporary.name.endswith(".part")
     rec.close()
     rec.close()  # idempotent
-    assert (tmp_path / "c.mcap").exists() and not (tmp_path / "c.mcap.part").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["c.mcap"]
     with pytest.raises(ValueError, match="closed"):
         rec.write_step(0, [0.0, 0.0])
 
@@ -275,7 +315,7 @@ def test_recorder_stopped_by_a_signal_leaves_a_whole_file(tmp_path, signum, mode
         if child.poll() is None:
             child.kill()
     assert child.returncode == returncode, stderr
-    assert not Path(str(path) + ".part").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["stopped.mcap"]  # no temporary left
     rec = read_recording(path)
     assert rec.metadata["seed"] == 1 and len(rec.policies) == 1
     assert rec.episodes and rec.episodes[0].steps >= 50

@@ -15,6 +15,7 @@ children give the swarm's generator, the training rollout key and the
 re-test rollout key.
 """
 
+import inspect
 import time
 from dataclasses import asdict, dataclass
 from typing import Optional
@@ -22,7 +23,7 @@ from typing import Optional
 import numpy as np
 
 from .rng import rollout_key
-from .swarm import ParticleSwarm
+from .swarm import ParticleSwarm, StateError, _describe, _StateFields
 
 
 def seed_streams(seed):
@@ -100,6 +101,56 @@ def drive(requests, problem):
             request = requests.send(serve(problem, request))
     except StopIteration as stop:
         return stop.value
+
+
+# Constructor options that an object keeps under another name (``fitness`` is the problem's method).
+OPTION_ATTRIBUTES = {"fitness": "fitness_mode"}
+
+
+def _json_value(value):
+    """``value`` (numbers, strings, numpy arrays, tuples of them) as plain JSON data."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (tuple, list)):
+        return [_json_value(v) for v in value]
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"option value {value!r} has no JSON form")
+
+
+def problem_options(problem):
+    """Every constructor option of ``problem`` and of its policy, as in force: ``{"problem.<option>": value}``.
+
+    The option names come from the two constructors' signatures and the values from the objects (the
+    problem first, then its policy; :data:`OPTION_ATTRIBUTES` maps the few kept under another name), so a
+    new option is covered as soon as it exists: one that neither object keeps is an ``AttributeError``
+    here (a test builds every benchmark's configuration), never a checkpoint that cannot tell it apart.
+    """
+    out = {}
+    sources = (problem, problem.policy)
+    for owner in sources:
+        for name, parameter in inspect.signature(type(owner).__init__).parameters.items():
+            if name == "self" or parameter.kind in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD):
+                continue
+            key = f"problem.{name}"
+            if key in out:
+                continue
+            attribute = OPTION_ATTRIBUTES.get(name, name)
+            for source in sources:
+                value = getattr(source, attribute, None)
+                if value is not None and not callable(value):
+                    out[key] = _json_value(value)
+                    break
+            else:
+                raise AttributeError(f"{type(owner).__name__} option {name!r} is kept neither on the problem nor "
+                                     f"on its policy, so a checkpoint cannot check it")
+    return dict(sorted(out.items()))
 
 
 class MonteCarloEvaluator:
@@ -495,12 +546,15 @@ class MonteCarloSwarmPolicySearch:
                 break
         return self.history
 
-    # -- checkpoints --------------------------------------------------------------------------------
+    # -- checkpoints: a run stopped between iterations and continued bit for bit ------------------------
     def configuration(self):
         """What a checkpoint must share with this search to continue it (JSON-able, compared field by field).
 
-        The evaluator's kind is not in it: the batch and the ros evaluator give the same history by design,
-        so a checkpoint of one may be continued on the other.
+        The benchmark, the seed, M, the re-test size, every swarm setting and every option of the problem
+        and its policy (:func:`problem_options`: read from the objects, so none can be left out). The
+        evaluator's kind is not in it: the batch and the ros evaluator give the same history by design,
+        so a checkpoint of one may be continued on the other; nor are ``ahead`` and ``prune``, which change
+        no result.
         """
         sw = self.swarm
         seed = self.seed
@@ -512,11 +566,10 @@ class MonteCarloSwarmPolicySearch:
             seed = int(seed)
         return {
             "benchmark": self.problem.name,
-            "maths": getattr(self.problem, "maths", "libm"),
-            "fitness": getattr(self.problem, "fitness_mode", None),
             "seed": seed,
             "trajectories": self.evaluator.trajectories,
             "retest_trajectories": self.retest_trajectories,
+            **problem_options(self.problem),
             "swarm.size": sw.size,
             "swarm.topology": sw.topology.name,
             "swarm.update": sw.update,
@@ -553,22 +606,40 @@ class MonteCarloSwarmPolicySearch:
         }
 
     def restore(self, state):
-        """Continue from a :meth:`state`; ``ValueError`` if it does not fit this search."""
-        history = [IterationRecord(int(r["iteration"]), float(r["best_estimate"]), float(r["best_metric"]),
-                                   int(r["trajectories_used"]), int(r["best_index"]), float(r["seconds"]))
-                   for r in state["history"]]
-        retested = state["retested"]
+        """Continue from a :meth:`state`; a ``ValueError`` (:class:`~.swarm.StateError`) naming the field
+        (``state.history[3].best_metric``, ``state.swarm.pending[0]``...) if it does not fit this search.
+
+        Every field is checked before anything changes, so a refused state leaves the search as it was.
+        """
+        top = _StateFields(state, "state")
+        records = top.get("history")
+        if not isinstance(records, list):
+            raise StateError(f"state.history must be a list of iteration records, got {_describe(records)}")
+        history = []
+        for k, r in enumerate(records):
+            f = _StateFields(r, f"state.history[{k}]")
+            iteration = f.integer("iteration", k, k)  # the history of a run is whole, from iteration 0
+            history.append(IterationRecord(iteration, f.number("best_estimate"), f.number("best_metric"),
+                                           f.integer("trajectories_used", 0),
+                                           f.integer("best_index", 0, self.swarm.size - 1),
+                                           f.number("seconds", 0.0)))
+        retested = top.get("retested")
         if retested is not None:
-            position = np.array(retested["position"], dtype=np.float64)
-            if position.shape != (self.swarm.dimension,):
-                raise ValueError(f"search state: the cached re-test position has shape {position.shape}")
-            retested = (position, float(retested["metric"]))
-        if history and history[-1].iteration != int(state["swarm"]["iteration"]):
-            raise ValueError(f"search state: history ends at iteration {history[-1].iteration}, the swarm is at "
-                             f"{state['swarm']['iteration']}")
-        counters = [(evaluator, int(counts["next_episode"]), int(counts["trajectories_used"]))
-                    for evaluator, counts in ((self.evaluator, state["evaluator"]), (self.retester, state["retester"]))]
-        self.swarm.restore(state["swarm"])  # last check that can fail: nothing is changed before it
+            f = _StateFields(retested, "state.retested")
+            position = f.array("position", (self.swarm.dimension,), self.swarm.lower, self.swarm.upper)
+            retested = (position, f.number("metric"))
+        counters = []
+        for name, evaluator in (("evaluator", self.evaluator), ("retester", self.retester)):
+            f = _StateFields(top.get(name), f"state.{name}")
+            counters.append((evaluator, f.integer("next_episode", 0), f.integer("trajectories_used", 0)))
+        swarm = top.get("swarm")
+        fields = _StateFields(swarm, "state.swarm")
+        swarm_iteration, initialised = fields.integer("iteration", 0), fields.boolean("initialised")
+        # One record per iteration done: 0 (the initial swarm) .. the swarm's iteration.
+        if len(history) != (swarm_iteration + 1 if initialised else 0):
+            raise StateError(f"state.history holds {len(history)} iterations, state.swarm is "
+                             + (f"at iteration {swarm_iteration}" if initialised else "not initialised"))
+        self.swarm.restore(swarm, "state.swarm")  # last check that can fail: nothing is changed before it
         for evaluator, next_episode, used in counters:
             evaluator.next_episode, evaluator.trajectories_used = next_episode, used
         self._retested = retested

@@ -384,38 +384,167 @@ class ParticleSwarm:
             "rng": self.rng.bit_generator.state,
         }
 
-    def restore(self, state):
-        """Put back a :meth:`state` of a swarm built with the same arguments; ``ValueError`` if it cannot be."""
+    def restore(self, state, where="swarm"):
+        """Put back a :meth:`state` of a swarm built with the same arguments.
+
+        Every field is checked before anything changes: its type (integers are JSON integers, not
+        floats or booleans), its shape, finite values inside the search box, and the pending ask's
+        particles (in range, no repeats, the ones this swarm's sweep would ask next). A
+        :class:`StateError` (a ``ValueError``) names the field, as ``<where>.pending[3]``.
+        """
         s, d = self.size, self.dimension
-        if (state["size"], state["dimension"]) != (s, d):
-            raise ValueError(f"swarm state of {state['size']} particles x {state['dimension']} parameters, this "
-                             f"swarm has {s} x {d}")
-        if state["rng"].get("bit_generator") != self.rng.bit_generator.state["bit_generator"]:
-            raise ValueError(f"swarm state's generator is {state['rng'].get('bit_generator')!r}, this swarm's "
-                             f"{self.rng.bit_generator.state['bit_generator']!r}")
-
-        def array(name, shape, dtype=np.float64):
-            a = np.array(state[name], dtype=dtype)
-            if a.shape != shape:
-                raise ValueError(f"swarm state: {name} has shape {a.shape}, expected {shape}")
-            return a
-
-        positions, velocities = array("positions", (s, d)), array("velocities", (s, d))
-        best_positions, best_fitness = array("best_positions", (s, d)), array("best_fitness", (s,))
-        best_samples = array("best_samples", (s,), np.int64)
-        cursor = int(state["cursor"])
-        if not 0 <= cursor < s:
-            raise ValueError(f"swarm state: cursor {cursor} outside 0 .. {s - 1}")
+        field = _StateFields(state, where)
+        size, dimension = field.integer("size", 1), field.integer("dimension", 1)
+        if (size, dimension) != (s, d):
+            raise StateError(f"{where} is of {size} particles x {dimension} parameters, this swarm has {s} x {d}")
+        initialised = field.boolean("initialised")
+        iteration = field.integer("iteration", 0)
+        evaluations = field.integer("evaluations", 0)
+        cursor = field.integer("cursor", 0, s - 1)
+        if not initialised and (iteration, evaluations, cursor) != (0, 0, 0):
+            raise StateError(f"{where}: an uninitialised swarm has iteration, evaluations and cursor 0, got "
+                             f"{iteration}, {evaluations}, {cursor}")
+        lower, upper = self.lower, self.upper
+        positions = field.array("positions", (s, d), lower, upper)
+        velocities = field.array("velocities", (s, d))
+        best_positions = field.array("best_positions", (s, d), lower, upper)
+        best_fitness = field.array("best_fitness", (s,), minus_infinity=not initialised)
+        best_samples = field.array("best_samples", (s,), integer=True, low=1 if initialised else 0)
         pending = request = None
-        if state["pending"] is not None:
-            pending = np.array(state["pending"], dtype=np.int64)
-            request = np.array(state["request"], dtype=np.float64).reshape(-1, d)
-        iteration, initialised, evaluations = int(state["iteration"]), bool(state["initialised"]), int(
-            state["evaluations"])
-        self.rng.bit_generator.state = state["rng"]  # numpy checks the dict's keys and types; last that can fail
+        if field.get("pending") is not None or field.get("request") is not None:
+            pending = self._restored_pending(field, cursor, initialised)
+            per = 2 if initialised and self.reestimates else 1
+            request = field.array("request", (pending.size * per, d), lower, upper)
+            if not initialised and not np.array_equal(request, positions):
+                raise StateError(f"{where}.request: the initial ask is of the initial positions, this one is not")
+        rng = field.get("rng")
+        scratch = type(self.rng.bit_generator)()
+        generator = scratch.state["bit_generator"]
+        if not isinstance(rng, dict):
+            raise StateError(f"{where}.rng must be a generator state object, got {_describe(rng)}")
+        if rng.get("bit_generator") != generator:
+            raise StateError(f"{where}.rng is of generator {rng.get('bit_generator')!r}, this swarm's is "
+                             f"{generator!r}")
+        try:
+            scratch.state = rng  # numpy checks the dict's keys and types
+        except (TypeError, ValueError, KeyError) as exc:
+            raise StateError(f"{where}.rng is not a {generator} state ({type(exc).__name__}: {exc})") from None
+        # Nothing above changed the swarm; nothing below can fail.
+        self.rng.bit_generator.state = scratch.state
         self.positions, self.velocities = positions, velocities
         self.best_positions, self.best_fitness, self.best_samples = best_positions, best_fitness, best_samples
         self.iteration, self.initialised, self.evaluations = iteration, initialised, evaluations
         self._cursor, self._pending, self._request = cursor, pending, request
         self._best_version[:] = 0
         self._chain = None
+
+    def _restored_pending(self, field, cursor, initialised):
+        """The pending ask's particles of a state: what this swarm's own ``ask()`` could have left there."""
+        where, s = field.where, self.size
+        values = field.get("pending")
+        if not isinstance(values, list):
+            raise StateError(f"{where}.pending must be a list of particle indices (with its request), got "
+                             f"{_describe(values)}")
+        seen = set()
+        for k, v in enumerate(values):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise StateError(f"{where}.pending[{k}] must be an integer particle index, got {_describe(v)}")
+            if not 0 <= v < s:
+                raise StateError(f"{where}.pending[{k}] = {v} is outside 0 .. {s - 1}")
+            if v in seen:
+                raise StateError(f"{where}.pending holds particle {v} twice")
+            seen.add(v)
+        if not initialised or self.update == "synchronous":
+            expected, what = list(range(s)), "every particle, in order"
+        else:
+            # A look-ahead ask of several particles is never saved (state() refuses it): one particle.
+            expected, what = [cursor], f"the particle at the cursor ({cursor})"
+        if values != expected:
+            raise StateError(f"{where}.pending is {values}; this swarm's pending ask would be {what}")
+        return np.array(values, dtype=np.int64)
+
+
+class StateError(ValueError):
+    """A saved state that does not fit the object it is restored into; the message names the field."""
+
+
+def _describe(value):
+    """A short account of a JSON value for an error message."""
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
+
+
+class _StateFields:
+    """Typed reads of the fields of a saved state (a JSON object), each failure a :class:`StateError` naming it."""
+
+    def __init__(self, state, where):
+        if not isinstance(state, dict):
+            raise StateError(f"{where} must be an object, got {_describe(state)}")
+        self.state, self.where = state, where
+
+    def get(self, name):
+        if name not in self.state:
+            raise StateError(f"{self.where}.{name} is missing")
+        return self.state[name]
+
+    def integer(self, name, low=None, high=None):
+        value = self.get(name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise StateError(f"{self.where}.{name} must be an integer, got {_describe(value)}")
+        if (low is not None and value < low) or (high is not None and value > high):
+            if high is None:
+                raise StateError(f"{self.where}.{name} must be >= {low}, got {value}")
+            if low == high:
+                raise StateError(f"{self.where}.{name} must be {low}, got {value}")
+            raise StateError(f"{self.where}.{name} = {value} is outside {low} .. {high}")
+        return value
+
+    def number(self, name, low=None):
+        value = self.get(name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise StateError(f"{self.where}.{name} must be a finite number, got {_describe(value)}")
+        if low is not None and value < low:
+            raise StateError(f"{self.where}.{name} must be >= {low}, got {value!r}")
+        return float(value)
+
+    def boolean(self, name):
+        value = self.get(name)
+        if not isinstance(value, bool):
+            raise StateError(f"{self.where}.{name} must be true or false, got {_describe(value)}")
+        return value
+
+    def array(self, name, shape, lower=None, upper=None, integer=False, low=None, minus_infinity=False):
+        """Nested lists of ``shape`` as a float64 (``integer``: int64) array; finite (or -inf where
+        ``minus_infinity``), inside ``[lower, upper]`` (per last axis entry) and ``>= low`` where given."""
+        value = self.get(name)
+        label = f"{self.where}.{name}"
+        _check_nested(value, label, shape)
+        flat = value if len(shape) == 1 else [v for row in value for v in row]
+        for k, v in enumerate(flat):
+            ok = not isinstance(v, bool) and (isinstance(v, int) if integer else isinstance(v, (int, float)))
+            if not ok or not (math.isfinite(v) or (minus_infinity and v == -math.inf)):
+                at = f"[{k}]" if len(shape) == 1 else f"[{k // shape[1]}][{k % shape[1]}]"
+                want = "an integer" if integer else "a finite number"
+                raise StateError(f"{label}{at} must be {want}, got {_describe(v)}")
+        a = np.array(value, dtype=np.int64 if integer else np.float64).reshape(shape)
+        if low is not None and a.size and a.min() < low:
+            k = int(np.argmin(a.ravel()))
+            raise StateError(f"{label}[{k}] must be >= {low}, got {a.ravel()[k]}")
+        if lower is not None:
+            outside = (a < lower) | (a > upper)
+            if outside.any():
+                r, c = (int(i) for i in np.argwhere(outside)[0])
+                raise StateError(f"{label}[{r}][{c}] = {float(a[r, c])!r} is outside the search box "
+                                 f"[{float(lower[c])!r}, {float(upper[c])!r}]")
+        return a
+
+
+def _check_nested(value, label, shape):
+    """``value`` is nested lists of exactly ``shape`` (the leaves' types are checked by the caller)."""
+    if not isinstance(value, list) or len(value) != shape[0]:
+        got = f"a list of {len(value)}" if isinstance(value, list) else _describe(value)
+        raise StateError(f"{label} must be a list of {shape[0]}{' rows' if len(shape) > 1 else ' values'}, "
+                         f"got {got}")
+    if len(shape) > 1:
+        for k, row in enumerate(value):
+            _check_nested(row, f"{label}[{k}]", shape[1:])

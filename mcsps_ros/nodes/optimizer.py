@@ -293,6 +293,8 @@ class OptimizerNode(Node):
                     "iterations": last.iteration, "trajectories_used": last.trajectories_used,
                     "configuration": json.dumps(self.p, sort_keys=True), "recorded_by": "optimizer"}
         episodes = self.p["bag_episodes"]
+        if os.path.exists(path):  # replaced whole once the new file is written, kept if the write fails
+            self.get_logger().info(f"replacing existing {path}")
         self.get_logger().info(f"writing {path} ({episodes} episodes of the final best policy)")
         # Re-test stream: episodes the swarm never trained on.
         try:

@@ -20,11 +20,14 @@ the global ``/clock``. The ``mcsps`` metadata record holds the benchmark,
 namespace, time step, package version and the caller's metadata (seed, key,
 configuration); JSON-encoded values are listed under ``json_keys``.
 
-Stopping: a file is written as ``<name>.part`` and only appears under its
-name once closed, so a file under its final name is always whole. A recorder
-given ``stop`` (a callable) raises :class:`RecordingInterrupted` at the first
-write after ``stop()`` turns true; :func:`record_best_policy` then removes its
-``.part`` (nothing is left under the final name). The nodes stop on signals
+Stopping: a file is written under a temporary name of its own beside it,
+``.<name>.<random>.part`` (:class:`mcsps_ros.files.AtomicFile`: two recorders
+of one path never share it), and only appears under its name once closed:
+fsync'ed, renamed, the folder fsync'ed. So a file under its final name is
+always whole. A recorder given ``stop`` (a callable) raises
+:class:`RecordingInterrupted` at the first write after ``stop()`` turns true;
+:func:`record_best_policy` then removes its temporary (nothing is left under
+the final name). The nodes stop on signals
 that way (:mod:`mcsps_ros.nodes.signals`: a handler that only records).
 Programs without rclpy can call :func:`install_signal_close` on a recorder,
 so SIGINT/SIGTERM close the file between two writes and then stop the process
@@ -32,7 +35,6 @@ as before (a bare ``KeyboardInterrupt`` could land inside a write).
 """
 
 import json
-import os
 import signal
 import threading
 from dataclasses import dataclass, field
@@ -42,6 +44,7 @@ import numpy as np
 
 from .. import __version__
 from ..core.plants import PLANTS
+from ..files import AtomicFile, leftovers
 from ..topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, COMMAND_JOINT, DEFAULT_NAMESPACE, EPISODE, JOINTS,
                      POLICY_PARAMETER, REWARD, STATE,
                      joints_to_state, state_tag, state_to_joints)
@@ -113,7 +116,7 @@ class RecordingInterrupted(Exception):
     """A recorder's ``stop()`` turned true: the write stopped before it was finished.
 
     :func:`record_best_policy` fills in ``episodes`` (whole episodes written
-    before the stop) and ``left`` (the ``.part`` file left behind, or ``None``:
+    before the stop) and ``left`` (the temporary file left behind, or ``None``:
     removed or never created).
     """
 
@@ -164,7 +167,7 @@ class McapRecorder:
     anything else JSON-encoded). ``compression``: ``"zstd"``, ``"lz4"`` or
     ``"none"`` for the chunks. ``stop``: a callable asked before every
     write; once it returns true, writes raise :class:`RecordingInterrupted`
-    (the file stays ``<name>.part``: :meth:`close` or :meth:`abort` it).
+    (the file stays under its temporary name: :meth:`close` or :meth:`abort` it).
     """
 
     def __init__(self, path, benchmark, namespace=DEFAULT_NAMESPACE, metadata=None, dt=None,
@@ -193,21 +196,27 @@ class McapRecorder:
         self._lock = threading.Lock()
         self._local = threading.local()   # per thread: writes in progress, signal action deferred
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._part = self.path.with_name(self.path.name + ".part")
-        self._file = open(self._part, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression,
-                              enable_data_crcs=True)
-        self._writer.start(profile="ros2", library=f"mcsps_ros/{__version__}")
-        self._channels = {}
-        for name, (type_name, qos) in CHANNELS.items():
-            text = DEFINITIONS[type_name]
-            schema_id = self._writer.register_schema(type_name, "ros2msg", text.encode())
-            topic = topic_name(self.namespace, name)
-            channel_id = self._writer.register_channel(topic, "cdr", schema_id, {"offered_qos_profiles": qos})
-            self._channels[name] = (channel_id, serialize_dynamic(type_name, text)[type_name])
-        # A 'rosbag2' record without serialized_metadata makes rosbag2 read the integer QoS enums.
-        self._writer.add_metadata("rosbag2", {"ROS_DISTRO": "jazzy"})
-        self._writer.add_metadata(METADATA_NAME, self._metadata_record(metadata or {}, dt))
+        self._target = AtomicFile(self.path, "wb")
+        try:
+            self._writer = Writer(self._target.file, chunk_size=chunk_size, compression=compression,
+                                  enable_data_crcs=True)
+            self._writer.start(profile="ros2", library=f"mcsps_ros/{__version__}")
+            self._channels = {}
+            schemas = {}  # one schema record per message type: state and command share JointState, ...
+            for name, (type_name, qos) in CHANNELS.items():
+                text = DEFINITIONS[type_name]
+                if type_name not in schemas:
+                    schemas[type_name] = self._writer.register_schema(type_name, "ros2msg", text.encode())
+                topic = topic_name(self.namespace, name)
+                channel_id = self._writer.register_channel(topic, "cdr", schemas[type_name],
+                                                           {"offered_qos_profiles": qos})
+                self._channels[name] = (channel_id, serialize_dynamic(type_name, text)[type_name])
+            # A 'rosbag2' record without serialized_metadata makes rosbag2 read the integer QoS enums.
+            self._writer.add_metadata("rosbag2", {"ROS_DISTRO": "jazzy"})
+            self._writer.add_metadata(METADATA_NAME, self._metadata_record(metadata or {}, dt))
+        except BaseException:
+            self._target.discard()  # e.g. metadata that is not JSON: no temporary left behind
+            raise
 
     def _metadata_record(self, extra, dt):
         plant = PLANTS[self.benchmark]
@@ -302,8 +311,16 @@ class McapRecorder:
                                           "terminated": bool(terminated), "commands_dropped": 0, **extra})
         return end_ns + step
 
+    @property
+    def temporary(self):
+        """The file being written (``.<name>.<random>.part`` beside :attr:`path`), until :meth:`close`."""
+        return Path(self._target.temporary)
+
     def close(self):
-        """Finish the file (summary, statistics, footer) and move it to its name; idempotent."""
+        """Finish the file (summary, statistics, footer), fsync it and move it to its name; idempotent.
+
+        If finishing fails, the temporary is removed and the final name keeps what it held.
+        """
         self._acquire()
         try:
             if self.closed:
@@ -311,16 +328,17 @@ class McapRecorder:
             self.closed = True
             try:
                 self._writer.finish()
-            finally:
-                self._file.close()
-            os.replace(self._part, self.path)
+            except BaseException:
+                self._target.discard()
+                raise
+            self._target.commit()
         finally:
             self._release()
 
     def abort(self):
-        """Stop without finishing: close and remove ``<name>.part`` (nothing appears under the name).
+        """Stop without finishing: close and remove the temporary (nothing appears under the name).
 
-        Returns the ``.part`` path if it could not be removed, else ``None``;
+        Returns the temporary's path if it could not be removed, else ``None``;
         does nothing once closed.
         """
         self._acquire()
@@ -328,14 +346,8 @@ class McapRecorder:
             if self.closed:
                 return None
             self.closed = True
-            self._file.close()
-            try:
-                os.unlink(self._part)
-            except FileNotFoundError:
-                pass
-            except OSError:
-                return self._part
-            return None
+            left = self._target.discard()
+            return None if left is None else Path(left)
         finally:
             self._release()
 
@@ -406,7 +418,7 @@ def record_best_policy(problem, params, path, key, episodes=3, metadata=None, na
     The file appears under ``path`` only when every episode is written: if
     ``stop()`` (asked before every write) turns true, this raises
     :class:`RecordingInterrupted`, and on that or any other exception the
-    ``.part`` file is removed (``left`` on the exception says if it could not
+    temporary file is removed (``left`` on the exception says if it could not
     be).
     """
     params = problem.check_parameters(params)[0]
@@ -414,7 +426,7 @@ def record_best_policy(problem, params, path, key, episodes=3, metadata=None, na
         raise ValueError(f"episodes must be >= 1, got {episodes!r}")
     result = problem.rollout(params[None, :], np.arange(int(episodes))[None, :], key, record=True)
     if stop is not None and stop():
-        raise RecordingInterrupted(path)  # before the .part file exists
+        raise RecordingInterrupted(path)  # before the temporary file exists
     recorded = result.states.shape[1]
     info = {"key": int(key), "episodes": recorded, **(metadata or {})}
     rec = McapRecorder(path, problem.name, namespace=namespace, metadata=info, dt=problem.plant.dt, stop=stop)
@@ -497,8 +509,9 @@ def _records(path):
     from mcap.stream_reader import StreamReader
 
     if not path.is_file():
-        hint = " (an unfinished '.part' file exists: the recorder was killed)" if path.with_name(
-            path.name + ".part").exists() else ""
+        left = leftovers(path)
+        hint = (f" (an unfinished {Path(left[-1]).name} exists beside it: its recorder was killed)" if left
+                else "")
         raise RecordingError(f"{path}: no such recording{hint}")
     with open(path, "rb") as f:
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:

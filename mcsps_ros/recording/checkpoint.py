@@ -12,23 +12,21 @@ so every float round-trips exactly; NaN and infinities are refused (a state
 between iterations has none). The numpy generator state is its
 ``bit_generator.state``, a dict of (128-bit) ints, which JSON keeps exact.
 
-Written atomically: the text goes to a temporary file in the same folder,
-which is flushed and fsync'ed, then ``os.replace``\\ d over the checkpoint (and
-the folder fsync'ed), so the path always holds a whole checkpoint, the old
-one or the new one, whenever the writer is killed. A kill can leave a
-``.<name>.*.tmp`` file beside it; it is never read.
+Written atomically (:mod:`mcsps_ros.files`): the text goes to a temporary
+file in the same folder, which is flushed and fsync'ed, then ``os.replace``\\ d
+over the checkpoint (and the folder fsync'ed), so the path always holds a
+whole checkpoint, the old one or the new one, whenever the writer is killed.
+A kill can leave a ``.<name>.*.part`` file beside it; it is never read.
 """
 
 import json
 import os
-import tempfile
 
 from ..core.search import record_dict
+from ..files import write_bytes
 
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)  # read once, at import: os.umask can only be read by setting it
 FORMAT = "mcsps_ros.checkpoint"
-VERSION = 1
+VERSION = 2
 
 
 class CheckpointError(ValueError):
@@ -51,31 +49,8 @@ def _refuse_constant(name):
 
 
 def write(path, document):
-    """Write ``document`` (JSON-able) to ``path`` atomically: temp file, flush, fsync, ``os.replace``."""
-    text = json.dumps(document, allow_nan=False, separators=(",", ":")).encode("utf-8")
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes it 0600; a checkpoint is an ordinary file
-        with os.fdopen(fd, "wb") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    try:  # the rename itself survives a power loss once the folder is synced
-        dir_fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass  # some file systems cannot sync a folder; the file itself is whole either way
+    """Write ``document`` (JSON-able) to ``path`` atomically (:func:`mcsps_ros.files.write_bytes`)."""
+    write_bytes(path, json.dumps(document, allow_nan=False, separators=(",", ":")).encode("utf-8"))
 
 
 def save(path, search):
@@ -123,10 +98,17 @@ def load_into(path, search):
     diffs = differences(doc["configuration"], search.configuration())
     if diffs:
         raise CheckpointMismatch(path, diffs)
+    iteration, swarm = doc.get("iteration"), doc["state"].get("swarm")
+    if isinstance(iteration, bool) or not isinstance(iteration, int):
+        raise CheckpointError(f"checkpoint {path} is malformed: iteration must be an integer, got {iteration!r}")
+    at = swarm.get("iteration") if isinstance(swarm, dict) else None  # its own type is checked by restore
+    if isinstance(at, int) and not isinstance(at, bool) and at != iteration:
+        raise CheckpointError(f"checkpoint {path} is malformed: iteration is {iteration} but state.swarm.iteration "
+                              f"is {at}")
     try:
-        search.restore(doc["state"])
+        search.restore(doc["state"])  # checks every field first: a refused state changes nothing
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
-        raise CheckpointError(f"checkpoint {path} is malformed: {type(exc).__name__}: {exc}") from None
+        raise CheckpointError(f"checkpoint {path} is malformed: {exc}") from None
     return search.swarm.iteration
 
 

@@ -619,8 +619,8 @@ def main(argv=None):
         path, interrupted = run_experiment(config, args.seed, args.out, args.workers, not args.quiet,
                                            args.overwrite, scheduler=args.scheduler,
                                            resume=args.resume is not None, lockstep=args.lockstep, ahead=args.ahead)
-    except RequestError as exc:
-        parser.error(str(exc))
+    except RequestError as exc:  # one line (no usage): the fault is in the files, not the command line
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
     except KeyboardInterrupt:
         print("\nexperiment: interrupted before the results file was written", file=sys.stderr)
         return 130

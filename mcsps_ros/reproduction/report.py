@@ -39,6 +39,7 @@ import numpy as np
 from ..core.plants import ACRO_DT, ACRO_L1
 from ..core.problems import make_problem
 from ..core.rng import rollout_key
+from ..files import save_figure, write_text
 from .results import PENDULUM_TARGET, format_headline, headline, load_results
 
 DPI = 100
@@ -70,8 +71,9 @@ def _figure(kind, **kwargs):
 
 
 def _save(fig, path, keep=None):
-    """Write ``fig`` to ``path``; then close it, or hand it to ``keep[file name]`` (the tests read its data)."""
-    fig.savefig(path, dpi=DPI)
+    """Write ``fig`` to ``path`` (atomically); then close it, or hand it to ``keep[file name]`` (the tests
+    read its data)."""
+    save_figure(fig, path, dpi=DPI)
     if keep is None:
         _pyplot().close(fig)
     else:
@@ -300,8 +302,8 @@ def draw(paths, out_dir, grid_trajectories=10, keep=None):
     """Every figure and table that the results files at ``paths`` support; returns the files written.
 
     ``keep``: a dict that receives each Figure under its file name, left open (for tests)."""
+    runs = [load_results(p) for p in paths]  # every file checked before anything is written
     os.makedirs(out_dir, exist_ok=True)
-    runs = [load_results(p) for p in paths]
     empty = [r.path for r in runs if not r.trials]
     if empty:
         raise ValueError(f"no finished trial in {', '.join(empty)}")
@@ -334,8 +336,7 @@ def draw(paths, out_dir, grid_trajectories=10, keep=None):
         written.append(ablation_figure(ablation, os.path.join(out_dir, "ablation.png"), keep))
         summary += ["## Personal best: re-estimated, kept or averaged", "", _ablation_table(ablation), ""]
     summary_path = os.path.join(out_dir, "summary.md")
-    with open(summary_path, "w", encoding="utf-8") as f:
-        f.write("\n".join(summary))
+    write_text(summary_path, "\n".join(summary))
     written.append(summary_path)
     return written
 
@@ -357,8 +358,8 @@ def main(argv=None):
         parser.error("--grid-trajectories must be >= 1")
     try:
         written = draw(args.results, args.out, args.grid_trajectories)
-    except (OSError, ValueError, KeyError) as exc:
-        parser.error(str(exc))
+    except (OSError, ValueError) as exc:  # a results file's fault names the file, the line and the field
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
     for path in written:
         print(path)
     with open(written[-1], encoding="utf-8") as f:

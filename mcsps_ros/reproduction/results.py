@@ -20,16 +20,24 @@ A results file is a text file of JSON objects, one per line:
 3. ``{"kind": "footer", ...}`` when the run ends: completed or interrupted,
    trials finished (and of those, kept from before a resume), wall time.
 
-Each line is appended with one ``write`` and flushed to disk, so the file is
-valid after every finished trial, including after Ctrl-C; a reader ignores a
-torn last line (a hard kill mid-write) and a missing footer.
+Each line is appended whole, with one ``os.write`` to a file opened with
+``O_APPEND``, then ``fsync``\ ed (:func:`mcsps_ros.files.append_line`), so the
+file is valid after every finished trial, including after Ctrl-C; a reader
+ignores a torn last line (only a hard kill mid-write leaves one: the file then
+does not end with a newline) and a missing footer.
+
+Reading checks every line: JSON, its ``kind``, every field the package uses
+(types, lengths, ranges, each trial index once). A fault is a
+:class:`ResultsFileError` of one line naming the file, the line and the field;
+``report`` and ``experiment --resume`` print it and exit 2.
 
 ``experiment --resume`` continues such a file: :func:`read_for_resume` checks
 the configuration against the header and keeps the trial lines, and
 :class:`ResultsWriter` rewrites the file from them (header with a ``resumed``
-list of times, the kept lines verbatim, no torn tail, no old footer) before
-appending the missing trials and a new footer (``trials_kept`` of
-``trials_finished``; ``wall_seconds`` of the last session).
+list of times, the kept lines verbatim, no torn tail, no old footer; written
+atomically, :mod:`mcsps_ros.files`) before appending the missing trials and a
+new footer (``trials_kept`` of ``trials_finished``; ``wall_seconds`` of the
+last session).
 """
 
 import json
@@ -39,6 +47,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from ..files import append_line, atomic_write, open_append
 
 FORMAT = "mcsps_ros.results"
 FORMAT_VERSION = 1
@@ -108,14 +118,10 @@ class ResultsWriter:
         self.kept = len(kept)
         # The whole new file (header, kept trials) goes to a temporary file and replaces the old one in
         # one rename: a crash leaves either the old file or the new one, never a mix.
-        tmp = self.path + ".tmp"
-        with open(tmp, "w", encoding="utf-8") as f:
+        with atomic_write(self.path, "w", newline="\n") as f:
             f.write(json.dumps(_clean(header)) + "\n")
             f.writelines(line + "\n" for line in kept.values())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
-        self._file = open(self.path, "a", encoding="utf-8")
+        self._fd = open_append(self.path)
 
     @property
     def trials(self):
@@ -123,9 +129,7 @@ class ResultsWriter:
         return len(self.indices)
 
     def _append(self, obj):
-        self._file.write(json.dumps(_clean(obj), separators=(",", ":")) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        append_line(self._fd, json.dumps(_clean(obj), separators=(",", ":")))
 
     def add_trial(self, trial):
         """Append one finished trial (a dict as made by ``experiment.run_trial``); False if its index is in already.
@@ -140,11 +144,14 @@ class ResultsWriter:
 
     def close(self, interrupted=False):
         """Append the footer and close the file."""
-        if self._file.closed:
+        if self._fd is None:
             return
-        self._append({"kind": "footer", "interrupted": bool(interrupted), "trials_finished": self.trials,
-                      "trials_kept": self.kept, "wall_seconds": time.time() - self.started})
-        self._file.close()
+        try:
+            self._append({"kind": "footer", "interrupted": bool(interrupted), "trials_finished": self.trials,
+                          "trials_kept": self.kept, "wall_seconds": time.time() - self.started})
+        finally:
+            fd, self._fd = self._fd, None
+            os.close(fd)
 
 
 @dataclass
@@ -210,38 +217,226 @@ class Results:
         return it, traj
 
 
+class ResultsFileError(ValueError):
+    """A results file that cannot be read; the message is one line naming the file, the line and the field."""
+
+
+# What the reader accepts; the names of the benchmarks (tested to be mcsps_ros.core.problems.PROBLEMS), so
+# reading a file needs no compiled kernel.
+BENCHMARKS = ("acrobot", "mountain_car", "pendulum")
+METHODS = ("swarm", "gradient")
+PERSONAL_BEST_MODES = ("reestimate", "keep", "average")
+KINDS = ("header", "trial", "footer")
+# Per-row lists of a trial: name -> what each entry is ("int": integer >= 0, "number": finite number or null).
+TRIAL_ROWS = {"iteration": "int", "estimate": "number", "metric": "number", "trajectories": "int",
+              "seconds": "number"}
+
+
+def _kind_of(value):
+    return "null" if value is None else {bool: "true/false", int: "integer", float: "number", str: "string",
+                                         list: "list", dict: "object"}.get(type(value), type(value).__name__)
+
+
+def _shown(value):
+    """A JSON value as an error message shows it: lists by their length, other values by kind and text."""
+    if isinstance(value, list):
+        return f"a list of {len(value)}"
+    if isinstance(value, dict):
+        return "an object"
+    text = json.dumps(value)
+    return f"{_kind_of(value)} {text if len(text) <= 40 else text[:37] + '...'}"
+
+
+class _Line:
+    """Typed reads of one line's fields; every fault a :class:`ResultsFileError` naming file, line and field."""
+
+    def __init__(self, path, line_number, obj, prefix=""):
+        self.path, self.line_number, self.obj, self.prefix = path, line_number, obj, prefix
+
+    def fault(self, text):
+        return ResultsFileError(f"{self.path}, line {self.line_number}: {text}")
+
+    def get(self, name, optional=False):
+        if name not in self.obj:
+            if optional:
+                return None
+            raise self.fault(f"field '{self.prefix}{name}' is missing")
+        return self.obj[name]
+
+    def wrong(self, name, want, value):
+        return self.fault(f"field '{self.prefix}{name}' must be {want}, got {_shown(value)}")
+
+    def integer(self, name, low=0, optional=False):
+        value = self.get(name, optional)
+        if value is None and optional:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise self.wrong(name, f"an integer >= {low}", value)
+        return value
+
+    def number(self, name, optional=False):
+        value = self.get(name, optional)
+        if value is None and optional:
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise self.wrong(name, "a finite number", value)
+        return value
+
+    def boolean(self, name, optional=False):
+        value = self.get(name, optional)
+        if not (isinstance(value, bool) or (optional and value is None)):
+            raise self.wrong(name, "true or false", value)
+        return value
+
+    def choice(self, name, choices):
+        value = self.get(name)
+        if value not in choices:
+            raise self.wrong(name, "one of " + ", ".join(choices), value)
+        return value
+
+    def object(self, name, optional=False):
+        value = self.get(name, optional)
+        if value is None and optional:
+            return None
+        if not isinstance(value, dict):
+            raise self.wrong(name, "an object", value)
+        return _Line(self.path, self.line_number, value, f"{self.prefix}{name}.")
+
+    def vector(self, name, entries, length=None):
+        """A list of ``entries``: "int" (integers >= 0), "number" (finite numbers or null), "finite"."""
+        value = self.get(name)
+        if not isinstance(value, list) or not value or (length is not None and len(value) != length):
+            raise self.wrong(name, f"a list of {length} entries" if length is not None else "a non-empty list",
+                             value)
+        for k, v in enumerate(value):
+            if entries == "int":
+                ok = isinstance(v, int) and not isinstance(v, bool) and v >= 0
+            else:
+                ok = (v is None and entries == "number") or (
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
+            if not ok:
+                want = {"int": "an integer >= 0", "number": "a finite number or null", "finite": "a finite number"}
+                raise self.fault(f"field '{self.prefix}{name}[{k}]' must be {want[entries]}, got {_shown(v)}")
+        return value
+
+
+def _check_header(line):
+    line.choice("format", (FORMAT,))
+    config = line.object("config")
+    config.choice("benchmark", BENCHMARKS)
+    method = config.choice("method", METHODS)
+    config.integer("trials", 1)
+    config.integer("iterations", 0)
+    config.integer("trajectories", 1)
+    config.integer("retest", 1)
+    config.object("problem")
+    if method == "swarm":
+        swarm = config.object("swarm")
+        swarm.integer("size", 1)
+        swarm.choice("personal_best", PERSONAL_BEST_MODES)
+    else:
+        gradient = config.object("gradient")
+        gradient.number("learning_rate")
+        gradient.number("discount")
+
+
+def _check_trial(line, trials):
+    index = line.integer("trial")
+    if index >= trials:
+        raise line.fault(f"field 'trial' = {index} is outside 0 .. {trials - 1} (the header's config.trials)")
+    line.vector("seed", "int")
+    rows = len(line.vector("iteration", "int"))
+    for name, entries in TRIAL_ROWS.items():
+        line.vector(name, entries, length=rows)
+    iterations = line.obj["iteration"]
+    if any(b <= a for a, b in zip(iterations, iterations[1:])):
+        raise line.fault("field 'iteration' must increase row by row, got " + _shown(iterations))
+    n = len(line.vector("initial_best", "finite"))
+    line.vector("final_best", "finite", length=n)
+    line.number("wall_seconds")
+    line.boolean("stopped_early", optional=True)
+    selection = line.object("final_selection", optional=True)
+    if selection is not None:
+        selection.number("metric")
+        selection.vector("position", "finite", length=n)
+        selection.integer("trajectories_used")
+    return index
+
+
+def _check_footer(line):
+    line.boolean("interrupted")
+    line.integer("trials_finished")
+    line.integer("trials_kept", optional=True)
+    line.number("wall_seconds")
+
+
 def _parse(path):
-    """``(path, header, trials, footer, torn)`` of a results file; trials map index -> (line, object)."""
+    """``(path, header, trials, footer, torn)`` of a results file; trials map index -> (line, object).
+
+    :class:`ResultsFileError` (one line: the file, the line number and the field) for anything but a
+    whole results file, whose last line alone may be torn by a hard kill (it then lacks its newline).
+    """
     path = os.fspath(path)
     if os.path.isdir(path):
         path = os.path.join(path, FILENAME)
-    with open(path, encoding="utf-8") as f:
-        lines = f.read().split("\n")
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as exc:
+        raise ResultsFileError(f"cannot read results file {path}: {exc.strerror}") from None
+    lines = data.split(b"\n")
     last = max((n for n, line in enumerate(lines) if line.strip()), default=-1)
-    header, trials, footer, torn = None, {}, None, 0
-    for number, line in enumerate(lines):
-        if not line.strip():
+    torn_possible = not data.endswith(b"\n")  # every line is written with its newline in one write
+    header, trials, first_seen, footer, torn = None, {}, {}, None, 0
+    for number, raw in enumerate(lines):
+        if not raw.strip():
             continue
+        where = _Line(path, number + 1, None)
         try:
-            obj = json.loads(line)
-        except json.JSONDecodeError:
-            if number == last:  # only the last line may be torn by a hard kill
-                torn += 1
+            text = raw.decode("utf-8")
+            obj = json.loads(text, parse_constant=_refuse_constant)
+        except (UnicodeDecodeError, ValueError) as exc:
+            if number == last and torn_possible and header is not None:
+                torn += 1  # cut short by a hard kill mid-write: the trial it held runs again on resume
                 continue
-            raise ValueError(f"{path}: line {number + 1} is not JSON") from None
-        kind = obj.get("kind")
-        if kind == "header":
+            what = "not UTF-8 text" if isinstance(exc, UnicodeDecodeError) else "not JSON"
+            if isinstance(exc, ValueError) and str(exc).endswith("is not a finite number"):
+                what = f"not strict JSON ({exc})"
+            raise where.fault(f"{what}" + ("" if number else " (not an mcsps_ros results file?)")) from None
+        if not isinstance(obj, dict):
+            raise where.fault(f"must be a JSON object, got {_shown(obj)}")
+        line = _Line(path, number + 1, obj)
+        if header is None:
+            if obj.get("kind") != "header" or obj.get("format") != FORMAT:
+                raise ResultsFileError(f"{path}: not an mcsps_ros results file (line {number + 1} is not a "
+                                       f"{FORMAT} header)")
+            if obj.get("format_version") != FORMAT_VERSION:
+                raise ResultsFileError(f"{path}: results format version {obj.get('format_version')} is not "
+                                       f"supported (this package reads version {FORMAT_VERSION})")
+            _check_header(line)
             header = obj
-        elif kind == "trial":
-            trials[obj["trial"]] = (line, obj)
-        elif kind == "footer":
-            footer = obj
-    if header is None or header.get("format") != FORMAT:
-        raise ValueError(f"{path}: not an mcsps_ros results file (no {FORMAT} header)")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: results format version {header.get('format_version')} is not supported "
-                         f"(this package reads version {FORMAT_VERSION})")
-    return path, header, trials, footer, torn
+            continue
+        kind = line.choice("kind", KINDS)
+        if footer is not None:
+            raise line.fault(f"a {kind} line after the footer (line {footer[0]})")
+        if kind == "header":
+            raise line.fault("a second header")
+        if kind == "trial":
+            index = _check_trial(line, header["config"]["trials"])
+            if index in trials:
+                raise line.fault(f"field 'trial' = {index} again (first on line {first_seen[index]})")
+            trials[index] = (text, obj)
+            first_seen[index] = number + 1
+        else:
+            _check_footer(line)
+            footer = (number + 1, obj)
+    if header is None:
+        raise ResultsFileError(f"{path}: not an mcsps_ros results file (empty: no {FORMAT} header)")
+    return path, header, trials, None if footer is None else footer[1], torn
+
+
+def _refuse_constant(name):
+    raise ValueError(f"{name} is not a finite number")
 
 
 def load_results(path):
