@@ -15,6 +15,9 @@ from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
 PACKAGE = "mcsps_ros"
+# The benchmarks of mcsps_ros.core.problems.PROBLEMS, written out: importing the package would load numpy
+# and numba into the launch process. A value outside them stops the launch before any node starts.
+BENCHMARKS = ["pendulum", "mountain_car", "acrobot"]
 
 
 def generate_launch_description():
@@ -27,12 +30,12 @@ def generate_launch_description():
                     parameters=params + ([extra] if extra else []))
 
     return LaunchDescription([
-        DeclareLaunchArgument("benchmark", default_value="pendulum",
-                              description="pendulum, mountain_car or acrobot"),
+        DeclareLaunchArgument("benchmark", default_value="pendulum", choices=BENCHMARKS,
+                              description="the benchmark to train on"),
         DeclareLaunchArgument("namespace", default_value="/mcsps", description="namespace of all four nodes"),
         DeclareLaunchArgument("params_file", description="ROS 2 params file for every node",
-                              default_value=PathJoinSubstitution([FindPackageShare(PACKAGE), "config",
-                                                                  [benchmark, ".yaml"]])),
+                              default_value=[PathJoinSubstitution([FindPackageShare(PACKAGE), "config", benchmark]),
+                                             ".yaml"]),
         node("simulator", {"mode": "realtime"}),
         node("controller"),
         Node(package=PACKAGE, executable="monitor", namespace=namespace, output="screen"),

@@ -1,13 +1,17 @@
-"""The launch files: what they declare, the commands they build (those the README documents), and those commands
-run for real.
+"""The launch files: what they declare, the commands they build (those docs/launch.md documents), and those
+commands run for real.
 
 `launch` and `launch_ros` are not on PyPI, so the files are loaded against the stand-in in
-tests/launch_standin/ (the few names they use, resolving substitutions and building commands as launch_ros
-does). What this cannot show, the README says: that the real launch_ros accepts the files.
+tests/launch_standin/: the names the files use, with the real packages' checks (a nested list in a
+substitution list is refused with Jazzy's TypeError, launch arguments are set and checked as launch does) and
+command building (launch_ros' argv and params files). docs/launch.md says what was run against the real
+packages; its --show-args blocks are what the real `ros2 launch` printed, and the stand-in must print them
+byte for byte.
 """
 
 import os
 import re
+import textwrap
 import signal
 import subprocess
 import sys
@@ -17,6 +21,8 @@ from pathlib import Path
 import pytest
 
 from ros_helpers import output, unique_namespace
+
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
 
 sys.path.insert(0, str(Path(__file__).parent / "launch_standin"))
 import standin  # noqa: E402
@@ -28,12 +34,20 @@ FILES = ("train.launch.py", "train_ros.launch.py", "replay.launch.py")
 TIMEOUT = 120.0
 
 
+DOC = REPO / "docs" / "launch.md"
+
+
+def documented_block(kind, launch_file):
+    """The text block docs/launch.md has under ``<!-- KIND: FILE -->``."""
+    match = re.search(rf"<!-- {kind}: {re.escape(launch_file)} -->\s*```text\n(.*?)```", DOC.read_text(), re.S)
+    assert match, f"docs/launch.md has no {kind} block for {launch_file}"
+    return match.group(1)
+
+
 def documented_commands(launch_file):
-    """The command lines the README lists under ``<!-- launch: FILE -->``, with ``$SHARE`` expanded."""
-    text = (REPO / "README.md").read_text()
-    match = re.search(rf"<!-- launch: {re.escape(launch_file)} -->\s*```text\n(.*?)```", text, re.S)
-    assert match, f"README.md documents no commands for {launch_file}"
-    return [line.replace("$SHARE", str(REPO)).split() for line in match.group(1).strip().splitlines()]
+    """The command lines docs/launch.md lists under ``<!-- launch: FILE -->``, with ``$SHARE`` expanded."""
+    return [line.replace("$SHARE", str(REPO)).split()
+            for line in documented_block("launch", launch_file).strip().splitlines()]
 
 
 def built_commands(launch_file, params_dir=None, **arguments):
@@ -43,9 +57,90 @@ def built_commands(launch_file, params_dir=None, **arguments):
 
 
 @pytest.mark.parametrize("launch_file", FILES)
-def test_launch_files_build_the_commands_the_readme_documents(launch_file):
+def test_launch_files_build_the_commands_the_docs_document(launch_file):
     commands, _ = built_commands(launch_file)
     assert commands == documented_commands(launch_file)
+
+
+@pytest.mark.parametrize("launch_file", FILES)
+def test_show_args_is_what_the_real_ros2_launch_printed(launch_file):
+    """docs/launch.md holds the real ``ros2 launch mcsps_ros FILE --show-args`` output: the stand-in's
+    descriptions of every default (PathJoin, FindPackageShare, LaunchConfig, choices) match it byte for byte."""
+    assert standin.show_args(standin.load(LAUNCH / launch_file)) == documented_block("show-args", launch_file)
+
+
+# The constructs the launch files had before they were checked against Jazzy: a list nested in a
+# PathJoinSubstitution's parts. Jazzy refuses both before any node starts.
+OLD_CONSTRUCTS = {
+    "params_file": '''PathJoinSubstitution([FindPackageShare("mcsps_ros"), "config", [benchmark, ".yaml"]])''',
+    "bag": '''PathJoinSubstitution([FindPackageShare("mcsps_ros"), "bags", ["example_", benchmark, ".mcap"]])''',
+}
+LAUNCH_FILE_TEMPLATE = textwrap.dedent('''\
+    from launch import LaunchDescription
+    from launch.actions import DeclareLaunchArgument
+    from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+    from launch_ros.actions import Node
+    from launch_ros.substitutions import FindPackageShare
+
+
+    def generate_launch_description():
+        benchmark = LaunchConfiguration("benchmark")
+        return LaunchDescription([
+            DeclareLaunchArgument("benchmark", default_value="pendulum"),
+            DeclareLaunchArgument("{name}", default_value={default}),
+            Node(package="mcsps_ros", executable="replay", arguments=[LaunchConfiguration("{name}")]),
+        ])
+    ''')
+NESTED_LIST_ERROR = ("Failed to normalize given item of type '<class 'list'>', when only 'str' or "
+                     "'launch.Substitution' were expected.")
+
+
+@pytest.mark.parametrize("name", sorted(OLD_CONSTRUCTS))
+def test_the_stand_in_refuses_the_old_nested_lists_as_jazzy_does(tmp_path, name):
+    old = tmp_path / f"old_{name}.launch.py"
+    old.write_text(LAUNCH_FILE_TEMPLATE.format(name=name, default=OLD_CONSTRUCTS[name]))
+    with pytest.raises(TypeError) as refused:
+        standin.load(old)
+    assert str(refused.value) == NESTED_LIST_ERROR
+    # The same file with the flat form the launch files use now loads and resolves.
+    flat = {"params_file": '''[PathJoinSubstitution([FindPackageShare("mcsps_ros"), "config", benchmark]), ".yaml"]''',
+            "bag": '''[PathJoinSubstitution([FindPackageShare("mcsps_ros"), "bags", "example_"]), benchmark, ".mcap"]'''}
+    new = tmp_path / f"new_{name}.launch.py"
+    new.write_text(LAUNCH_FILE_TEMPLATE.format(name=name, default=flat[name]))
+    description = standin.load(new)
+    context = standin.Context(description, {"benchmark": "acrobot"}, {"mcsps_ros": "/share"})
+    [node] = standin.nodes(description)
+    expected = {"params_file": "/share/config/acrobot.yaml", "bag": "/share/bags/example_acrobot.mcap"}[name]
+    assert standin.command(node, context) == ["replay", expected, "--ros-args"]
+
+
+def test_every_other_substitution_list_is_checked_as_jazzy_checks_it():
+    from launch.actions import DeclareLaunchArgument, EmitEvent
+    from launch.substitutions import LaunchConfiguration
+    from launch_ros.actions import Node
+
+    for build in (lambda: DeclareLaunchArgument("x", default_value=["a", ["b"]]),
+                  lambda: Node(executable="replay", arguments=[["a", ["b"]]]),
+                  lambda: Node(executable="replay", namespace=["/a", ["b"]]),
+                  lambda: Node(executable="replay", parameters=[["a", ["b"]]]),
+                  lambda: LaunchConfiguration(["a", ["b"]])):
+        with pytest.raises(TypeError, match=re.escape(NESTED_LIST_ERROR)):
+            build()
+    with pytest.raises(TypeError, match="'Node' expected 'parameters' to be one of"):
+        Node(executable="replay", parameters="file.yaml")
+    with pytest.raises(RuntimeError, match="EmitEvent\\(\\) expected an event instance"):
+        EmitEvent(event="shutdown")
+
+
+def test_the_benchmark_choices_are_the_packages_benchmarks():
+    from launch.actions import DeclareLaunchArgument
+
+    from mcsps_ros.core.problems import PROBLEMS
+
+    for launch_file in FILES:
+        [benchmark] = [e for e in standin.load(LAUNCH / launch_file).entities
+                       if isinstance(e, DeclareLaunchArgument) and e.name == "benchmark"]
+        assert sorted(benchmark.choices) == sorted(PROBLEMS), launch_file
 
 
 def test_launch_arguments_reach_every_node():
@@ -56,12 +151,23 @@ def test_launch_arguments_reach_every_node():
         assert c[c.index("--params-file") + 1] == str(REPO / "config" / "acrobot.yaml")
         assert "benchmark:=acrobot" in c and "cpu:=1" in c
     # The launch ends with the optimizer.
-    from launch.actions import RegisterEventHandler
+    from launch.actions import EmitEvent, RegisterEventHandler
+    from launch.events import Shutdown
 
     [handler] = [e.event_handler for e in description.entities if isinstance(e, RegisterEventHandler)]
-    assert handler.target_action.executable == "optimizer"
-    with pytest.raises(KeyError, match="undeclared"):
-        built_commands("train.launch.py", bench="pendulum")
+    assert [s.text for s in handler.target_action.executable] == ["optimizer"]
+    [emit] = handler.on_exit
+    assert isinstance(emit, EmitEvent) and isinstance(emit.event, Shutdown)
+
+
+def test_launch_arguments_are_checked_as_ros2_launch_checks_them():
+    # A benchmark outside the choices: the real launch's error, before any node starts.
+    with pytest.raises(RuntimeError) as refused:
+        built_commands("train.launch.py", benchmark="pendlum")
+    assert str(refused.value) == ('Argument "benchmark" provided value "pendlum" is not valid. Valid options are: '
+                                  "['pendulum', 'mountain_car', 'acrobot']")
+    # An undeclared argument is accepted and changes nothing, as in the real launch (docs/launch.md warns).
+    assert built_commands("train.launch.py", bench="acrobot")[0] == built_commands("train.launch.py")[0]
 
 
 def executable(argv):
@@ -136,6 +242,7 @@ def test_the_launched_replay_plays_the_installed_example(tmp_path):
     [command], _ = built_commands("replay.launch.py", params_dir=str(tmp_path), benchmark="mountain_car",
                                   speed=1000.0, namespace=unique_namespace())
     assert command[1] == str(REPO / "bags" / "example_mountain_car.mcap")
-    proc = start(command + ["--wait-for-subscribers", "0"], str(tmp_path))
+    ros_args = command.index("--ros-args")   # nobody listens here: no wait
+    proc = start(command[:ros_args] + ["--wait-for-subscribers", "0"] + command[ros_args:], str(tmp_path))
     assert proc.wait(timeout=TIMEOUT) == 0, output(proc)
     assert "replaying" in output(proc)[1]

@@ -386,12 +386,14 @@ def test_the_plot_shows_the_acrobots_angles_without_wrap_jumps(tmp_path):
 
 
 # -- listeners started before and during the wait get every message ----------------------------------------
-# A subscriber as ``ros2 topic echo TOPIC TYPE`` makes one when no publisher exists yet: its default profile,
-# sensor_data (best effort, volatile, keep last 5). It prints one JSON line per state.
+# A subscriber as ``ros2 topic echo TOPIC TYPE`` makes one: with "sensor_data" its default profile when no
+# publisher exists yet (best effort, volatile, keep last 5), with "reliable" the profile of the echo command
+# docs/launch.md gives for a whole stream (--qos-reliability reliable --qos-history keep_all). It prints one
+# JSON line per state.
 ECHO_LIKE = r"""
 import json, signal, sys
 import rclpy
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 
@@ -400,7 +402,9 @@ node = rclpy.create_node("echo_like")
 stop = []
 signal.signal(signal.SIGINT, lambda *_: stop.append(1))
 node.create_subscription(JointState, sys.argv[1], lambda m: print(json.dumps(list(m.position) + list(m.velocity)),
-                                                                   flush=True), qos_profile_sensor_data)
+                                                                   flush=True),
+                         qos_profile_sensor_data if sys.argv[2] == "sensor_data" else
+                         QoSProfile(depth=1, history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE))
 print("subscribed", file=sys.stderr, flush=True)
 while not stop:
     rclpy.spin_once(node, timeout_sec=0.05)
@@ -419,9 +423,12 @@ def wait_for_line(stream, text, seen, proc):
 
 
 def test_subscribers_started_before_and_while_replay_waits_get_every_state(tmp_path, short_recording):
-    """``--subscribers 2``: one subscriber up before replay starts, one started only once replay says it is
-    waiting (discovered seconds late, as a slow start or a lost discovery announcement makes it); replay
-    publishes nothing until both have matched, so both get every recorded state, in order, bit for bit."""
+    """``--subscribers 2``: one subscriber with echo's default QoS up before replay starts, one with the
+    whole-stream echo QoS started only once replay says it is waiting (discovered seconds late, as a slow start
+    or a lost discovery announcement makes it); replay publishes nothing until both have matched, so both get
+    every recorded state, in order, bit for bit. (A best-effort subscriber that appears during the wait can
+    still lose a message sent before its own side of the match completes: no retransmission, which is why
+    the docs give the reliable echo for a whole stream.)"""
     path, recording = short_recording
     namespace = f"/replay_{uuid.uuid4().hex[:8]}"
     script = tmp_path / "echo_like.py"
@@ -432,7 +439,8 @@ def test_subscribers_started_before_and_while_replay_waits_get_every_state(tmp_p
     outputs = [tmp_path / f"echo{i}.jsonl" for i in range(2)]
 
     def start_echo(i):
-        proc = subprocess.Popen([sys.executable, str(script), f"{namespace}/state"], stdout=open(outputs[i], "w"),
+        qos = ("sensor_data", "reliable")[i]
+        proc = subprocess.Popen([sys.executable, str(script), f"{namespace}/state", qos], stdout=open(outputs[i], "w"),
                                 stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
         echoes.append(proc)
         wait_for_line(proc.stderr, "subscribed", seen, proc)

@@ -158,7 +158,9 @@ def remap(topic, recorded_namespace, namespace):
 # that was running before replay is normally matched well within this, even on a loaded machine, but one lost
 # announcement costs a whole period.
 DEFAULT_WAIT_S = 5.0
-SETTLE_S = 0.3       # the subscription counts must hold this long: a listener's topics match one at a time
+# The subscription counts must hold this long: a listener's topics match one at a time, and the listener's own
+# side of a match can complete later than ours (a best-effort reader drops what comes before).
+SETTLE_S = 1.0
 SETTLE_CAP_S = 2.0   # ... but a subscription the graph shows that never matches (other type, QoS) waits no longer
 
 
