@@ -15,6 +15,7 @@ and how to install it, and exits 2.
 """
 
 import faulthandler
+import gc
 import importlib
 import signal
 import sys
@@ -46,51 +47,55 @@ def ros_problem(exc, importing_rclpy=False):
     return None
 
 
-def _stopped_early(prog):
-    """The exit status for a signal that came before ``main`` ran (nothing started, nothing written)."""
-    print(f"{prog}: {stopping.signal_name(stopping.received())} while starting: stopping", file=sys.stderr)
-    return INTERRUPTED.get(prog, 0)
-
-
 def _run(prog, module, ros=False, raising=False):
     stopping.install(prog)  # first: from here on SIGINT / SIGTERM are only recorded
     # The site hook (share/site/00-mcsps_ros-signals.pth) blocked them from the interpreter's start: one that
     # came since is delivered now, to the handler above.
     signal.pthread_sigmask(signal.SIG_UNBLOCK, stopping.SIGNALS)
-    if stopping.received() is not None:
-        return _stopped_early(prog)
-    if ros:
-        try:
-            importlib.import_module("rclpy")
-        except ImportError as exc:
-            print(f"{prog}: {ros_problem(exc, importing_rclpy=True)}: {INSTALL_ROS}", file=sys.stderr)
-            return EXIT_NO_ROS
+    # Importing writes nothing of ours (Python's own .pyc writes are atomic): a signal while numpy, numba and
+    # rclpy load ends the process at once, with the status the executable documents for a stop.
     try:
-        main = importlib.import_module(module).main
+        with stopping.prompt_exit("starting", INTERRUPTED.get(prog, 0)):
+            if ros:
+                try:
+                    importlib.import_module("rclpy")
+                except ImportError as exc:
+                    print(f"{prog}: {ros_problem(exc, importing_rclpy=True)}: {INSTALL_ROS}", file=sys.stderr)
+                    return EXIT_NO_ROS
+            main = importlib.import_module(module).main
     except ImportError as exc:
         problem = ros_problem(exc) if ros else None
         if problem is None:
             raise
         print(f"{prog}: {problem}: {INSTALL_ROS}", file=sys.stderr)
         return EXIT_NO_ROS
-    if stopping.received() is not None:  # during the imports
-        return _stopped_early(prog)
     if not raising:
         status = main()
-        if ros:
-            # The nodes' clean-up bound (mcsps_ros.nodes.common) once more, for the interpreter's exit: the
-            # middleware's own teardown at exit must not hang either.
-            limit = getattr(sys.modules.get("mcsps_ros.nodes.common"), "SHUTDOWN_LIMIT", None)
-            if limit is not None:
-                faulthandler.dump_traceback_later(limit, exit=True)
-        return status
-    try:
-        with stopping.raising():
-            return main()
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted by {stopping.signal_name(stopping.received() or signal.SIGINT)}",
-              file=sys.stderr)
-        return INTERRUPTED[prog]
+    else:
+        try:
+            with stopping.raising():
+                status = main()
+        except KeyboardInterrupt:
+            print(f"{prog}: interrupted by {stopping.signal_name(stopping.received() or signal.SIGINT)}",
+                  file=sys.stderr)
+            status = INTERRUPTED[prog]
+    _before_exit(ros)
+    return status
+
+
+def _before_exit(ros):
+    """Ready the process for the interpreter's exit, which follows ``main``."""
+    # The interpreter's last garbage collections go through every object numba, scipy and rclpy made (well over
+    # a second of a stop on a loaded machine, seen as gc_collect_main in the exiting process): the process ends
+    # now, so nothing left is worth a collection. Files are closed explicitly before this; atexit handlers,
+    # stdio flushing and reference-count deallocation all still run.
+    gc.freeze()
+    if ros:
+        # The nodes' clean-up bound (mcsps_ros.nodes.common) once more, for the interpreter's exit: the
+        # middleware's own teardown at exit must not hang either.
+        limit = getattr(sys.modules.get("mcsps_ros.nodes.common"), "SHUTDOWN_LIMIT", None)
+        if limit is not None:
+            faulthandler.dump_traceback_later(limit, exit=True)
 
 
 def optimizer():

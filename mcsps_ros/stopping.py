@@ -64,10 +64,10 @@ def signal_name(signum):
     return signal.Signals(signum).name
 
 
-def _exit_now(line):
+def _exit_now(line, status=EXIT_FORCED):
     if _deferred[0]:
         if not _pending:
-            _pending.append(line)
+            _pending.append((line, status))
         return
     for stream in (sys.stdout, sys.stderr):  # what the program printed before: best effort
         try:
@@ -77,7 +77,7 @@ def _exit_now(line):
     try:
         os.write(2, (line + "\n").encode())
     finally:
-        os._exit(EXIT_FORCED)
+        os._exit(status)
 
 
 def record(signum, frame=None):
@@ -87,7 +87,8 @@ def record(signum, frame=None):
     _received.append(signum)  # nothing else unless the exit is forced: this may run inside any callback or write
     _arrivals.append(now)
     if _prompt:
-        _exit_now(f"{_prog[0]}: {signal_name(signum)} while {_prompt[-1]}: exiting")
+        what, status = _prompt[-1]
+        _exit_now(f"{_prog[0]}: {signal_name(signum)} while {what}: exiting", status)
     elif len(_received) >= 2 and now - _arrivals[0] >= SAME_REQUEST_SECONDS:
         force_exit(signum)
     elif _raising[0] and len(_received) == 1:
@@ -147,17 +148,19 @@ def check():
 
 
 @contextlib.contextmanager
-def prompt_exit(what: str):
-    """While inside, the first signal prints ``<prog>: <SIGNAL> while <what>: exiting`` and exits 130 at once.
+def prompt_exit(what: str, status: int = EXIT_FORCED):
+    """While inside, the first signal prints ``<prog>: <SIGNAL> while <what>: exiting`` and exits at once.
 
-    For work that writes nothing and polls nothing (compiling the kernels):
-    stopping there loses nothing, and waiting for it to end could take a
-    minute. A signal recorded before the block is entered exits at its start.
+    For work that writes nothing and polls nothing (compiling the kernels,
+    importing the modules): stopping there loses nothing, and waiting for it
+    to end could take a minute. ``status``: the exit status (130; the console
+    scripts give a node that only serves its documented 0 while it imports).
+    A signal recorded before the block is entered exits at its start.
     Without :func:`install` in place it changes nothing (Python's defaults apply).
     """
     if _received and installed():
-        _exit_now(f"{_prog[0]}: {signal_name(_received[0])} while {what}: exiting")
-    _prompt.append(what)
+        _exit_now(f"{_prog[0]}: {signal_name(_received[0])} while {what}: exiting", status)
+    _prompt.append((what, status))
     try:
         yield
     finally:
@@ -196,7 +199,7 @@ def deferred_exit():
     finally:
         _deferred[0] -= 1
         if not _deferred[0] and _pending:
-            _exit_now(_pending[0])
+            _exit_now(*_pending[0])
 
 
 __all__ = ["SIGNALS", "EXIT_FORCED", "SAME_REQUEST_SECONDS", "Stopped", "signal_name", "installed", "install",

@@ -8,6 +8,7 @@ choose *when* the signal goes; every wait is for an event (signal handlers in
 place, a log line, a process exit), with a generous deadline.
 """
 
+import json
 import os
 import random
 import re
@@ -15,6 +16,7 @@ import signal
 import subprocess
 import sys
 import time
+import zlib
 
 import pytest
 
@@ -23,6 +25,8 @@ from sensor_msgs.msg import JointState
 from mcsps_ros import topics
 from mcsps_ros.recording.bag import read_recording
 from ros_helpers import Probe, node_command, through_clean_up_bound, unique_namespace
+
+pytestmark = pytest.mark.ros  # every test here starts node processes
 
 DEADLINE = 60.0  # for any single event; only reached if something hangs
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -113,8 +117,24 @@ def assert_whole_or_absent(path):
     return len(recording.episodes)  # the last may be cut short, and so may one the ros evaluator restarted
 
 
+def seeded(request):
+    """A ``random.Random`` for the test ``request`` runs, seeded from the test's id or from ``MCSPS_TEST_SEED``;
+    the seed is printed with a failure (a report section) and kept as ``rng.seed_used``."""
+    given = os.environ.get("MCSPS_TEST_SEED")
+    seed = int(given) if given else zlib.crc32(request.node.nodeid.encode())
+    request.node.add_report_section("call", "random seed", f"signal instants drawn from random.Random({seed}) "
+                                                           f"(rerun with MCSPS_TEST_SEED={seed})")
+    rng = random.Random(seed)
+    rng.seed_used = seed
+    return rng
+
+
+# A node's stop line: logged by the node, or printed by mcsps_ros.entry for a signal during the imports.
+STOPPED = " while (starting|running): stopping| while starting: exiting"
+
+
 def sig_line(sig, what):
-    return rf"{signal.Signals(sig).name}{what}"
+    return rf"{signal.Signals(sig).name}({what})"
 
 
 NODE_CASES = {
@@ -126,9 +146,9 @@ NODE_CASES = {
 
 
 @pytest.mark.parametrize("case", list(NODE_CASES))
-def test_a_node_stops_cleanly_at_any_moment(tmp_path, case):
+def test_a_node_stops_cleanly_at_any_moment(request, tmp_path, case):
     name, args, window = NODE_CASES[case]
-    rng = random.Random()
+    rng = seeded(request)
     for round_ in range(4):
         sig = rng.choice(SIGNALS)
         path = tmp_path / f"live_{round_}.mcap"
@@ -138,7 +158,7 @@ def test_a_node_stops_cleanly_at_any_moment(tmp_path, case):
             wait_for(lambda: handlers_installed(proc), "signal handlers", [proc])
             time.sleep(rng.uniform(0.0, window))  # when to signal: anywhere from start-up to serving
             proc.send_signal(sig)
-            assert_clean(proc, 0, sig_line(sig, " while (starting|running): stopping"))
+            assert_clean(proc, 0, sig_line(sig, STOPPED))
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -146,9 +166,9 @@ def test_a_node_stops_cleanly_at_any_moment(tmp_path, case):
             assert_whole_or_absent(path)
 
 
-def test_every_step_published_before_the_signal_is_in_the_live_recording(ros, tmp_path):
+def test_every_step_published_before_the_signal_is_in_the_live_recording(request, ros, tmp_path):
     """A state at step s goes out after step s - 1 is written: whatever a subscriber saw is in the file."""
-    rng = random.Random()
+    rng = seeded(request)
     ns = unique_namespace()
     path = tmp_path / "live.mcap"
     sig = rng.choice(SIGNALS)
@@ -185,8 +205,8 @@ def test_every_step_published_before_the_signal_is_in_the_live_recording(ros, tm
     assert checked >= 4, seen
 
 
-def test_optimizer_stops_cleanly_during_the_iterations(tmp_path):
-    rng = random.Random()
+def test_optimizer_stops_cleanly_during_the_iterations(request, tmp_path):
+    rng = seeded(request)
     for _ in range(3):
         sig = rng.choice(SIGNALS)
         proc = start("optimizer", str(tmp_path), "-p", "iterations:=100000", "-p", "bag_path:=none",
@@ -203,9 +223,9 @@ def test_optimizer_stops_cleanly_during_the_iterations(tmp_path):
         assert "wrote" not in out
 
 
-def test_optimizer_interrupted_in_its_final_mcap_write_leaves_no_file(tmp_path):
+def test_optimizer_interrupted_in_its_final_mcap_write_leaves_no_file(request, tmp_path):
     # Mountain-car episodes of a barely trained policy last 1500 steps: the write takes seconds.
-    rng = random.Random()
+    rng = seeded(request)
     for round_ in range(3):
         sig = rng.choice(SIGNALS)
         path = tmp_path / f"best_{round_}.mcap"
@@ -224,9 +244,9 @@ def test_optimizer_interrupted_in_its_final_mcap_write_leaves_no_file(tmp_path):
         assert not path.exists() and not os.path.exists(f"{path}.part")
 
 
-def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(tmp_path):
+def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(request, tmp_path):
     """As ``ros2 launch`` on Ctrl-C: one SIGINT to every process of the group at once (last round: SIGTERM)."""
-    rng = random.Random()
+    rng = seeded(request)
     for round_, sig in enumerate((signal.SIGINT, signal.SIGINT, signal.SIGTERM)):
         ns = unique_namespace()
         live = tmp_path / f"live_{round_}.mcap"
@@ -249,9 +269,9 @@ def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(tmp_pat
                 wait_for(lambda: re.search(r"iteration +\d", text(opt)), "training", procs)
             time.sleep(rng.uniform(0.0, 1.0))
             os.killpg(sim.pid, sig)
-            sim_out = assert_clean(sim, 0, sig_line(sig, " while (starting|running): stopping"))
-            assert_clean(ctl, 0, sig_line(sig, " while (starting|running): stopping"))
-            assert_clean(opt, 130, sig_line(sig, r"( while starting: stopping|: interrupted at iteration \d+ of 100000"
+            sim_out = assert_clean(sim, 0, sig_line(sig, STOPPED))
+            assert_clean(ctl, 0, sig_line(sig, STOPPED))
+            assert_clean(opt, 130, sig_line(sig, r"( while starting: (stopping|exiting)|: interrupted at iteration \d+ of 100000"
                                                  r"| while waiting for the simulator)"))
         finally:
             for p in procs:
@@ -309,7 +329,7 @@ def test_a_stop_that_hangs_in_clean_up_ends_with_the_stacks(tmp_path):
     # with every thread's stack on stderr, instead of waiting for a SIGKILL.
     code, output, err = stopped_node(tmp_path, "stuck")
     assert code == 1, output
-    assert "SIGINT while running: stopping" in output
+    assert re.search("SIGINT while (starting|running): stopping", output), output
     assert "destroy_node" in output and "wait" in output  # where it was stuck
     assert through_clean_up_bound(code, err)  # what ros_helpers.stop counts as a clean stop
 
@@ -320,3 +340,159 @@ def test_an_error_in_close_is_not_taken_for_the_clean_up_bound(tmp_path):
     assert code == 1, output
     assert "RuntimeError: a bug in close()" in err
     assert not through_clean_up_bound(code, err)
+
+
+# --- a signal at any instant of an executable's life, from its first instruction --------------------------------
+
+def console_script(name):
+    """The installed console script ``name`` (what a user runs), beside this interpreter."""
+    path = os.path.join(os.path.dirname(sys.executable), name)
+    assert os.path.exists(path), f"{path}: the package's console scripts are not installed (pip install -e .)"
+    return path
+
+
+INT_BIT, TERM_BIT = 1 << (signal.SIGINT - 1), 1 << (signal.SIGTERM - 1)
+
+
+def startup_stage(pid):
+    """Where process ``pid`` is with its signals: ``"python"`` before the site hook (the interpreter's own
+    start: no handler, or Python's SIGINT handler), ``"held"`` (blocked by the hook until mcsps_ros.entry),
+    ``"ours"`` (mcsps_ros.stopping's handler), ``None`` if it has exited."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            fields = dict(line.rstrip("\n").split(":\t", 1) for line in f if ":\t" in line)
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    if int(fields["SigCgt"], 16) & TERM_BIT:  # Python itself never catches SIGTERM
+        return "ours"
+    return "held" if int(fields["SigBlk"], 16) & INT_BIT else "python"
+
+
+def before_the_hook(sig, code, output):
+    """What a signal does before the site hook runs (docs/ros.md, "Stopping"): the interpreter is killed by
+    it without a word, or, for SIGINT once Python has put in its own handler, Python reports the
+    KeyboardInterrupt in its start-up (``init_import_site``, status 1). Nothing of ours has run."""
+    if code == -sig and not output.strip():
+        return True
+    return (sig == signal.SIGINT and code == 1 and "Fatal Python error: init_import_site" in output
+            and "KeyboardInterrupt" in output and "mcsps_ros" not in output)
+
+
+ANYTIME_CASES = {
+    # name: (command-line arguments with {path} for its file, life to draw the instants from (s), statuses
+    #        after a signal, status when the run ended first, the file it writes)
+    "simulator": (["--ros-args", "-p", "mode:=realtime", "-p", "speed:=20.0", "-p", "record_path:={path}"],
+                  4.0, (0,), None, "live.mcap"),
+    "controller": ([], 3.5, (0,), None, None),
+    "optimizer": (["--ros-args", "-p", "iterations:=15", "-p", "swarm.size:=4", "-p", "retest_trajectories:=20",
+                   "-p", "bag_episodes:=3", "-p", "bag_path:={path}"], 6.0, (130,), 0, "best.mcap"),
+    "train": (["--iterations", "15", "--swarm-size", "4", "--retest", "20", "--every", "1", "--checkpoint",
+               "{path}", "--checkpoint-every", "3"], 5.0, (130,), 0, "run.json"),
+}
+
+
+def check_written(name, path):
+    """The file ``name`` writes is whole under its final name, or absent."""
+    if not os.path.exists(path):
+        return
+    if path.endswith(".mcap"):
+        read_recording(path)  # raises on a torn file
+    else:
+        with open(path) as f:
+            assert json.load(f)["format"] == "mcsps_ros.checkpoint"
+
+
+@pytest.mark.parametrize("name", list(ANYTIME_CASES))
+def test_a_signal_at_any_instant_from_the_first_instruction(request, tmp_path, name):
+    """SIGINT or SIGTERM at seeded random instants after spawn, a third of them in the first 100 ms (the
+    interpreter's start, the ROS wheels' re-exec, the imports): the documented status, no traceback, and
+    nothing but whole files under their final names left in the folder."""
+    args, life, interrupted, finished, filename = ANYTIME_CASES[name]
+    rng = seeded(request)
+    for round_ in range(7):
+        sig = rng.choice(SIGNALS)
+        delay = rng.uniform(0.0, 0.1) if round_ % 3 == 0 else rng.uniform(0.1, life)
+        folder = tmp_path / f"r{round_}"
+        folder.mkdir()
+        path = str(folder / filename) if filename else ""
+        out_path, err_path = tmp_path / f"r{round_}.out", tmp_path / f"r{round_}.err"
+        with open(out_path, "w") as out, open(err_path, "w") as err:
+            proc = subprocess.Popen([console_script(name), *(a.format(path=path) for a in args)], cwd=folder,
+                                    env=os.environ.copy(), stdout=out, stderr=err, start_new_session=True)
+        what = f"{name}, seed {rng.seed_used}, round {round_}: {signal.Signals(sig).name} {delay * 1000:.0f} ms after spawn"
+        try:
+            time.sleep(delay)  # when to signal (the draw); every outcome below waits on the process's exit
+            stage = startup_stage(proc.pid)
+            proc.send_signal(sig)
+            code = wait_exit(proc)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        output = out_path.read_text() + err_path.read_text()
+        if stage == "python" and before_the_hook(sig, code, output):
+            assert not os.listdir(folder), what  # nothing of ours ran
+            continue
+        assert code in interrupted or code == finished, f"{what}: status {code}\n{output}"
+        for bad in BROKEN + ("KeyboardInterrupt",):
+            assert bad not in output, f"{what}:\n{output}"
+        if code != finished:  # interrupted: it said so
+            assert re.search(rf"{signal.Signals(sig).name}(:| while| before)| interrupted by "
+                             rf"{signal.Signals(sig).name}", output), f"{what}:\n{output}"
+        left = sorted(os.listdir(folder))
+        assert left in ([], [filename] if filename else []), f"{what}: left {left}\n{output}"
+        if path:
+            check_written(name, path)
+        if code == finished and name == "optimizer":
+            assert left == [filename], f"{what}: finished without its MCAP\n{output}"
+
+
+SLOW_NODE = r"""
+import sys, threading
+from rclpy.node import Node
+from mcsps_ros.nodes import common
+
+
+class Blocking(Node):
+    def __init__(self):
+        super().__init__("blocking")
+        print("blocking", flush=True)
+        threading.Event().wait()  # a call that never returns: the first signal is only recorded here
+
+
+sys.exit(common.run_node("blocking", Blocking, argv=["blocking"]))
+"""
+
+
+def test_a_second_sigint_exits_a_node_stuck_in_a_blocking_call(tmp_path):
+    """The first SIGINT is recorded and the node keeps waiting; a later one (not the same Ctrl-C relayed:
+    at least stopping.SAME_REQUEST_SECONDS on) ends it with status 130 and one line saying so."""
+    from mcsps_ros import stopping
+
+    script = tmp_path / "blocking.py"
+    script.write_text(SLOW_NODE)
+    out, err = open(tmp_path / "blocking.out", "w"), open(tmp_path / "blocking.err", "w")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=out, stderr=err, start_new_session=True,
+                            env=os.environ.copy())
+    proc.files = (out.name, err.name)
+    try:
+        wait_for(lambda: "blocking" in text(proc) and handlers_installed(proc), "the node blocking", [proc])
+        proc.send_signal(signal.SIGINT)
+        first = time.monotonic()
+        # The first is only recorded: the node is still there well after it. Then SIGINT again, until it goes.
+        sent = 1
+        deadline = first + DEADLINE
+        while proc.poll() is None and time.monotonic() < deadline:
+            if time.monotonic() - first > stopping.SAME_REQUEST_SECONDS:
+                proc.send_signal(signal.SIGINT)
+                sent += 1
+            time.sleep(0.2)
+        code = wait_exit(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with open(err.name) as f:
+        lines = f.read().splitlines()
+    assert code == stopping.EXIT_FORCED, (code, lines)
+    assert sent >= 2
+    assert lines == ["blocking: second SIGINT: exiting now"], lines
