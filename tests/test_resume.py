@@ -143,3 +143,85 @@ def test_nothing_to_resume_is_a_clear_error(tmp_path, capsys):
         experiment.main(FAST + ["--quiet", "--resume", str(tmp_path)])
     assert exc.value.code == 2
     assert "nothing to resume" in capsys.readouterr().err
+
+
+# -- malformed files: one line naming the file, the line and the field, exit 2, through the real executables ------
+def executable(name):
+    """The console script ``name`` of this environment (what a user runs)."""
+    path = os.path.join(os.path.dirname(sys.executable), name)
+    assert os.path.exists(path), f"no {name} beside {sys.executable}: install the package (pip install -e .)"
+    return path
+
+
+def damaged(lines, case):
+    """The lines of a FAST results file (header, 4 trials, footer) with one fault of kind ``case``."""
+    trial = json.loads(lines[2])
+    if case == "no trial field":
+        del trial["trial"]
+        return lines[:2] + [json.dumps(trial)] + lines[3:], "line 3: field 'trial' is missing"
+    if case == "not JSON":
+        return lines[:1] + ["{\"kind\": \"trial\", oops}"] + lines[2:], "line 2: not JSON"
+    if case == "wrong type":
+        trial["metric"] = "6 numbers"
+        return lines[:2] + [json.dumps(trial)] + lines[3:], \
+            "line 3: field 'metric' must be a list of 6 entries, got string \"6 numbers\""
+    if case == "wrong entry":
+        trial["trajectories"][4] = -1
+        return lines[:2] + [json.dumps(trial)] + lines[3:], \
+            "line 3: field 'trajectories[4]' must be an integer >= 0, got integer -1"
+    if case == "truncated line, then more":  # a cut line that is not the file's last bytes
+        return lines[:2] + [lines[2][:60]] + lines[3:5], "line 3: not JSON"
+    if case == "header field":
+        header = json.loads(lines[0])
+        header["config"]["trials"] = "4"
+        return [json.dumps(header)] + lines[1:], "line 1: field 'config.trials' must be an integer >= 1, got string \"4\""
+    if case == "trial twice":
+        return lines[:3] + [lines[2]] + lines[4:], f"line 4: field 'trial' = {trial['trial']} again (first on line 3)"
+    if case == "trial out of range":
+        trial["trial"] = 4
+        return lines[:2] + [json.dumps(trial)] + lines[3:], \
+            "line 3: field 'trial' = 4 is outside 0 .. 3 (the header's config.trials)"
+    raise AssertionError(case)
+
+
+CASES = ["no trial field", "not JSON", "wrong type", "wrong entry", "truncated line, then more", "header field",
+         "trial twice", "trial out of range"]
+
+
+@pytest.fixture(scope="module")
+def fast_lines(tmp_path_factory):
+    path = run(FAST + ["--workers", "1"], tmp_path_factory.mktemp("fast_lines"))
+    return path.read_text().splitlines()
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_a_malformed_results_file_is_one_line_and_exit_2(tmp_path, fast_lines, case):
+    lines, says = damaged(fast_lines, case)
+    path = tmp_path / FILENAME
+    path.write_text("\n".join(lines) + "\n")
+    before = path.read_bytes()
+    line = f"{path}, {says}"
+    resume = subprocess.run([executable("experiment"), *FAST, "--workers", "1", "--quiet", "--resume", str(tmp_path)],
+                            capture_output=True, text=True, timeout=300)
+    assert (resume.returncode, resume.stderr) == (2, f"experiment: error: {line}\n"), resume.stderr
+    out = tmp_path / "figures"
+    drawn = subprocess.run([executable("report"), str(tmp_path), "--out", str(out)], capture_output=True, text=True,
+                           timeout=300)
+    assert (drawn.returncode, drawn.stderr) == (2, f"report: error: {line}\n"), drawn.stderr
+    assert path.read_bytes() == before and not out.exists()  # nothing written, nothing changed
+
+
+def test_a_torn_last_line_is_named_and_the_rest_is_read(tmp_path, fast_lines, capsys):
+    # Only a hard kill mid-write leaves a torn line, and only as the file's last bytes (no newline after it):
+    # the trial it held is not in the file; report draws the others and says so, --resume runs it again.
+    path = tmp_path / FILENAME
+    path.write_text("\n".join(fast_lines[:3] + [fast_lines[3][:80]]))
+    note = f"{path}, line 4: torn (cut short by a hard kill while it was written); ignored, the rest of the file is read"
+    out = tmp_path / "figures"
+    drawn = subprocess.run([executable("report"), str(tmp_path), "--out", str(out)], capture_output=True, text=True,
+                           timeout=300)
+    assert drawn.returncode == 0 and drawn.stderr == f"report: {note}\n", drawn.stderr
+    assert "2 of 4 trials (interrupted)" in drawn.stdout and sorted(os.listdir(out)) == ["fig1.png", "summary.md"]
+    assert experiment.main(FAST + ["--workers", "1", "--quiet", "--resume", str(tmp_path)]) == 0
+    assert f"experiment: {note}\n" in capsys.readouterr().err
+    assert kinds(path) == ["header"] + ["trial"] * 4 + ["footer"]

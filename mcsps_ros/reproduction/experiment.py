@@ -75,7 +75,7 @@ from ..core.lockstep import run_lockstep
 from ..core.problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
 from ..core.search import MonteCarloSwarmPolicySearch, default_ahead as search_default_ahead
 from ..core.swarm import PERSONAL_BEST_MODES, UPDATES
-from .results import FILENAME, ResultsWriter, format_headline, headline, load_results, read_for_resume
+from .results import FILENAME, ResultsWriter, format_headline, headline, load_results, read_for_resume, torn_note
 
 TRIALS = {"pendulum": 1000, "mountain_car": 1000, "acrobot": 300}
 GRADIENT_ITERATIONS = 20000
@@ -547,6 +547,8 @@ def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite
             earlier = read_for_resume(path, config, seed)
         except ValueError as exc:  # not a results file, or another configuration
             raise RequestError(str(exc)) from None
+        if earlier.torn_line is not None:
+            print(f"experiment: {torn_note(path, earlier.torn_line)}", file=sys.stderr)
         complete = earlier.footer is not None and not earlier.footer.get("interrupted")
         if complete and set(earlier.trial_lines) >= set(range(config["trials"])):
             return path, False  # nothing to run: the file (and its wall time) stays as it is

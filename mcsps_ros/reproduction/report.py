@@ -3,16 +3,19 @@
 ``report RESULTS [RESULTS ...] --out DIR`` draws, for each results file
 (a ``results.jsonl`` or the directory holding it):
 
-* pendulum: ``fig1.png`` (paper Fig. 1: mean +- one std over trials of the
-  best's balancing steps vs iteration; ``fig1_keep.png`` etc. for the other
+* pendulum: ``fig1.png`` (paper Fig. 1: the best's balancing steps vs
+  iteration, median over trials with the 25-75 % band between the quartiles;
+  the paper draws mean +- std, which leaves the bounds 0 and 3000 of a
+  mostly-saturated metric; ``fig1_keep.png`` etc. for the other
   personal-best modes, ``fig1_gradient.png`` for the policy gradient);
 * mountain car: ``fig2a.png`` (Fig. 2a: steps to goal vs epoch) and
   ``fig2b.png`` / ``fig2c.png`` (Fig. 2b, 2c: mean steps to goal from a 50 x 50
   grid of start states, colour clipped at 200, for the initial and the final
   best of one typical trial: the trial whose final metric is the median);
 * acrobot: ``fig3b.png`` (Fig. 3b: mean steps in the goal box vs iteration)
-  and ``fig3c.png`` (Fig. 3c: angles, torque and tip height of the best final
-  policy over the 20 s episode);
+  and ``fig3c.png`` (Fig. 3c: angles as published, th1 wrapped into
+  [-pi/2, 3pi/2] with the goal box shaded, torque and tip height of the best
+  final policy over the 20 s episode);
 
 and across files: ``comparison.png`` (pendulum balancing steps vs training
 trajectories for the swarm and the gradient, with the table of trajectories
@@ -40,7 +43,8 @@ from ..core.plants import ACRO_DT, ACRO_L1
 from ..core.problems import make_problem
 from ..core.rng import rollout_key
 from ..files import save_figure, write_text
-from .results import PENDULUM_TARGET, format_headline, headline, load_results
+from ..recording.replay import mark_acrobot_goal, wrap_breaks
+from .results import PENDULUM_TARGET, format_headline, headline, load_results, share_text, torn_note
 
 DPI = 100
 # Figure sizes in inches; at DPI these are the PNG sizes in pixels (tests check them).
@@ -81,16 +85,29 @@ def _save(fig, path, keep=None):
     return path
 
 
-def _mean_std(ax, x, values, label=None, color=None, bars=20):
-    """Mean line over trials with +- one std as error bars (about ``bars`` of them, as in the paper)."""
-    mean, std = values.mean(axis=0), values.std(axis=0)
-    every = max(1, len(x) // bars)
-    ax.errorbar(x, mean, yerr=std, errorevery=every, capsize=2, lw=1.2, elinewidth=0.7, label=label, color=color)
+BAND = (25, 50, 75)   # percentiles over trials: the band's lower edge, the line, the band's upper edge
+BAND_LABEL = "median, 25-75 % band"
+
+
+def quartile_band(values):
+    """``(lower, median, upper)`` over trials (axis 0) of ``values`` (trials x rows): the percentiles
+    :data:`BAND`. Each lies within the trials' range, so within the metric's bounds (0 to 3000 steps for the
+    pendulum), where mean +- std does not."""
+    lower, median, upper = np.percentile(values, BAND, axis=0)
+    return lower, median, upper
+
+
+def _median_band(ax, x, values, label=None, color=None):
+    """Median line over trials with the band between the quartiles (:func:`quartile_band`)."""
+    lower, median, upper = quartile_band(values)
+    [line] = ax.plot(x, median, lw=1.2, label=label, color=color)
+    ax.fill_between(x, lower, upper, color=line.get_color(), alpha=0.25, lw=0)
 
 
 def _curve_figure(results, path, xlabel, title, keep=None):
     fig, ax = _figure("curve")
-    _mean_std(ax, results.iterations, results.matrix("metric"), label=f"mean +- std over {len(results.trials)} trials")
+    _median_band(ax, results.iterations, results.matrix("metric"),
+                 label=f"{BAND_LABEL} over {len(results.trials)} trials")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"{METRIC_LABEL[results.benchmark]} of the best")
     ax.set_title(title, fontsize=10)
@@ -100,7 +117,7 @@ def _curve_figure(results, path, xlabel, title, keep=None):
 
 
 def figure1(results, path, keep=None):
-    """Fig. 1: mean +- std of the best's balancing steps (re-test mean) vs swarm iteration."""
+    """Fig. 1: median and quartiles over trials of the best's balancing steps (re-test mean) vs iteration."""
     cfg = results.config
     what = "gradient step" if results.method == "gradient" else "iteration"
     return _curve_figure(results, path, what,
@@ -108,17 +125,17 @@ def figure1(results, path, keep=None):
 
 
 def figure2a(results, path, keep=None):
-    """Fig. 2a: mean +- std of the best's steps to goal vs epoch."""
+    """Fig. 2a: median and quartiles over trials of the best's steps to goal vs epoch."""
     return _curve_figure(results, path, "epoch",
                          f"Mountain car, {results.label}: best re-tested on {results.config['retest']} trajectories",
                          keep)
 
 
 def figure3b(results, path, keep=None):
-    """Fig. 3b: mean (+- std) steps in the goal box vs iteration, with the best trial."""
+    """Fig. 3b: median and quartiles of the steps in the goal box vs iteration, with the best trial."""
     fig, ax = _figure("curve")
     metric = results.matrix("metric")
-    _mean_std(ax, results.iterations, metric, label=f"mean +- std over {len(results.trials)} trials")
+    _median_band(ax, results.iterations, metric, label=f"{BAND_LABEL} over {len(results.trials)} trials")
     ax.plot(results.iterations, metric[np.argmax(metric[:, -1])], lw=0.8, color="grey", label="best trial")
     ax.set_xlabel("iteration")
     ax.set_ylabel("steps in goal box (of 2000)")
@@ -198,15 +215,19 @@ def figure3c(results, path, trial=None, keep=None):
     states, torque = r.states[0, 0, :n + 1], r.commands[0, 0, :n]
     time_s = np.arange(n + 1) * ACRO_DT
     fig, axes = _figure("trajectory", nrows=3, sharex=True)
-    axes[0].plot(time_s, states[:, 0], label="theta1 (pi/2 = up)")
-    axes[0].plot(time_s, states[:, 1], label="theta2 (relative)")
-    axes[0].axhline(math.pi / 2, color="grey", lw=0.6, ls=":")
+    # As published and as replay --png draws them: th1 wrapped into [-pi/2, 3pi/2], th2 into [-pi, pi].
+    axes[0].plot(*wrap_breaks(time_s, states[:, 0]), label="theta1 (pi/2 = up)")
+    axes[0].plot(*wrap_breaks(time_s, states[:, 1]), label="theta2 (relative)")
+    mark_acrobot_goal(axes[0], axes[0])
     axes[0].set_ylabel("angle (rad)")
     axes[0].legend(fontsize=7, loc="best")
     axes[1].plot(time_s[:-1], torque, lw=0.8, color="C2")
     axes[1].set_ylabel("torque (N m)")
     axes[2].plot(time_s, tip_height(states[:, 0], states[:, 1]), color="C3")
-    axes[2].axhline(ACRO_L1 + ACRO_L2, color="grey", lw=0.6, ls=":")
+    axes[2].axhline(ACRO_L1 + ACRO_L2, color="grey", lw=0.6, ls=":", label="upright")
+    axes[2].axhline(ACRO_L1 * math.sin(math.pi / 4), color="C2", lw=0.6, ls="--",
+                    label="lowest tip in the goal box")
+    axes[2].legend(fontsize=7, loc="best")
     axes[2].set_ylabel("tip height (m)")
     axes[2].set_xlabel("time (s)")
     axes[0].set_title(f"Acrobot, trial {t['trial']}: {final[k]:.0f} of 2000 steps in the goal box", fontsize=10)
@@ -230,7 +251,7 @@ def _trajectory_table(runs):
         stats = ([f"{np.mean(traj[reached]):.0f}", f"{np.median(traj[reached]):.0f}", f"{np.min(traj[reached]):.0f}",
                   f"{np.max(traj[reached]):.0f}"] if reached.any() else ["-"] * 4)
         censored = np.where(reached, traj, budget).mean()
-        lines.append(f"| {res.label} | {len(res.trials)} | {reached.sum()} ({100 * reached.mean():.0f} %) | "
+        lines.append(f"| {res.label} | {len(res.trials)} | {share_text(reached.mean(), len(res.trials))} | "
                      + " | ".join(stats) + f" | {'>= ' if not reached.all() else ''}{censored:.0f} | {budget} |")
     return "\n".join(lines)
 
@@ -244,14 +265,14 @@ def _nominal_trajectories(res):
 def comparison_figure(runs, path, keep=None):
     """Swarm vs gradient on the pendulum, against training trajectories (log axis).
 
-    Left: mean +- std over trials of the balancing steps of the best (swarm)
+    Left: median and quartiles over trials of the balancing steps of the best (swarm)
     or current (gradient) policy. Right: share of trials whose policy has
     reached 3000 steps on every re-test trajectory by then.
     """
     fig, (left, right) = _figure("wide", ncols=2)
     for k, res in enumerate(runs):
         x = np.maximum(_nominal_trajectories(res), 1)
-        _mean_std(left, x, res.matrix("metric"), label=f"{res.label}, {len(res.trials)} trials", color=f"C{k}")
+        _median_band(left, x, res.matrix("metric"), label=f"{res.label}, {len(res.trials)} trials", color=f"C{k}")
         _, traj = res.first_reaching(PENDULUM_TARGET)
         share = [(traj <= v).mean() for v in x]  # NaN (never) compares False
         right.step(x, share, where="post", color=f"C{k}", label=res.label)
@@ -259,7 +280,7 @@ def comparison_figure(runs, path, keep=None):
         ax.set_xscale("log")
         ax.set_xlabel("training trajectories")
         ax.grid(alpha=0.3)
-    left.set_ylabel("balancing steps (mean +- std)")
+    left.set_ylabel(f"balancing steps ({BAND_LABEL})")
     right.set_ylabel("share of trials at 3000 steps")
     right.set_ylim(-0.02, 1.02)
     left.legend(fontsize=7, loc="upper left")
@@ -273,25 +294,26 @@ def _ablation_table(runs):
     for res in runs:
         h = headline(res)
         lines.append(f"| {res.config['swarm']['personal_best']} | {h['trials']} | {h['final_metric_mean']:.0f} +- "
-                     f"{h['final_metric_std']:.0f} | {100 * h['share_final_at_3000']:.0f} % | "
-                     f"{100 * h['share_reached_3000']:.0f} % | {h['mean_iteration_to_3000']:.1f} | "
+                     f"{h['final_metric_std']:.0f} | {share_text(h['share_final_at_3000'], h['trials'])} | "
+                     f"{share_text(h['share_reached_3000'], h['trials'])} | {h['mean_iteration_to_3000']:.1f} | "
                      f"{h['trajectories_final_mean']:.0f} |")
         if "share_selected_at_3000" in h:  # --final-selection: the chosen personal best, confirmation re-test
             lines.append(f"| {res.config['swarm']['personal_best']}, final selection | {h['trials']} | "
                          f"{h['selected_metric_mean']:.0f} +- {h['selected_metric_std']:.0f} | "
-                         f"{100 * h['share_selected_at_3000']:.0f} % | - | - | {h['trajectories_final_mean']:.0f} "
+                         f"{share_text(h['share_selected_at_3000'], h['trials'])} | - | - | "
+                         f"{h['trajectories_final_mean']:.0f} "
                          f"+ {h['selection_trajectories_mean']:.0f} selection |")
     return "\n".join(lines)
 
 
 def ablation_figure(runs, path, keep=None):
-    """Personal best re-estimated / kept / averaged: mean +- std balancing steps vs iteration."""
+    """Personal best re-estimated / kept / averaged: median and quartiles of balancing steps vs iteration."""
     fig, ax = _figure("curve")
     for k, res in enumerate(runs):
-        _mean_std(ax, res.iterations, res.matrix("metric"), color=f"C{k}",
+        _median_band(ax, res.iterations, res.matrix("metric"), color=f"C{k}",
                   label=f"{res.config['swarm']['personal_best']} ({len(res.trials)} trials)")
     ax.set_xlabel("iteration")
-    ax.set_ylabel("balancing steps of the best")
+    ax.set_ylabel(f"balancing steps of the best ({BAND_LABEL})")
     ax.set_title("Pendulum: what the swarm does with a personal best's estimate", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
@@ -303,6 +325,9 @@ def draw(paths, out_dir, grid_trajectories=10, keep=None):
 
     ``keep``: a dict that receives each Figure under its file name, left open (for tests)."""
     runs = [load_results(p) for p in paths]  # every file checked before anything is written
+    for r in runs:
+        if r.torn_line is not None:
+            print(f"report: {torn_note(r.path, r.torn_line)}", file=sys.stderr)
     os.makedirs(out_dir, exist_ok=True)
     empty = [r.path for r in runs if not r.trials]
     if empty:

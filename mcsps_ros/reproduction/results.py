@@ -21,7 +21,7 @@ A results file is a text file of JSON objects, one per line:
    trials finished (and of those, kept from before a resume), wall time.
 
 Each line is appended whole, with one ``os.write`` to a file opened with
-``O_APPEND``, then ``fsync``\ ed (:func:`mcsps_ros.files.append_line`), so the
+``O_APPEND``, then fsync'ed (:func:`mcsps_ros.files.append_line`), so the
 file is valid after every finished trial, including after Ctrl-C; a reader
 ignores a torn last line (only a hard kill mid-write leaves one: the file then
 does not end with a newline) and a missing footer.
@@ -163,6 +163,7 @@ class Results:
     trials: list
     footer: dict = None
     torn_lines: int = 0
+    torn_line: int = None      # the torn last line's number (1-based), if there is one
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -371,7 +372,7 @@ def _check_footer(line):
 
 
 def _parse(path):
-    """``(path, header, trials, footer, torn)`` of a results file; trials map index -> (line, object).
+    """``(path, header, trials, footer, torn, torn_line)`` of a results file; trials map index -> (line, object).
 
     :class:`ResultsFileError` (one line: the file, the line number and the field) for anything but a
     whole results file, whose last line alone may be torn by a hard kill (it then lacks its newline).
@@ -387,7 +388,7 @@ def _parse(path):
     lines = data.split(b"\n")
     last = max((n for n, line in enumerate(lines) if line.strip()), default=-1)
     torn_possible = not data.endswith(b"\n")  # every line is written with its newline in one write
-    header, trials, first_seen, footer, torn = None, {}, {}, None, 0
+    header, trials, first_seen, footer, torn, torn_line = None, {}, {}, None, 0, None
     for number, raw in enumerate(lines):
         if not raw.strip():
             continue
@@ -398,6 +399,7 @@ def _parse(path):
         except (UnicodeDecodeError, ValueError) as exc:
             if number == last and torn_possible and header is not None:
                 torn += 1  # cut short by a hard kill mid-write: the trial it held runs again on resume
+                torn_line = number + 1
                 continue
             what = "not UTF-8 text" if isinstance(exc, UnicodeDecodeError) else "not JSON"
             if isinstance(exc, ValueError) and str(exc).endswith("is not a finite number"):
@@ -432,7 +434,13 @@ def _parse(path):
             footer = (number + 1, obj)
     if header is None:
         raise ResultsFileError(f"{path}: not an mcsps_ros results file (empty: no {FORMAT} header)")
-    return path, header, trials, None if footer is None else footer[1], torn
+    return path, header, trials, None if footer is None else footer[1], torn, torn_line
+
+
+def torn_note(path, line):
+    """The one line that says a file's torn last line is ignored (``report`` and ``experiment --resume`` print it)."""
+    return (f"{path}, line {line}: torn (cut short by a hard kill while it was written); ignored, the rest of the "
+            f"file is read")
 
 
 def _refuse_constant(name):
@@ -441,8 +449,8 @@ def _refuse_constant(name):
 
 def load_results(path):
     """Read a results file (or the ``results.jsonl`` inside a directory); ``ValueError`` if it is not one."""
-    path, header, trials, footer, torn = _parse(path)
-    return Results(path, header, [trials[k][1] for k in sorted(trials)], footer, torn)
+    path, header, trials, footer, torn, torn_line = _parse(path)
+    return Results(path, header, [trials[k][1] for k in sorted(trials)], footer, torn, torn_line)
 
 
 def _flatten(config, prefix=""):
@@ -492,6 +500,7 @@ class Resumable:
     trial_lines: dict   # index -> the line as stored (without its newline)
     torn_lines: int
     footer: dict = None
+    torn_line: int = None
 
 
 def read_for_resume(path, config, seed):
@@ -500,12 +509,12 @@ def read_for_resume(path, config, seed):
     A missing footer and a torn last line (a hard kill) are fine; a different configuration is a
     ``ValueError`` naming each differing field with both values. Nothing is written.
     """
-    path, header, trials, footer, torn = _parse(path)
+    path, header, trials, footer, torn, torn_line = _parse(path)
     differences = config_differences(header, config, seed)
     if differences:
         raise ValueError(f"cannot resume {path}: it was made with a different configuration: "
                          + "; ".join(differences) + " (give the options of the run that made it)")
-    return Resumable(path, header, {k: line for k, (line, _) in trials.items()}, torn, footer)
+    return Resumable(path, header, {k: line for k, (line, _) in trials.items()}, torn, footer, torn_line)
 
 
 def headline(results):
@@ -552,6 +561,13 @@ def headline(results):
     return out
 
 
+def share_text(share, trials):
+    """A share of ``trials`` as a count with one decimal of percent, "998 of 1000 (99.8 %)": a whole percent
+    would print 998 of 1000 as "100 %"."""
+    count = int(round(share * trials))   # the share is count / trials: exact back to the count
+    return f"{count} of {trials} ({100 * count / trials:.1f} %)" if trials else "0 of 0"
+
+
 def format_headline(h):
     """One or two lines of text for :func:`headline`'s dict."""
     head = (f"{h['benchmark']} / {h['label']}: {h['trials']} of {h['trials_requested']} trials"
@@ -564,18 +580,21 @@ def format_headline(h):
             f"{h['final_metric_best']:.1f}, worst {h['final_metric_worst']:.1f}; training trajectories per trial "
             f"{h['trajectories_final_mean']:.0f}")
     if h["benchmark"] == "pendulum":
-        body += (f"\n  at 3000 steps: {100 * h['share_final_at_3000']:.0f} % at the end "
-                 f"({100 * h['share_final_near_3000']:.0f} % at >= {PENDULUM_NEAR:.0f}), "
-                 f"{100 * h['share_reached_3000']:.0f} % at some point, first at iteration "
+        n = h["trials"]
+        body += (f"\n  at 3000 steps: {share_text(h['share_final_at_3000'], n)} at the end "
+                 f"({share_text(h['share_final_near_3000'], n)} at >= {PENDULUM_NEAR:.0f}), "
+                 f"{share_text(h['share_reached_3000'], n)} at some point, first at iteration "
                  f"{h['mean_iteration_to_3000']:.1f} on average (median {h['median_iteration_to_3000']:.0f}) = "
                  f"{h['mean_trajectories_to_3000']:.0f} trajectories (median {h['median_trajectories_to_3000']:.0f})")
     if "selected_metric_mean" in h:
         body += (f"\n  final selection: mean {h['selected_metric_mean']:.1f} +- {h['selected_metric_std']:.1f}, "
                  f"worst {h['selected_metric_worst']:.1f} (confirmation re-test of the chosen personal best; "
-                 f"{100 * h['selected_same_as_best']:.0f} % chose the paper's pick), "
+                 f"{share_text(h['selected_same_as_best'], h['trials'])} chose the paper's pick), "
                  f"{h['selection_trajectories_mean']:.0f} selection trajectories per trial")
         if h["benchmark"] == "pendulum":
+            n = h["trials"]
             body += (f"\n  at the end, paper's pick vs final selection: >= {PENDULUM_SELECTION_LINE:.0f} steps "
-                     f"{100 * h['share_final_at_2990']:.0f} % vs {100 * h['share_selected_at_2990']:.0f} %, "
-                     f"at 3000 {100 * h['share_final_at_3000']:.0f} % vs {100 * h['share_selected_at_3000']:.0f} %")
+                     f"{share_text(h['share_final_at_2990'], n)} vs {share_text(h['share_selected_at_2990'], n)}, "
+                     f"at 3000 {share_text(h['share_final_at_3000'], n)} vs "
+                     f"{share_text(h['share_selected_at_3000'], n)}")
     return head + "\n" + body
