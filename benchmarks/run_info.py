@@ -10,8 +10,8 @@ One JSON object per run, so that a table in docs/ can always be traced to the ru
      "rows": [...]}                          # the benchmark's own figures, one object per measurement
 
 ``--json`` alone prints the document on stdout (the human-readable lines go to stderr meanwhile);
-``--json PATH`` writes it to PATH whole (a temporary file in the same folder, then a rename), so an
-interrupted run never leaves a torn data file under the final name.
+``--json PATH`` writes it to PATH whole (:func:`mcsps_ros.files.write_text`: a temporary file in the same
+folder, then a rename), so an interrupted run never leaves a torn data file under the final name.
 """
 
 import datetime
@@ -22,7 +22,8 @@ import platform
 import shlex
 import subprocess
 import sys
-import tempfile
+
+from mcsps_ros import files
 
 FORMAT = 1
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -104,18 +105,5 @@ def write(doc, path):
         sys.stdout.write(text)
         sys.stdout.flush()
         return
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    files.write_text(path, text)  # a temporary beside it, fsync, rename: whole or absent
     print(f"wrote {path}", file=sys.stderr)

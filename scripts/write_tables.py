@@ -29,6 +29,8 @@ import re
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)  # run from a checkout: the package's own files module, without an install
+from mcsps_ros import files  # noqa: E402  (no numpy, no ROS)
 MARKER = re.compile(r"<!-- table:([a-z0-9_]+) -->\n(.*?)<!-- /table:\1 -->", re.DOTALL)
 OPENING = re.compile(r"<!-- table:([a-z0-9_]+) -->")
 
@@ -335,10 +337,7 @@ def main(argv=None):
             stale += changed
             if new != old:
                 if not args.check:
-                    tmp = page + ".tmp"
-                    with open(tmp, "w", encoding="utf-8") as f:
-                        f.write(new)
-                    os.replace(tmp, page)
+                    files.write_text(page, new)  # whole or not at all
     except TableError as exc:
         print(f"write_tables: {exc}", file=sys.stderr)
         return 2
