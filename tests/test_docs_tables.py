@@ -3,7 +3,7 @@
 The script runs as a user runs it (a subprocess on the repository, or on a copy of its pages and data):
 on the committed data it must reproduce the committed pages exactly, so a figure edited by hand fails;
 a table whose data changed is rewritten; a data file without a field stops it with one line naming the
-file and the field, exit 2, and the pages untouched.
+file and the field, exit 2, and the pages untouched. And the README stays at most 15 KB.
 """
 
 import json
@@ -130,3 +130,9 @@ def test_bad_data_and_bad_markers_are_one_line_each(tmp_path):
     done = write_tables(root2)
     assert done.returncode == 2
     assert done.stderr.strip() == "write_tables: docs/extra.md:1: table 'rollout' has no closing <!-- /table:rollout -->"
+
+
+def test_the_readme_is_short_enough_to_read():
+    """At most 15 KB, the tables included: the details live in docs/, one topic per page."""
+    size = os.path.getsize(os.path.join(ROOT, "README.md"))
+    assert size <= 15 * 1024, f"README.md is {size} bytes, more than 15 KB: move a section to docs/"
