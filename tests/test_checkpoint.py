@@ -654,3 +654,36 @@ def test_train_refuses_another_configuration_or_fewer_iterations(tmp_path, capsy
     with pytest.raises(SystemExit) as exc:
         train.main(["--checkpoint", path, "--checkpoint-every", "0"])
     assert exc.value.code == 2 and "argument --checkpoint-every: must be an integer >= 1" in capsys.readouterr().err
+
+
+OPTIMIZER_SMALL = ["-p", "swarm.size:=4", "-p", "retest_trajectories:=5"]
+
+
+def test_the_optimizer_refuses_a_malformed_checkpoint_in_one_line(tmp_path):
+    # The checkpoint this optimizer configuration writes (seed 0, 4 particles, re-test 5) after 2 iterations,
+    # made in-process, with a pending ask of a particle the swarm does not have.
+    path = str(tmp_path / "opt.json")
+    search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0, trajectories=1, retest_trajectories=5,
+                                         size=4)
+    search.run(2)
+    doc = json.loads(json.dumps(checkpoint.document(search, search.state())))
+    doc["state"]["swarm"].update(pending=[9], request=[[0.0] * 30] * 2)
+    checkpoint.write(path, doc)
+    before = open(path).read()
+    res = run_node_cmd("optimizer", "-r", f"__ns:={unique_namespace()}", *OPTIMIZER_SMALL, "-p", "iterations:=4",
+                       "-p", "bag_path:=none", "-p", f"checkpoint_path:={path}", timeout=180)
+    assert res.returncode == 2, res.stderr
+    said = [line for line in res.stderr.splitlines() if "malformed" in line]
+    assert len(said) == 1 and said[0].endswith(f"checkpoint {path} is malformed: state.swarm.pending[0] = 9 is "
+                                               f"outside 0 .. 3"), res.stderr
+    assert "Traceback" not in res.stderr and open(path).read() == before
+
+
+def test_the_optimizer_says_it_replaces_an_existing_mcap(tmp_path):
+    bag = tmp_path / "best.mcap"
+    bag.write_bytes(b"an older file")
+    res = run_node_cmd("optimizer", "-r", f"__ns:={unique_namespace()}", *OPTIMIZER_SMALL, "-p", "iterations:=1",
+                       "-p", f"bag_path:={bag}", "-p", "bag_episodes:=1", timeout=180)
+    assert res.returncode == 0, res.stderr
+    assert f"replacing existing {bag}" in res.stderr and f"wrote {bag}" in res.stderr, res.stderr
+    assert read_recording(bag).episodes and sorted(os.listdir(tmp_path)) == ["best.mcap"]  # whole, no temporary
