@@ -178,9 +178,9 @@ def parse_args(argv=None):
     for f in fields(Args):
         flag = "--" + f.name.replace("_", "-")
         if f.type is bool:
-            parser.add_argument(flag, action="store_true")
+            parser.add_argument(flag, action="store_true", help="see the Args block at the top of the file")
         else:
-            parser.add_argument(flag, type=f.type, default=f.default)
+            parser.add_argument(flag, type=f.type, default=f.default, help="default: %(default)s")
     args = Args(**vars(parser.parse_args(argv)))
     if args.paper:
         args.iterations, args.retest_trajectories = 200, 500
