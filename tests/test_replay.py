@@ -363,9 +363,10 @@ def test_a_topic_ros_refuses_is_one_error_line_when_publishing(tmp_path):
     assert rendered.returncode == 0, rendered.stderr   # rendering reads only the recording's own topics
 
 
-def test_the_plot_shows_the_acrobots_angles_without_wrap_jumps(tmp_path):
-    # Hanging at rest th1 sits exactly on the dynamics' wrap (3 pi/2 == -pi/2): the smallest swing makes
-    # the state jump by 2 pi. The plot draws the angle, not the jumps, and matches the states otherwise.
+def test_the_plot_shows_the_acrobots_angles_as_published_without_lines_across_the_wraps(tmp_path):
+    # Hanging at rest th1 sits exactly on the dynamics' wrap (3 pi/2 == -pi/2): the smallest swing makes the
+    # state jump by 2 pi. The plot shows every recorded value (the convention of docs/benchmarks.md, as
+    # report's Fig. 3c), with the line broken (NaN) at each wrap instead of drawn across the panel.
     import matplotlib.pyplot as plt
 
     from mcsps_ros.core.problems import make_problem
@@ -377,12 +378,17 @@ def test_the_plot_shows_the_acrobots_angles_without_wrap_jumps(tmp_path):
     record_best_policy(problem, np.full(problem.n_parameters, 0.3), path, key=1, episodes=1)
     recording = read_recording(path)
     th1 = recording.episodes[0].states[:, 0]
-    assert np.max(np.abs(np.diff(th1))) > np.pi  # the recorded state does wrap
+    wraps = int(np.sum(np.abs(np.diff(th1)) > np.pi))
+    assert wraps > 0  # the recorded state does wrap
     fig, _ = draw(recording)
     plotted = fig.axes[0].lines[0].get_ydata()
+    goal = [p for p in fig.axes[0].patches if p.get_label() == "goal box"]
     plt.close(fig)
-    assert np.max(np.abs(np.diff(plotted))) < 1.0  # one 0.01 s step never turns the arm by a radian
-    np.testing.assert_allclose(np.mod(plotted, 2 * np.pi), np.mod(th1, 2 * np.pi), atol=1e-9)
+    assert np.sum(np.isnan(plotted)) == wraps
+    np.testing.assert_array_equal(plotted[np.isfinite(plotted)], th1)
+    finite_steps = np.diff(plotted)[np.isfinite(np.diff(plotted))]
+    assert np.max(np.abs(finite_steps)) < 1.0  # one 0.01 s step never turns the arm by a radian
+    assert len(goal) == 1
 
 
 # -- listeners started before and during the wait get every message ----------------------------------------

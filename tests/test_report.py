@@ -8,7 +8,9 @@ import pytest
 
 import plant_equations as eq
 from mcsps_ros.core.problems import make_problem
+from mcsps_ros.recording import replay
 from mcsps_ros.reproduction import experiment, report
+from mcsps_ros.reproduction.results import share_text
 
 
 def _run(tmp_path, name, argv):
@@ -50,19 +52,21 @@ def metric_matrix(run):
     return np.array([t["metric"] for t in trials(run)], dtype=float)
 
 
-def check_mean_std_curve(ax, index, x, metric):
-    """Curve ``index`` of ``ax`` plots the mean over trials against ``x``, with bars of +- one std."""
-    container = ax.containers[index]
-    line, _, (bars,) = container.lines
-    mean, std = metric.mean(axis=0), metric.std(axis=0)
+def check_median_band(ax, index, x, metric, bounds=None):
+    """Curve ``index`` of ``ax`` plots the median over trials against ``x``, with the band between the 25th
+    and 75th percentiles filled (``bounds``: the metric's range, which the band must not leave)."""
+    line, band = ax.lines[index], ax.collections[index]
+    lower, median, upper = np.percentile(metric, [25, 50, 75], axis=0)
     np.testing.assert_allclose(line.get_xdata(), x)
-    np.testing.assert_allclose(line.get_ydata(), mean)
-    segments = bars.get_segments()
-    assert segments, "no error bars"
-    for segment in segments:
-        (x0, low), (x1, high) = segment
-        k = int(np.flatnonzero(np.isclose(x, x0))[0])
-        assert x0 == x1 and low == pytest.approx(mean[k] - std[k]) and high == pytest.approx(mean[k] + std[k])
+    np.testing.assert_allclose(line.get_ydata(), median)
+    [path] = band.get_paths()
+    vertices = path.vertices
+    for k, xk in enumerate(x):
+        ys = vertices[np.isclose(vertices[:, 0], xk), 1]
+        assert ys.min() == pytest.approx(lower[k]) and ys.max() == pytest.approx(upper[k]), k
+    if bounds is not None:
+        assert bounds[0] <= vertices[:, 1].min() and vertices[:, 1].max() <= bounds[1]
+    assert "median, 25-75 % band" in line.get_label() or "median, 25-75 % band" in ax.get_ylabel()
 
 
 def test_report_draws_every_figure_at_its_size(runs, tmp_path, capsys):
@@ -94,17 +98,26 @@ def figures(runs, tmp_path_factory):
 
 @pytest.mark.parametrize("name, run", [("fig1.png", "pendulum"), ("fig1_keep.png", "keep"),
                                        ("fig1_gradient.png", "gradient"), ("fig2a.png", "mountain_car")])
-def test_curves_plot_mean_and_std_of_the_results_file(figures, runs, name, run):
+def test_curves_plot_median_and_quartiles_of_the_results_file(figures, runs, name, run):
     [ax] = figures[name].axes
     rows = trials(runs[run])
-    check_mean_std_curve(ax, 0, np.array(rows[0]["iteration"], dtype=float), metric_matrix(runs[run]))
+    bounds = (0, 3000) if name.startswith("fig1") else (1, 1500)
+    check_median_band(ax, 0, np.array(rows[0]["iteration"], dtype=float), metric_matrix(runs[run]), bounds)
+
+
+def test_the_band_stays_within_the_metrics_bounds_where_mean_std_does_not():
+    # Nine trials at the 3000-step cap and one that fell at 100: mean + std passes 3000, the quartiles do not.
+    metric = np.array([[3000.0]] * 9 + [[100.0]])
+    assert metric.mean() + metric.std() > 3000
+    lower, median, upper = report.quartile_band(metric)
+    assert (lower[0], median[0], upper[0]) == (3000.0, 3000.0, 3000.0)
 
 
 def test_fig3b_plots_mean_and_the_best_trial(figures, runs):
     [ax] = figures["fig3b.png"].axes
     metric = metric_matrix(runs["acrobot"])
     x = np.array(trials(runs["acrobot"])[0]["iteration"], dtype=float)
-    check_mean_std_curve(ax, 0, x, metric)
+    check_median_band(ax, 0, x, metric, (0, 2000))
     [best] = [line for line in ax.lines if line.get_label() == "best trial"]
     np.testing.assert_allclose(best.get_ydata(), metric[np.argmax(metric[:, -1])])
 
@@ -114,14 +127,20 @@ def test_fig3c_plays_the_best_final_policy(figures, runs):
     best = max(rows, key=lambda t: t["metric"][-1])
     assert best["final_best"] != best["initial_best"]   # else the wrong vector would go unnoticed
     angles, torque, height = figures["fig3c.png"].axes
-    th1, th2 = (line.get_ydata() for line in angles.lines[:2])
     tau = torque.lines[0].get_ydata()
-    np.testing.assert_allclose(angles.lines[0].get_xdata(), 0.01 * np.arange(2001))   # 20 s at dt = 0.01 s
-    np.testing.assert_allclose(torque.lines[0].get_xdata(), 0.01 * np.arange(2000))
-    # The episode of the best trial's final parameters (rollouts follow benchmarks.md: test_rollout.py).
+    np.testing.assert_allclose(torque.lines[0].get_xdata(), 0.01 * np.arange(2000))   # 20 s at dt = 0.01 s
+    # The episode of the best trial's final parameters (rollouts follow benchmarks.md: test_rollout.py), the
+    # angles as published: wrapped, with a NaN break at each wrap so that no line crosses the axes.
     r = make_problem("acrobot").rollout(np.array(best["final_best"]), [[0]], 0, record=True)
-    np.testing.assert_array_equal(np.column_stack([th1, th2]), r.states[0, 0, :, :2])
+    th1, th2 = r.states[0, 0, :, 0], r.states[0, 0, :, 1]
+    for line, angle in zip(angles.lines[:2], (th1, th2)):
+        x, y = replay.wrap_breaks(0.01 * np.arange(2001), angle)
+        np.testing.assert_allclose(line.get_xdata(), x)
+        np.testing.assert_array_equal(line.get_ydata(), y)
+        np.testing.assert_array_equal(y[np.isfinite(y)], angle)          # every sample, unchanged
+    assert np.all((-np.pi / 2 <= th1) & (th1 <= 3 * np.pi / 2))
     np.testing.assert_array_equal(tau, r.commands[0, 0])
+    assert any(p.get_label() == "goal box" for p in angles.patches)    # th1's band [pi/4, 3pi/4]
     assert r.rewards[0, 0].sum() == best["metric"][-1]   # deterministic: the re-test is this episode
     # Tip height l1 sin th1 + l2 sin(th1 + th2) with l1 = l2 = 1 m (th1 = pi/2 upright).
     np.testing.assert_allclose(height.lines[0].get_ydata(), np.sin(th1) + np.sin(th1 + th2), atol=1e-12)
@@ -148,7 +167,7 @@ def test_comparison_plots_trajectories_and_share_at_3000(figures, runs):
         rows = trials(runs[run])
         longest = max(rows, key=lambda t: t["trajectories"][-1])
         x = np.maximum(np.array(longest["trajectories"], dtype=float), 1)
-        check_mean_std_curve(left, k, x, metric_matrix(runs[run]))
+        check_median_band(left, k, x, metric_matrix(runs[run]), (0, 3000))
         # Share of trials whose metric has reached 3000 by each trajectory count.
         first = [next((t["trajectories"][i] for i, m in enumerate(t["metric"]) if m >= 3000), np.inf)
                  for t in rows]
@@ -163,7 +182,7 @@ def test_ablation_plots_one_mean_curve_per_mode(figures, runs):
     [ax] = figures["ablation.png"].axes
     for k, run in enumerate(("pendulum", "keep")):   # reestimate first, then keep
         x = np.array(trials(runs[run])[0]["iteration"], dtype=float)
-        check_mean_std_curve(ax, k, x, metric_matrix(runs[run]))
+        check_median_band(ax, k, x, metric_matrix(runs[run]), (0, 3000))
     assert [t.get_text().split(" ")[0] for t in ax.get_legend().get_texts()] == ["reestimate", "keep"]
 
 
@@ -207,3 +226,30 @@ def test_bad_results_file_is_a_clear_error(tmp_path, capsys):
         report.main([str(bad), "--out", str(tmp_path / "o")])
     assert exc.value.code == 2
     assert "not an mcsps_ros results file" in capsys.readouterr().err
+
+
+def test_fig3c_and_replay_png_plot_the_same_angles_for_the_same_episode(figures, runs, tmp_path):
+    """One convention in both figures: the recording of the best final policy's episode (key 0, episode 0, as
+    Fig. 3c rolls it out), drawn by replay --png, has exactly Fig. 3c's theta1 and theta2 values."""
+    import matplotlib.pyplot as plt
+
+    from mcsps_ros.recording.bag import read_recording, record_best_policy
+
+    best = max(trials(runs["acrobot"]), key=lambda t: t["metric"][-1])
+    path = tmp_path / "best.mcap"
+    record_best_policy(make_problem("acrobot"), np.array(best["final_best"]), path, key=0, episodes=1)
+    fig, _ = replay.draw(read_recording(path))
+    try:
+        for panel in (0, 1):
+            np.testing.assert_array_equal(fig.axes[panel].lines[0].get_ydata(),
+                                          figures["fig3c.png"].axes[0].lines[panel].get_ydata())
+        assert any(p.get_label() == "goal box" for p in fig.axes[0].patches)
+    finally:
+        plt.close(fig)
+
+
+def test_shares_print_counts_and_one_decimal():
+    assert share_text(998 / 1000, 1000) == "998 of 1000 (99.8 %)"
+    assert share_text(1.0, 1000) == "1000 of 1000 (100.0 %)"
+    assert share_text(1 / 3, 3) == "1 of 3 (33.3 %)"
+    assert share_text(0.0, 0) == "0 of 0"

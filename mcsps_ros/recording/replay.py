@@ -69,8 +69,28 @@ def render_png(recording, out):
     return n_panels
 
 
+def wrap_breaks(t, values):
+    """``(t, values)`` with a NaN point inserted between two samples whose values differ by more than pi: a
+    wrapped angle, plotted as published (the acrobot's th1 in [-pi/2, 3pi/2], th2 in [-pi, pi],
+    docs/benchmarks.md), without a vertical line drawn across each wrap. Both figures (replay --png, report
+    Fig. 3c) plot angles through this."""
+    t, values = np.asarray(t, dtype=float), np.asarray(values, dtype=float)
+    jumps = np.nonzero(np.abs(np.diff(values)) > np.pi)[0] + 1
+    return np.insert(t, jumps, (t[jumps - 1] + t[jumps]) / 2), np.insert(values, jumps, np.nan)
+
+
+def mark_acrobot_goal(th1_axis, th2_axis):
+    """Shade the goal box's angle ranges (th1 in [pi/4, 3pi/4], |th2| <= pi/4) and th1's upright pi/2."""
+    from ..core.plants import ACRO_GOAL_TH1, ACRO_GOAL_TH2
+
+    th1_axis.axhspan(*ACRO_GOAL_TH1, color="C2", alpha=0.15, lw=0, label="goal box")
+    th1_axis.axhline(np.pi / 2, color="grey", lw=0.6, ls=":")
+    th2_axis.axhspan(-ACRO_GOAL_TH2, ACRO_GOAL_TH2, color="C2", alpha=0.15, lw=0)
+
+
 def draw(recording):
-    """``(Figure, panel count)``: one panel per state component (angles unwrapped), command, applied, reward."""
+    """``(Figure, panel count)``: one panel per state component (angles as published, wrapped, see
+    :func:`wrap_breaks`; the acrobot's goal box shaded), command, applied, reward."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -90,15 +110,15 @@ def draw(recording):
         t = e.times_ns / 1e9                   # s of simulated time
         label = f"episode {e.episode} ({e.steps} steps, return {e.total:g})"
         for i in range(dim):
-            values = e.states[:, i]
+            x, values = t, e.states[:, i]
             if i < len(units) and units[i] == "rad" and len(values):
-                # The acrobot's dynamics wrap th1 at the hanging position and th2 at pi: plot the angle
-                # continuously (the same angle, without the 2 pi jumps of a sawtooth).
-                values = np.unwrap(values)
-            axes[i].plot(t, values, lw=0.8, label=label)
+                x, values = wrap_breaks(t, values)
+            axes[i].plot(x, values, lw=0.8, label=label)
         n = e.steps                            # per-step quantities are plotted at the start of their step
         for ax, values in zip(axes[dim:], (e.commands, e.applied, e.rewards)):
             ax.step(t[:n], values, where="post", lw=0.8)
+    if recording.metadata.get("benchmark") == "acrobot" and dim >= 2:
+        mark_acrobot_goal(axes[0], axes[1])
     for ax, name in zip(axes, panels):
         ax.set_ylabel(name)
         ax.grid(True, alpha=0.3)
