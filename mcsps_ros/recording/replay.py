@@ -79,13 +79,15 @@ def wrap_breaks(t, values):
     return np.insert(t, jumps, (t[jumps - 1] + t[jumps]) / 2), np.insert(values, jumps, np.nan)
 
 
-def mark_acrobot_goal(th1_axis, th2_axis):
-    """Shade the goal box's angle ranges (th1 in [pi/4, 3pi/4], |th2| <= pi/4) and th1's upright pi/2."""
+def mark_acrobot_goal(th1_axis, th2_axis=None):
+    """Shade the goal box's th1 range [pi/4, 3pi/4] (and on ``th2_axis``, if given, |th2| <= pi/4; not on a
+    shared axis, where the two bands would read as one) and th1's upright pi/2."""
     from ..core.plants import ACRO_GOAL_TH1, ACRO_GOAL_TH2
 
     th1_axis.axhspan(*ACRO_GOAL_TH1, color="C2", alpha=0.15, lw=0, label="goal box")
     th1_axis.axhline(np.pi / 2, color="grey", lw=0.6, ls=":")
-    th2_axis.axhspan(-ACRO_GOAL_TH2, ACRO_GOAL_TH2, color="C2", alpha=0.15, lw=0)
+    if th2_axis is not None:
+        th2_axis.axhspan(-ACRO_GOAL_TH2, ACRO_GOAL_TH2, color="C2", alpha=0.15, lw=0)
 
 
 def draw(recording):

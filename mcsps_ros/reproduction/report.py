@@ -216,9 +216,9 @@ def figure3c(results, path, trial=None, keep=None):
     time_s = np.arange(n + 1) * ACRO_DT
     fig, axes = _figure("trajectory", nrows=3, sharex=True)
     # As published and as replay --png draws them: th1 wrapped into [-pi/2, 3pi/2], th2 into [-pi, pi].
-    axes[0].plot(*wrap_breaks(time_s, states[:, 0]), label="theta1 (pi/2 = up)")
+    axes[0].plot(*wrap_breaks(time_s, states[:, 0]), label="theta1 (pi/2 = up; shaded: its goal range)")
     axes[0].plot(*wrap_breaks(time_s, states[:, 1]), label="theta2 (relative)")
-    mark_acrobot_goal(axes[0], axes[0])
+    mark_acrobot_goal(axes[0])            # th1's goal range (both angles share this panel)
     axes[0].set_ylabel("angle (rad)")
     axes[0].legend(fontsize=7, loc="best")
     axes[1].plot(time_s[:-1], torque, lw=0.8, color="C2")
