@@ -113,7 +113,10 @@ def mega(steps_per_s):
 
 
 def number(x, digits=1):
-    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:,.{digits}f}"
+    """A figure with ``digits`` decimals; whole numbers (digits 0) with thousands separators."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:,.0f}" if digits == 0 else f"{x:.{digits}f}"
 
 
 def count(share, trials):
@@ -183,12 +186,14 @@ def realtime_rate_table(doc):
 
 
 METRIC = {"pendulum": "balancing steps", "mountain_car": "steps to goal", "acrobot": "steps in the goal box"}
+STEP = {"mountain_car": "epoch"}  # what one iteration is called in the paper (default: iteration)
 
 
 def headline_text(h):
     """A run's headline in words: the final metric and, for the pendulum, how many reached 3000."""
     n = h["trials"]
-    text = (f"{METRIC[h['benchmark']]} at iteration {h['iterations']}: {number(h['final_metric_mean'])} "
+    text = (f"{METRIC[h['benchmark']]} at {STEP.get(h['benchmark'], 'iteration')} {h['iterations']}: "
+            f"{number(h['final_metric_mean'])} "
             f"+- {number(h['final_metric_std'])} (median {number(h['final_metric_median'])}, best "
             f"{number(h['final_metric_best'])}, worst {number(h['final_metric_worst'])})")
     if h["benchmark"] == "pendulum":
@@ -236,16 +241,15 @@ def readme_results_table(doc):
             continue
         h, n = r["headline"], r["headline"]["trials"]
         if r["run"] == "pendulum":
-            ours = (f"{count(h.get('share_reached_3000'), n)} trials reach 3000 steps, first at iteration "
+            ours = (f"{count(h.get('share_reached_3000'), n)} reach 3000 steps, first at iteration "
                     f"{number(h.get('mean_iteration_to_3000'))} on average; with the final selection "
                     f"{count(h.get('share_selected_at_2990'), n)} end at >= 2990")
         elif r["run"] == "pendulum_gradient":
-            ours = (f"{count(h.get('share_reached_3000'), n)} reach 3000 within "
-                    f"{number(h['trajectories_final_mean'], 0)} trajectories, after "
-                    f"{number(h.get('mean_trajectories_to_3000'), 0)} on average")
+            ours = (f"{count(h.get('share_reached_3000'), n)} reach 3000 steps, after "
+                    f"{number(h.get('mean_trajectories_to_3000'), 0)} trajectories on average")
         else:
             ours = (f"{number(h['final_metric_mean'])} +- {number(h['final_metric_std'])} {METRIC[h['benchmark']]} "
-                    f"at iteration {h['iterations']} (best {number(h['final_metric_best'])})")
+                    f"at {STEP.get(h['benchmark'], 'iteration')} {h['iterations']} (best {number(h['final_metric_best'])})")
         out.append([PLANT.get(h["benchmark"], h["benchmark"]) + (" (gradient)" if h["method"] == "gradient" else ""),
                     PAPER[r["run"]], f"{n} trials: {ours}"])
     return table(["benchmark", "paper", "here (reduced run)"], out)
