@@ -217,7 +217,7 @@ def test_bad_selection_settings():
 
 def test_train_without_selection_reproduces_the_old_history(capsys):
     # Seed 0, the paper's protocol: the final re-test of the paper's pick as measured before the
-    # selection existed (2993.478 balancing steps, README quick start).
+    # selection existed (2993.478 balancing steps).
     assert train.main(["--no-final-selection", "--every", "50"]) == 0
     without = capsys.readouterr().out
     assert "final best: balancing_steps 2993.5" in without and "final selection" not in without

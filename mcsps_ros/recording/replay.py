@@ -34,6 +34,7 @@ import time
 
 import numpy as np
 
+from .. import files
 from ..topics import CLOCK, STATE
 from .bag import RecordingError, normalise_namespace, read_recording, topic_name
 
@@ -64,7 +65,7 @@ def render_png(recording, out):
     import matplotlib.pyplot as plt
 
     fig, n_panels = draw(recording)
-    fig.savefig(out, dpi=DPI)            # no tight bbox: the size stays png_size(n_panels)
+    files.save_figure(fig, out, dpi=DPI)  # atomic; no tight bbox: the size stays png_size(n_panels)
     plt.close(fig)
     return n_panels
 
