@@ -1,10 +1,14 @@
-"""Shared helpers for the node tests: node processes, a probe node, spinning with deadlines.
+"""Shared helpers for the node tests: node processes, a probe node, spinning with deadlines, exact comparisons.
 
 Processes inherit ``os.environ`` unchanged (conftest.py has set the ROS
-domain, localhost-only discovery and the log folder) and run in their own
-session so a signal reaches only them. Every wait has a deadline.
+domain, localhost-only discovery, the log folder and the run's token) and run in
+their own session so a signal reaches only them; they die with the process that
+started them (:func:`die_with_parent`), even when that one is SIGKILLed. Every
+wait has a deadline.
 """
 
+import ctypes
+import json
 import os
 import signal
 import subprocess
@@ -13,6 +17,7 @@ import time
 import uuid
 import warnings
 
+import numpy as np
 import rclpy
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -21,7 +26,33 @@ from mcsps_ros.nodes.common import STREAM_QOS, spin_until
 from mcsps_ros.nodes.ros_evaluator import ResentCall
 
 __all__ = ["unique_namespace", "start_node", "stop", "through_clean_up_bound", "Probe", "spin_until", "STREAM_QOS",
-           "run_node_cmd", "output", "RosEnv", "call_service"]
+           "run_node_cmd", "output", "RosEnv", "call_service", "assert_bits_equal", "assert_checkpoint_matches",
+           "assert_best_policy_recording"]
+
+
+_PR_SET_PDEATHSIG = 1   # linux/prctl.h
+try:
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):  # not Linux: conftest's reaper still ends the run's processes
+    _prctl = None
+
+
+def die_with_parent():
+    """A ``preexec_fn`` for :class:`subprocess.Popen`: the child gets SIGKILL when the thread that started it
+    ends (``PR_SET_PDEATHSIG``, kept across ``exec``), in a session of its own too. A test run killed with
+    SIGKILL (or an xdist worker) leaves no node behind for the next run to share its domain with.
+
+    Start processes from the test's own thread: the signal follows the starting thread, not its process.
+    """
+    parent = os.getpid()
+
+    def preexec():
+        if _prctl is not None:
+            _prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the prctl took: die now, as it would have made us
+            os._exit(137)
+
+    return preexec
 
 
 class RosEnv:
@@ -75,7 +106,8 @@ def start_node(name, namespace=None, *ros_args, log_dir=None, cwd=None):
         err = open(os.path.join(log_dir, f"{stem}.err"), "w")
     else:
         out = err = subprocess.DEVNULL
-    proc = subprocess.Popen(cmd, env=os.environ.copy(), stdout=out, stderr=err, cwd=cwd, start_new_session=True)
+    proc = subprocess.Popen(cmd, env=os.environ.copy(), stdout=out, stderr=err, cwd=cwd, start_new_session=True,
+                            preexec_fn=die_with_parent())
     proc.log_dir = log_dir
     proc.node_name = name
     proc.log_stem = stem
@@ -134,7 +166,7 @@ def stop(*procs, sig=signal.SIGINT, timeout=60.0):
 def run_node_cmd(name, *ros_args, timeout=60.0, cwd=None):
     """Run node ``name`` to completion; returns the CompletedProcess (text output)."""
     return subprocess.run(node_command(name, None, *ros_args), env=os.environ.copy(), capture_output=True,
-                          text=True, timeout=timeout, cwd=cwd)
+                          text=True, timeout=timeout, cwd=cwd, preexec_fn=die_with_parent())
 
 
 class Probe:
@@ -160,3 +192,62 @@ class Probe:
 
     def close(self):
         self.env.drop(self.node)
+
+
+def assert_bits_equal(got, want, name):
+    """``got`` and ``want`` hold the same float64 values bit for bit (so -0.0 is not 0.0, and shapes agree)."""
+    got, want = np.ascontiguousarray(got, dtype=np.float64), np.ascontiguousarray(want, dtype=np.float64)
+    assert got.shape == want.shape, (name, got.shape, want.shape)
+    differ = np.flatnonzero(got.view(np.uint64) != want.view(np.uint64))
+    assert differ.size == 0, (f"{name}: {differ.size} of {got.size} values differ, first at flat index {differ[0]}: "
+                              f"{got.flat[differ[0]]!r} != {want.flat[differ[0]]!r}")
+
+
+def _without_seconds(state):
+    # Wall-clock time per iteration: the only field of a search's state that no seed decides.
+    return dict(state, history=[{k: v for k, v in row.items() if k != "seconds"} for row in state["history"]])
+
+
+def assert_checkpoint_matches(path, search):
+    """The checkpoint an optimizer wrote at ``path`` at its end holds ``search``'s configuration and state
+    (the swarm's arrays and generator, the evaluators' counters, the whole history) exactly: every float as
+    the same double (JSON keeps them exact), ``seconds`` left out."""
+    from mcsps_ros.recording import checkpoint
+
+    doc = checkpoint.read(path)
+    assert checkpoint.differences(doc["configuration"], search.configuration()) == []
+    want = json.loads(json.dumps(search.state()))
+    assert len(doc["state"]["history"]) == len(want["history"]), (doc["state"]["history"], want["history"])
+    for got_row, want_row in zip(_without_seconds(doc["state"])["history"], _without_seconds(want)["history"]):
+        assert got_row == want_row, (got_row, want_row)
+    assert _without_seconds(doc["state"]) == _without_seconds(want)
+    return doc
+
+
+def assert_best_policy_recording(path, problem, position=None, metadata=None):
+    """Read the optimizer's MCAP at ``path`` back and check what it holds: one policy (``position`` bit for bit
+    if given), the ``metadata`` given (each value exactly), and episodes 0.. of that policy under the recorded
+    key, each equal bit for bit to the batch kernels' rollout (steps, return, states, commands, rewards)."""
+    from mcsps_ros.recording.bag import read_recording
+
+    recording = read_recording(path)
+    assert recording.metadata["benchmark"] == problem.name and recording.metadata["recorded_by"] == "optimizer"
+    for name, value in (metadata or {}).items():
+        assert recording.metadata[name] == value, (name, recording.metadata[name], value)
+    assert len(recording.policies) == 1
+    params = np.asarray(recording.policies[0])
+    if position is not None:
+        assert_bits_equal(params, position, "policy")
+    key, n = recording.metadata["key"], recording.metadata["episodes"]
+    assert n >= 1 and [(e.key, e.episode, e.complete) for e in recording.episodes] == [(key, m, True)
+                                                                                        for m in range(n)]
+    batch = problem.rollout(params[None, :], np.arange(n)[None, :], key, record=True)
+    for m, e in enumerate(recording.episodes):
+        t = int(batch.steps[0, m])
+        assert e.steps == t, (m, e.steps, t)
+        assert_bits_equal(e.params, params, f"episode {m} policy")
+        assert_bits_equal(e.total, batch.totals[0, m], f"episode {m} return")
+        assert_bits_equal(e.states, batch.states[0, m, :t + 1], f"episode {m} states")
+        for name in ("commands", "applied", "rewards"):
+            assert_bits_equal(getattr(e, name), getattr(batch, name)[0, m, :t], f"episode {m} {name}")
+    return recording

@@ -34,6 +34,8 @@ from mcsps_ros.nodes.common import CLOCK_QOS, PROGRESS_QOS, STREAM_QOS, UPDATE_Q
 from mcsps_ros.recording.bag import CHANNELS, DEFINITIONS
 from ros_helpers import Probe, output, start_node, stop, unique_namespace
 
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
+
 websockets_sync = pytest.importorskip("websockets.sync.client")
 pytest.importorskip("foxglove")
 

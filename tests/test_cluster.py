@@ -23,6 +23,8 @@ import mcsps_ros
 from mcsps_ros.reproduction import experiment
 from mcsps_ros.reproduction.results import FILENAME, load_results
 
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
+
 DASK = os.path.join(os.path.dirname(sys.executable), "dask")
 STARTUP = 180  # s: processes start slowly while both cores are busy
 RUN = 300      # s: longest a test's experiment may take on a loaded machine

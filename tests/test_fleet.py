@@ -12,11 +12,13 @@ import pytest
 
 from mcsps_ros.core.problems import make_problem
 from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
-from mcsps_ros.recording.bag import read_recording
-from ros_helpers import output, start_node, stop, unique_namespace
+from ros_helpers import (assert_best_policy_recording, assert_checkpoint_matches, die_with_parent, output, start_node,
+                         stop, unique_namespace)
+
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
 
 RUN = {"seed": 7, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1, "evaluator": "ros",
-       "episode_timeout": 3.0}
+       "episode_timeout": 3.0, "checkpoint_every": 1}
 TIMEOUT = 180.0
 
 
@@ -32,7 +34,10 @@ def batch_history(iterations):
     return search
 
 
-def assert_batch_history(err, search):
+def assert_batch_history(err, checkpoint_path, search):
+    """The optimizer's run is the batch run ``search``: its checkpoint holds the same history and swarm bit for
+    bit, and its log has a line for every iteration (rounded: the exact figures are in the checkpoint)."""
+    assert_checkpoint_matches(checkpoint_path, search)
     for r in search.history:
         assert (f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  balancing_steps "
                 f"{r.best_metric:8.1f}  trajectories {r.trajectories_used}  ") in err, err
@@ -52,13 +57,14 @@ def test_a_fleet_trains_exactly_like_the_batch_engine(tmp_path, n_pairs):
     logs = str(tmp_path)
     fleet = subprocess.Popen([sys.executable, "-m", "mcsps_ros.nodes.fleet", "--pairs", str(n_pairs), "--prefix",
                               prefix], env=os.environ.copy(), start_new_session=True, text=True,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=die_with_parent())
     bag = tmp_path / "best.mcap"
+    state = tmp_path / "state.json"
     try:
         announced = fleet.stdout.readline() + fleet.stdout.readline()
         pairs = [f"{prefix}{i}" for i in range(n_pairs)]
         assert f'"pairs:=[{", ".join(pairs)}]"' in announced, announced
-        opt = optimizer(unique_namespace(), pairs, logs, iterations=3, bag_path=str(bag))
+        opt = optimizer(unique_namespace(), pairs, logs, iterations=3, bag_path=str(bag), checkpoint_path=str(state))
         try:
             status = opt.wait(timeout=TIMEOUT)
         finally:
@@ -70,11 +76,12 @@ def test_a_fleet_trains_exactly_like_the_batch_engine(tmp_path, n_pairs):
     assert status == 0, opt_err
     assert f"pair{'s' if n_pairs > 1 else ''} in {', '.join(pairs)}" in opt_err
     search = batch_history(3)
-    assert_batch_history(opt_err, search)
-    # Full precision: the final best policy and its stored estimate are the batch run's.
-    position, estimate = search.best()
-    recording = read_recording(bag)
-    assert (recording.policies[0] == position).all() and recording.metadata["best_estimate"] == estimate
+    assert_batch_history(opt_err, state, search)
+    # The final selection's choice and its figures are the batch run's; its episodes the batch kernels'.
+    selection = search.final_selection()
+    assert_best_policy_recording(bag, search.problem, selection.position, {
+        "seed": RUN["seed"], "best_estimate": selection.estimate, "best_metric": selection.metric, "iterations": 3,
+        "trajectories_used": search.history[-1].trajectories_used})
     assert fleet.returncode == 0 and f"stopped {n_pairs} pair(s)" in err, err
     assert "Traceback" not in err
 
@@ -95,7 +102,8 @@ def test_a_pair_killed_mid_run_is_dropped_and_the_history_stays_the_batch_one(tm
     prefix = f"{unique_namespace()}/p"
     logs = str(tmp_path)
     procs = start_pairs(prefix, 2, logs)
-    opt = optimizer(unique_namespace(), list(procs), logs, iterations=12, bag_path="none")
+    state = tmp_path / "state.json"
+    opt = optimizer(unique_namespace(), list(procs), logs, iterations=12, bag_path="none", checkpoint_path=str(state))
     try:
         wait_for(opt, "iteration     2")
         stop(*procs[f"{prefix}1"], sig=signal.SIGKILL)
@@ -105,7 +113,7 @@ def test_a_pair_killed_mid_run_is_dropped_and_the_history_stays_the_batch_one(tm
     _, err = output(opt)
     assert status == 0, err
     assert re.search(rf"dropping the pair {re.escape(prefix)}1: .*its episode runs again on another pair", err), err
-    assert_batch_history(err, batch_history(12))
+    assert_batch_history(err, state, batch_history(12))
 
 
 def test_with_every_pair_gone_the_optimizer_exits_1_naming_them(tmp_path):
@@ -131,5 +139,5 @@ def test_fleet_refuses_bad_arguments():
                        (["--pairs", "2", "--cpus", "x"], "--cpus must be comma-separated integers"),
                        (["--pairs", "2", "--cpus", "4095"], "may only use CPUs")):
         res = subprocess.run([sys.executable, "-m", "mcsps_ros.nodes.fleet", *args], capture_output=True, text=True,
-                             timeout=60)
+                             timeout=60, preexec_fn=die_with_parent())
         assert res.returncode == 2 and says in res.stderr, (args, res.stderr)

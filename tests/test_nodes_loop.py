@@ -20,18 +20,21 @@ from mcsps_ros.nodes.common import LATCHED_QOS
 from mcsps_ros.nodes.controller import ControllerNode
 from mcsps_ros.nodes.ros_evaluator import RosEvaluationError, RosRollouts
 from mcsps_ros.nodes.simulator import SimulatorNode
-from ros_helpers import STREAM_QOS, Probe, output, spin_until, start_node, stop, unique_namespace
+from ros_helpers import (STREAM_QOS, Probe, assert_bits_equal, output, spin_until, start_node, stop,
+                         unique_namespace)
+
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
 
 TIMEOUT = 30.0
 KEY = 0x5EED_1234_ABCD  # any 63-bit rollout key
 
 
-def assert_same_episodes(got, want, atol=1e-12):
-    """Recorded rollouts through ROS equal the batch engine's: lengths and returns exactly, per-step arrays to atol."""
+def assert_same_episodes(got, want):
+    """Recorded rollouts through ROS equal the batch engine's bit for bit: lengths, returns and every per-step
+    array (the simulator and controller nodes run the kernels' own scalar functions, one step per message)."""
     np.testing.assert_array_equal(got.steps, want.steps)
-    np.testing.assert_array_equal(got.totals, want.totals)
-    for name in ("states", "commands", "applied", "rewards"):
-        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0, atol=atol, err_msg=name)
+    for name in ("totals", "states", "commands", "applied", "rewards"):
+        assert_bits_equal(getattr(got, name), getattr(want, name), name)
 
 
 def policy(problem):
@@ -65,12 +68,8 @@ def test_seeded_episodes_through_ros_equal_the_batch_engine(ros, tmp_path, bench
             episodes = np.array([[0]])
         via_ros = rollouts.rollout(params[None, :], episodes, KEY, record=True)
         batch = problem.rollout(params[None, :], episodes, KEY, record=True)
-        np.testing.assert_array_equal(via_ros.steps, batch.steps)
-        np.testing.assert_allclose(via_ros.totals, batch.totals, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(problem.trajectory_fitness(via_ros), problem.trajectory_fitness(batch), atol=1e-12)
-        for name in ("states", "commands", "applied", "rewards"):
-            np.testing.assert_allclose(getattr(via_ros, name), getattr(batch, name), rtol=0, atol=1e-9,
-                                       err_msg=name)
+        assert_same_episodes(via_ros, batch)
+        assert_bits_equal(problem.trajectory_fitness(via_ros), problem.trajectory_fitness(batch), "fitness")
         assert via_ros.steps.min() > 5, via_ros.steps  # long enough episodes to mean something
         if problem.noisy:
             assert len(set(via_ros.steps.ravel())) > 1  # different seeds, different episodes
@@ -113,7 +112,7 @@ def test_realtime_mode_publishes_one_state_per_tick(ros, tmp_path):
     for step in range(tags[0][2]):
         state = problem.plant.step(state, 0.0, 0, 0, step)[0]
     got = topics.joints_to_state(msgs[0].position, msgs[0].velocity)
-    np.testing.assert_allclose(got, state, atol=1e-9)
+    assert_bits_equal(got, state, "state")
     assert code == 0
 
 

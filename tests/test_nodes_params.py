@@ -14,6 +14,8 @@ from mcsps_ros import topics
 from mcsps_ros.core.problems import make_problem
 from ros_helpers import Probe, call_service, output, run_node_cmd, spin_until, start_node, stop, unique_namespace
 
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
+
 TIMEOUT = 20.0
 
 

@@ -1,5 +1,6 @@
 """The optimizer as a process: training through the ros evaluator, the monitor, failures, the default run."""
 
+import json
 import signal
 import time
 
@@ -13,8 +14,10 @@ from mcsps_ros import topics
 from mcsps_ros.core.problems import make_problem
 from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes.common import LATCHED_QOS
-from ros_helpers import (Probe, call_service, output, run_node_cmd, spin_until, start_node, stop,
-                         unique_namespace)
+from ros_helpers import (Probe, assert_best_policy_recording, assert_checkpoint_matches, call_service, output,
+                         run_node_cmd, spin_until, start_node, stop, unique_namespace)
+
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
 
 TINY = {"seed": 3, "iterations": 3, "swarm.size": 4, "retest_trajectories": 5, "log_every": 1}
 
@@ -37,10 +40,13 @@ def wait_exit(proc, timeout):
 def test_three_processes_train_through_the_ros_evaluator(tmp_path):
     ns = unique_namespace()
     bag = tmp_path / "tiny.mcap"
+    state = tmp_path / "state.json"
     logs = str(tmp_path)
     pair = [start_node("simulator", ns, "-p", "mode:=lockstep", log_dir=logs),
             start_node("controller", ns, log_dir=logs)]
-    opt = start_node("optimizer", ns, *ros_args({**TINY, "evaluator": "ros", "bag_path": str(bag)}), log_dir=logs)
+    # The checkpoint holds the history and the swarm at full precision (the log lines round them).
+    opt = start_node("optimizer", ns, *ros_args({**TINY, "evaluator": "ros", "bag_path": str(bag),
+                                                 "checkpoint_path": str(state), "checkpoint_every": 1}), log_dir=logs)
     try:
         status = wait_exit(opt, 90)
     finally:
@@ -49,13 +55,19 @@ def test_three_processes_train_through_the_ros_evaluator(tmp_path):
     _, err = output(opt)
     assert status == 0, err
     assert "ros evaluator" in err
-    # The same run in-process with the batch evaluator: the identical history.
+    # The same run in-process with the batch evaluator: the identical history and swarm, bit for bit.
     problem = make_problem("pendulum")
     search = MonteCarloSwarmPolicySearch(problem, seed=3, trajectories=1, retest_trajectories=5, size=4)
     for r in search.run(3):
         assert (f"iteration {r.iteration:5d}  best estimate {r.best_estimate:10.4f}  balancing_steps "
                 f"{r.best_metric:8.1f}  trajectories {r.trajectories_used}  ") in err, err
-    assert bag.exists() and bag.stat().st_size > 0, err
+    assert_checkpoint_matches(state, search)
+    # The MCAP of the final selection's choice, its episodes those of the batch kernels.
+    selection = search.final_selection()
+    last = search.history[-1]
+    assert_best_policy_recording(bag, problem, selection.position, {
+        "seed": 3, "best_estimate": selection.estimate, "best_metric": selection.metric, "iterations": 3,
+        "trajectories_used": last.trajectories_used, "episodes": 3})
     assert codes == [0, 0], [output(p) for p in pair]
 
 
@@ -169,8 +181,10 @@ def test_optimizer_with_no_arguments_runs_the_paper_protocol(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "25 particles, 200 iterations, M = 1, best re-tested on 500 trajectories" in res.stderr
     assert "iteration   200" in res.stderr and "final best: balancing_steps" in res.stderr
-    bag = tmp_path / "bags" / "pendulum_best_0.mcap"
-    assert bag.exists() and bag.stat().st_size > 0
+    # The policy chosen, and three episodes of it that are the batch kernels' for the recorded re-test key.
+    recording = assert_best_policy_recording(tmp_path / "bags" / "pendulum_best_0.mcap", make_problem("pendulum"),
+                                             metadata={"seed": 0, "iterations": 200, "episodes": 3})
+    assert json.loads(recording.metadata["configuration"])["benchmark"] == "pendulum"
 
 
 @pytest.mark.parametrize("simulated, mode, controlled, says", [

@@ -14,6 +14,8 @@ from rclpy.parameter import parameter_value_to_python
 from mcsps_ros import config
 from ros_helpers import Probe, call_service, output, start_node, stop, unique_namespace
 
+pytestmark = pytest.mark.ros  # starts ROS node processes or servers
+
 TIMEOUT = 60.0
 
 

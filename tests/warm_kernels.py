@@ -1,0 +1,82 @@
+"""Compile (or load from numba's cache) the kernels the tests use, before the xdist workers start.
+
+numba caches each compiled kernel in a file beside its module (``__pycache__``), written under a
+temporary name and renamed into place, so processes may compile side by side safely; but on a fresh
+clone every worker would compile the same kernels at once, each taking a core for a minute. The xdist
+controller runs this once instead (conftest.py), one process per part so two cores compile at once;
+the workers then load the cached code. Nothing here checks results: the tests do.
+
+``python warm_kernels.py PART`` warms one part (:data:`PARTS`); :func:`warm_in_parallel` runs them all.
+"""
+
+import os
+import subprocess
+import sys
+
+# About equal shares of the compile work (the lane kernels take as long as all the rest of a plant's).
+PARTS = ("gibbs_single", "gibbs_lanes", "acrobot")
+
+
+def _gibbs(n_episodes, searches):
+    import numpy as np
+
+    from mcsps_ros.core.gradient import PolicyGradient
+    from mcsps_ros.core.problems import make_problem
+    from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
+
+    rng = np.random.default_rng(0)
+    for name in ("pendulum", "mountain_car"):
+        for maths in ("libm", "vector"):
+            problem = make_problem(name, maths=maths)
+            params = rng.uniform(-2.0, 2.0, (3, problem.n_parameters))
+            episodes = np.arange(3 * n_episodes).reshape(3, n_episodes)
+            for record in (False, True):
+                problem.rollout(params, episodes, 5, record=record)
+            problem.rollout(params, episodes, 5, starts=np.zeros((episodes.size, 2)))
+            if searches:
+                state = problem.plant.initial_state(5, 0)
+                problem.plant.step(state, problem.command(params[0], state, 5, 0, 0), 5, 0, 0)
+        if searches:
+            MonteCarloSwarmPolicySearch(make_problem(name), seed=0, size=4, retest_trajectories=2).run(1)
+            PolicyGradient(make_problem(name), seed=0, batch=2, retest_trajectories=2).run(1)
+
+
+def _acrobot():
+    import numpy as np
+
+    from mcsps_ros.core.problems import make_problem
+    from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
+
+    rng = np.random.default_rng(0)
+    for maths in ("libm", "vector"):
+        problem = make_problem("acrobot", maths=maths)
+        for n_policies in (2, 40):   # one policy at a time and the lanes
+            params = rng.uniform(-3.0, 3.0, (n_policies, problem.n_parameters))
+            episodes = np.zeros((n_policies, 1), dtype=np.int64)
+            problem.rollout(params, episodes, 0)
+            problem.rollout(params, episodes, 0, cutoffs=np.full(n_policies, -100.0))
+            problem.rollout(params[:2], episodes[:2], 0, record=True)
+        state = problem.plant.initial_state()
+        problem.plant.step(state, problem.command(params[0], state), 0, 0, 0)
+    MonteCarloSwarmPolicySearch(make_problem("acrobot"), seed=0, size=4, retest_trajectories=1).run(1)
+
+
+def warm_in_parallel(parts=PARTS):
+    """Warm every part, each in a process of its own, all at once; ``None`` or what failed."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    procs = {part: subprocess.Popen([sys.executable, os.path.abspath(__file__), part], cwd=here,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for part in parts}
+    failed = []
+    for part, proc in procs.items():
+        _, err = proc.communicate()
+        if proc.returncode != 0:
+            last = err.strip().splitlines()[-1:] or [f"exit {proc.returncode}"]
+            failed.append(f"{part}: {last[0]}")
+    return "; ".join(failed) or None
+
+
+if __name__ == "__main__":
+    {"gibbs_single": lambda: _gibbs(2, True),    # one episode at a time (gibbs_batch), searches, gradient
+     "gibbs_lanes": lambda: _gibbs(40, False),   # batches of 8 and more episodes (gibbs_lanes_batch)
+     "acrobot": _acrobot}[sys.argv[1]]()
