@@ -1,6 +1,7 @@
-"""A test run killed with SIGKILL, pytest itself or one xdist worker, leaves none of the processes it started.
+"""Test runs side by side and killed: each xdist worker has a ROS domain, log folder and tmp_path of its own, and
+a run killed with SIGKILL (pytest itself or one xdist worker) leaves none of the processes it started.
 
-A small inner test run (this directory's conftest.py, as a plugin) starts what the suite's tests start: a
+For the second, a small inner test run (this directory's conftest.py, as a plugin) starts what the suite's tests start: a
 node through ros_helpers (in a session of its own), a process of the test's own, and an orphan (a grandchild
 whose parent has exited, in a session of its own). It writes their pids and blocks; this test kills the
 inner pytest (or its xdist worker) with SIGKILL and waits until every one of them is gone. Nothing can
@@ -53,6 +54,49 @@ def test_keeps_the_controller_busy():
 '''
 
 
+ISOLATION = '''
+import json, os
+
+
+def test_records_where_it_runs(tmp_path):
+    record = {"worker": os.environ.get("PYTEST_XDIST_WORKER"), "pid": os.getpid(),
+              "domain": os.environ["ROS_DOMAIN_ID"], "log_dir": os.environ["ROS_LOG_DIR"], "tmp_path": str(tmp_path),
+              "log_dir_exists": os.path.isdir(os.environ["ROS_LOG_DIR"]),
+              "tokens": os.environ["MCSPS_TEST_RUN_TOKENS"].split(":")}
+    with open(os.path.join(os.environ["INNER_OUT"], f"{record['worker']}.json"), "w") as f:
+        json.dump(record, f)
+'''
+
+
+def inner_run(tmp_path, source, *args, **env):
+    """``(command, environment)`` of a pytest run of the test module ``source`` with this folder's conftest.py
+    (as a plugin), none of this project's pytest settings, and ``env`` added to the environment."""
+    (tmp_path / "test_inner.py").write_text(source)
+    (tmp_path / "pytest.ini").write_text("[pytest]\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [TESTS_DIR, os.environ.get("PYTHONPATH")])),
+           "MCSPS_TEST_WARM": "0", **env}
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-c", str(tmp_path / "pytest.ini"), "--rootdir",
+           str(tmp_path), "-p", "no:cacheprovider", *args, str(tmp_path / "test_inner.py")]
+    return cmd, env
+
+
+def test_every_xdist_worker_has_its_own_domain_log_folder_and_tmp_path(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    cmd, env = inner_run(tmp_path, ISOLATION, "-n", "3", "--dist", "each", INNER_OUT=str(out))
+    done = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                          preexec_fn=die_with_parent())
+    assert done.returncode == 0, done.stdout + done.stderr
+    records = [json.loads(p.read_text()) for p in sorted(out.iterdir())]
+    assert sorted(r["worker"] for r in records) == ["gw0", "gw1", "gw2"], records
+    for field in ("pid", "domain", "log_dir", "tmp_path"):
+        assert len({r[field] for r in records}) == 3, (field, records)
+    assert os.environ["ROS_DOMAIN_ID"] not in {r["domain"] for r in records}  # nor this run's
+    assert all(r["log_dir_exists"] and r["log_dir"] != os.environ["ROS_LOG_DIR"] for r in records), records
+    # Every worker's processes carry the controller's token and its own: killing either ends them.
+    assert len({r["tokens"][-2] for r in records}) == 1 and len({r["tokens"][-1] for r in records}) == 3, records
+
+
 def start_time(pid):
     """``(state, start time in clock ticks)`` of process ``pid``, or ``None`` if there is none."""
     try:
@@ -89,14 +133,9 @@ def wait_until(condition, timeout, what):
 
 @pytest.mark.parametrize("victim", ["pytest", "xdist worker"])
 def test_a_killed_run_leaves_no_process_behind(tmp_path, victim):
-    (tmp_path / "test_inner.py").write_text(INNER)
-    (tmp_path / "pytest.ini").write_text("[pytest]\n")
     pids_file = tmp_path / "pids.json"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [TESTS_DIR, os.environ.get("PYTHONPATH")])),
-           "INNER_PIDS": str(pids_file), "MCSPS_TEST_WARM": "0"}
     workers = ["-n", "1", "--max-worker-restart", "1"] if victim == "xdist worker" else ["-n", "0"]
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "conftest", "-c", str(tmp_path / "pytest.ini"), "--rootdir",
-           str(tmp_path), "-p", "no:cacheprovider", *workers, str(tmp_path / "test_inner.py")]
+    cmd, env = inner_run(tmp_path, INNER, *workers, INNER_PIDS=str(pids_file))
     with open(tmp_path / "inner.log", "w") as log:
         inner = subprocess.Popen(cmd, env=env, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT,
                                  start_new_session=True, preexec_fn=die_with_parent())
