@@ -85,6 +85,11 @@ def _run(prog, module, ros=False, raising=False):
 
 def _before_exit(ros):
     """Ready the process for the interpreter's exit, which follows ``main``."""
+    # main's status stands: Python's finalization puts SIG_DFL back for the handlers it ran, so a SIGTERM then
+    # would end the process with -15 after all its work is done. Ignored signals are left as they are.
+    for sig in stopping.SIGNALS:
+        if signal.getsignal(sig) is stopping.record:
+            signal.signal(sig, signal.SIG_IGN)
     # The interpreter's last garbage collections go through every object numba, scipy and rclpy made (well over
     # a second of a stop on a loaded machine, seen as gc_collect_main in the exiting process): the process ends
     # now, so nothing left is worth a collection. Files are closed explicitly before this; atexit handlers,
