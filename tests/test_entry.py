@@ -54,6 +54,19 @@ def test_without_ros_train_still_runs(tmp_path):
     assert done.stdout.splitlines()[-1].startswith("final best: "), done.stdout
 
 
+def test_without_ros_replay_renders_but_publishing_says_what_to_install(tmp_path):
+    (tmp_path / "sitecustomize.py").write_text(NO_ROS_SITECUSTOMIZE)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    bag = os.path.join(os.path.dirname(__file__), "..", "bags", "example_mountain_car.mcap")
+    done = subprocess.run([console_script("replay"), bag], capture_output=True, text=True, timeout=120, env=env)
+    assert (done.returncode, done.stdout) == (2, ""), done.stderr
+    assert done.stderr == "replay: error: rclpy is not installed (pip install 'mcsps_ros[ros,plots]')\n"
+    png = tmp_path / "car.png"
+    done = subprocess.run([console_script("replay"), bag, "--png", str(png)], capture_output=True, text=True,
+                          timeout=300, env=env)
+    assert done.returncode == 0 and png.stat().st_size > 0, done.stderr
+
+
 def test_a_ros_module_missing_from_an_install_is_named():
     from mcsps_ros import entry
 

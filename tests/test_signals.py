@@ -22,7 +22,7 @@ import pytest
 
 from sensor_msgs.msg import JointState
 
-from mcsps_ros import topics
+from mcsps_ros import files, topics
 from mcsps_ros.recording.bag import read_recording
 from ros_helpers import Probe, node_command, through_clean_up_bound, unique_namespace
 
@@ -112,7 +112,7 @@ def assert_whole_or_absent(path):
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
-    assert not os.path.exists(f"{path}.part")
+    assert files.leftovers(path) == [], files.leftovers(path)
     if not os.path.exists(path):
         return None
     recording = read_recording(path)
@@ -250,7 +250,7 @@ def test_optimizer_interrupted_in_its_final_mcap_write_leaves_no_file(request, t
         finally:
             if proc.poll() is None:
                 proc.kill()
-        assert not path.exists() and not os.path.exists(f"{path}.part")
+        assert not path.exists() and files.leftovers(path) == []
 
 
 def test_ctrl_c_to_a_process_group_of_simulator_controller_and_optimizer(request, tmp_path):

@@ -49,6 +49,7 @@ PUBLISHABLE = {
 }
 
 EXIT_BAD_FILE = 2
+EXIT_MISSING_EXTRA = 2  # as every executable whose extra is not installed
 EXIT_INTERRUPTED = 130
 FIGURE_WIDTH_PX = 1200     # PNG width, pixels
 PANEL_HEIGHT_PX = 200      # PNG height per panel, pixels
@@ -333,6 +334,6 @@ def main(argv=None):
     except ImportError as exc:  # the pip route without the `ros` / `plots` extras
         print(f"replay: error: {exc.name or exc} is not installed (pip install 'mcsps_ros[ros,plots]')",
               file=sys.stderr)
-        return 1
+        return EXIT_MISSING_EXTRA
     return 0
 
