@@ -67,6 +67,19 @@ def test_without_ros_replay_renders_but_publishing_says_what_to_install(tmp_path
     assert done.returncode == 0 and png.stat().st_size > 0, done.stderr
 
 
+def test_a_node_that_rcl_refuses_is_one_line_and_exit_2(tmp_path):
+    # Security enforced with an enclave that holds no keys: rcl refuses the node (the PyPI middleware has no
+    # security at all; a ROS install's would miss the certificates), which used to end in a traceback.
+    (tmp_path / "keystore" / "enclaves" / "mcsps").mkdir(parents=True)
+    env = {**os.environ, "ROS_SECURITY_ENABLE": "true", "ROS_SECURITY_STRATEGY": "Enforce",
+           "ROS_SECURITY_KEYSTORE": str(tmp_path / "keystore")}
+    done = subprocess.run([console_script("controller"), "--ros-args", "--enclave", "/mcsps"], capture_output=True,
+                          text=True, timeout=120, env=env, cwd=tmp_path)
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.splitlines()[-1].startswith("controller: cannot start: "), done.stderr
+
+
 def test_a_ros_module_missing_from_an_install_is_named():
     from mcsps_ros import entry
 

@@ -16,6 +16,7 @@ import rclpy.logging
 import yaml
 from rcl_interfaces.msg import ParameterDescriptor
 from rcl_interfaces.srv import SetParameters
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -246,6 +247,13 @@ def _run_node(prog, make_node, argv, body, own_arguments):
             status = body(node, executor)
     except config.ConfigError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
+        status = 2
+    except _rclpy.RCLError as exc:
+        if stage != "starting":
+            raise
+        # rcl refused the node itself (e.g. ROS_SECURITY_ENABLE with a middleware built without security):
+        # one line, as for rclpy.init's refusals above.
+        print(f"{prog}: cannot start: {' '.join(str(exc).split())}", file=sys.stderr)
         status = 2
     except signals.Interrupted as exc:
         _log(node, prog, f"{exc.signal_name} while {stage}: stopping")
