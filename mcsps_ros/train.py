@@ -18,6 +18,7 @@ import signal
 import sys
 
 from . import stopping
+from .core import warmup
 from .core.problems import PROBLEMS, PROTOCOL, make_problem
 from .core.search import MonteCarloSwarmPolicySearch
 from .core.swarm import PERSONAL_BEST_MODES, UPDATES
@@ -95,6 +96,10 @@ def main(argv=None):
           f"best re-tested on {retest} trajectories, seed {args.seed}")
     if resumed is not None:
         print(f"resuming from {args.checkpoint} at iteration {resumed}", flush=True)
+
+    with stopping.prompt_exit("compiling the kernels"):  # one line first if they have to be compiled
+        warmup.compile_kernels(args.benchmark, trajectories=m, retest_trajectories=retest,
+                               log=lambda line: print(f"train: {line}", flush=True))
 
     selecting = False
 

@@ -14,6 +14,7 @@ or torque, rewards per step) is optional and costs memory of
 ``episodes x (max_steps + 1) x state_dim`` floats.
 """
 
+import functools
 import math
 
 import llvmlite.binding as llvm
@@ -141,7 +142,6 @@ def acrobot_episode(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps,
     return total, steps
 
 
-@njit(cache=True, parallel=True)
 def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                 max_steps, record, totals, steps, states, commands, applied, rewards, vector=False):
     """Episodes ``episodes[p, m]`` of policy ``params[p]`` under rollout key ``keys[p]``, in parallel.
@@ -152,43 +152,70 @@ def gibbs_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_
     Start states are drawn from the counters unless ``starts`` has one row
     per episode (row p * M + m). With ``record``, episode p * M + m is
     recorded in row p * M + m of ``states``, ``commands``, ``applied`` and ``rewards``;
-    otherwise those are 1-row placeholders.
+    otherwise those are 1-row placeholders. Runs :func:`gibbs_batch_kernel` of the plant and maths.
     """
-    n_pol, n_traj = episodes.shape
-    given_starts = starts.shape[0] == n_pol * n_traj
-    for i in prange(n_pol * n_traj):
-        idx = np.int64(i)  # prange indices may be unsigned; keep integer arithmetic signed
-        p = idx // n_traj
-        m = idx - p * n_traj
-        episode = episodes[p, m]
-        key = keys[p]
-        s0, s1 = gibbs_start_state(plant_id, starts, given_starts, idx, key, episode)
-        r = idx if record else 0
-        scratch = np.empty(centres0.shape[0] * centres1.shape[0] + centres1.shape[0])
-        totals[p, m], steps[p, m] = gibbs_episode(
-            plant_id, params[p], s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, key, episode,
-            max_steps, record, states[r], commands[r], applied[r], rewards[r], scratch, vector)
+    gibbs_batch_kernel(int(plant_id), bool(vector))(
+        params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys, max_steps, record, totals,
+        steps, states, commands, applied, rewards)
 
 
-@njit(cache=True, parallel=True)
+# A kernel's compile-time constants are closure variables: numba freezes them into the code, so each
+# plant and maths compiles into a dispatcher of its own, on its first call, and a run compiles only what
+# it uses (a flag passed as an argument compiled every branch of it). numba's disk cache keys a closure
+# by its variables' values too, so each one is cached under its own entry.
+@functools.cache
+def gibbs_batch_kernel(plant_id, vector):
+    """The compiled :func:`gibbs_batch` of plant ``plant_id`` (0 pendulum, 1 mountain car) with ``vector``
+    maths or libm's: a numba dispatcher, made on the first request (``plant_id`` int, ``vector`` bool)."""
+
+    @njit(cache=True, parallel=True)
+    def batch(params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys, max_steps, record,
+              totals, steps, states, commands, applied, rewards):
+        n_pol, n_traj = episodes.shape
+        given_starts = starts.shape[0] == n_pol * n_traj
+        for i in prange(n_pol * n_traj):
+            idx = np.int64(i)  # prange indices may be unsigned; keep integer arithmetic signed
+            p = idx // n_traj
+            m = idx - p * n_traj
+            episode = episodes[p, m]
+            key = keys[p]
+            s0, s1 = gibbs_start_state(plant_id, starts, given_starts, idx, key, episode)
+            r = idx if record else 0
+            scratch = np.empty(centres0.shape[0] * centres1.shape[0] + centres1.shape[0])
+            totals[p, m], steps[p, m] = gibbs_episode(
+                plant_id, params[p], s0, s1, centres0, centres1, inv_two_sigma_sq, low, span, key, episode,
+                max_steps, record, states[r], commands[r], applied[r], rewards[r], scratch, vector)
+
+    return batch
+
+
 def acrobot_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states,
                   commands, applied, rewards, cutoffs, vector=False):
     """One (deterministic) acrobot episode per row of ``params``, in parallel (recording as in gibbs_batch).
 
-    ``cutoffs[p]``: :func:`acrobot_episode`'s cutoff of row ``p`` (``-inf`` runs it whole).
+    ``cutoffs[p]``: :func:`acrobot_episode`'s cutoff of row ``p`` (``-inf`` runs it whole). Runs
+    :func:`acrobot_batch_kernel` of the maths.
     """
-    for i in prange(params.shape[0]):
-        p = np.int64(i)
-        r = p if record else 0
-        scratch = np.empty(trig2.shape[1] + m3.shape[0] + m4.shape[0])
-        if vector:
+    acrobot_batch_kernel(bool(vector))(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals,
+                                       steps, states, commands, applied, rewards, cutoffs)
+
+
+@functools.cache
+def acrobot_batch_kernel(vector):
+    """The compiled :func:`acrobot_batch` with ``vector`` maths or libm's (see :func:`gibbs_batch_kernel`)."""
+
+    @njit(cache=True, parallel=True)
+    def batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, record, totals, steps, states, commands,
+              applied, rewards, cutoffs):
+        for i in prange(params.shape[0]):
+            p = np.int64(i)
+            r = p if record else 0
+            scratch = np.empty(trig2.shape[1] + m3.shape[0] + m4.shape[0])
             totals[p], steps[p] = acrobot_episode(params[p], trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps,
                                                   record, states[r], commands[r], applied[r], rewards[r], scratch,
-                                                  cutoffs[p], True)
-        else:
-            totals[p], steps[p] = acrobot_episode(params[p], trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps,
-                                                  record, states[r], commands[r], applied[r], rewards[r], scratch,
-                                                  cutoffs[p], False)
+                                                  cutoffs[p], vector)
+
+    return batch
 
 
 # --------------------------------------------------------------------------
@@ -293,7 +320,8 @@ def _move_lane(j, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_pa
     step[i] = step[j]
     base_a[i] = base_a[j]
     base_n[i] = base_n[j]
-    lane_params[:, i] = lane_params[:, j]
+    for k in range(lane_params.shape[0]):  # a loop: a slice assignment compiles numba's shape checks
+        lane_params[k, i] = lane_params[k, j]
 
 
 # Recorded Gibbs lanes keep each lane's last steps on a tape of this many entries per lane and copy a
@@ -326,193 +354,213 @@ def _flush_lane(i, last_entry, tape_from, ep, step, tape_s0, tape_s1, tape_act, 
         t += 1
 
 
-@njit(cache=True, error_model="numpy")
-def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
-                max_steps, first, last, lanes, totals, steps, vector, record, states, commands, applied, rewards):
-    """Flat episodes ``first..last-1`` of a batch, ``lanes`` at a time in structure-of-arrays form.
+def _gibbs_lanes_of(pendulum):
+    """:func:`gibbs_lanes` of the pendulum (``pendulum`` True) or the mountain car.
 
-    Each step runs the lanes through the same scalar functions as
-    :func:`gibbs_episode`, in the same order (features, logits in feature
-    order, softmax weights, toss, plant step), written as loops over lanes
-    so that LLVM vectorises them; a lane whose episode has ended takes the
-    next episode of the range. Every lane's arithmetic is that of the scalar
-    kernel, so each episode's total and steps are the scalar kernel's bits.
-    With ``record``, each step's post-step state, action, applied force and
-    reward go to the lane's tape (``TAPE_STEPS`` entries) in the lane loop;
-    a lane's run of entries is copied into row p * M + m of the per-step
-    arrays, laid out as :func:`gibbs_batch` records them, when its episode
-    ends, when it moves to another slot, and when the tape is full.
+    The plant is a closure variable: numba then prunes the other plant's lane loop before it types the
+    function, where a plant argument (even a literal one) left both loops for LLVM to compile. One
+    definition of the lanes serves both plants.
     """
-    literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
-    literally(record)  # likewise: without recording, the lane loops are those of the unrecorded kernel
-    n_traj = episodes.shape[1]
-    given_starts = starts.shape[0] == episodes.size
-    w = min(lanes, last - first)
-    block = LANE_BLOCK if vector else 1
-    width = -(-w // block) * block  # idle lanes pad the loops to whole vectors
-    s0 = np.zeros(width)
-    s1 = np.zeros(width)
-    done = np.zeros(width, dtype=np.bool_)
-    total = np.zeros(width)
-    pol = np.zeros(width, dtype=np.int64)
-    ep = np.zeros(width, dtype=np.int64)
-    step = np.zeros(width, dtype=np.int64)
-    base_a = np.zeros(width, dtype=np.uint64)
-    base_n = np.zeros(width, dtype=np.uint64)
-    tape_len = TAPE_STEPS if record else 1
-    # Recording: per step and lane the post-step state, action, applied force and reward (docstring).
-    tape_s0 = np.zeros((tape_len, width))
-    tape_s1 = np.zeros((tape_len, width))
-    tape_act = np.zeros((tape_len, width))
-    tape_frc = np.zeros((tape_len, width))
-    tape_rew = np.zeros((tape_len, width))
-    tape_from = np.zeros(width, dtype=np.int64)  # a lane's first entry not yet copied
-    tb = 0  # the tape entry this step writes
-    lane_params = np.zeros((params.shape[1], width))  # lane-major copy: the lane loops read it contiguously
-    nxt = first
-    for i in range(w):
-        _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep, base_a,
-                    base_n, step, total)
-        if record:
-            states[nxt, 0, 0] = s0[i]
-            states[nxt, 0, 1] = s1[i]
-        lane_params[:, i] = params[pol[i]]
-        nxt += 1
-    active = w  # lanes 0..active-1 hold live episodes; the rest are idle
-    low0, low1, span0, span1 = low[0], low[1], span[0], span[1]
-    c00, c01, c02 = centres0[0], centres0[1], centres0[2]
-    c10, c11, c12 = centres1[0], centres1[1], centres1[2]
-    pendulum = plant_id == PENDULUM_ID
-    while active > 0:
-        # Lane loops (one per plant, so that no branch is left inside): vectorised by LLVM. They run over
-        # the live lanes rounded up to whole blocks.
-        looped = -(-active // block) * block
-        if pendulum:
-            for i in range(looped):
-                q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
-                     lane_params[5, i], lane_params[6, i], lane_params[7, i], lane_params[8, i], lane_params[9, i],
-                     lane_params[10, i], lane_params[11, i], lane_params[12, i], lane_params[13, i],
-                     lane_params[14, i], lane_params[15, i], lane_params[16, i], lane_params[17, i],
-                     lane_params[18, i], lane_params[19, i], lane_params[20, i], lane_params[21, i],
-                     lane_params[22, i], lane_params[23, i], lane_params[24, i], lane_params[25, i],
-                     lane_params[26, i], lane_params[27, i], lane_params[28, i], lane_params[29, i])
-                action = _lane_action(q, s0[i], s1[i], low0, low1, span0, span1, c00, c01, c02, c10, c11, c12,
-                                      inv_two_sigma_sq, stream_uniform(base_a[i], step[i]), vector)
-                force = pendulum_force(action, stream_uniform(base_n[i], step[i]))
-                n0_, n1_, r, d = pendulum_step(s0[i], s1[i], force, vector)
-                s0[i] = n0_
-                s1[i] = n1_
-                total[i] += r
-                done[i] = d
-                step[i] += 1
-                if record:
-                    tape_s0[tb, i] = n0_
-                    tape_s1[tb, i] = n1_
-                    tape_act[tb, i] = action
-                    tape_frc[tb, i] = force
-                    tape_rew[tb, i] = r
-        else:
-            for i in range(looped):
-                q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
-                     lane_params[5, i], lane_params[6, i], lane_params[7, i], lane_params[8, i], lane_params[9, i],
-                     lane_params[10, i], lane_params[11, i], lane_params[12, i], lane_params[13, i],
-                     lane_params[14, i], lane_params[15, i], lane_params[16, i], lane_params[17, i],
-                     lane_params[18, i], lane_params[19, i], lane_params[20, i], lane_params[21, i],
-                     lane_params[22, i], lane_params[23, i], lane_params[24, i], lane_params[25, i],
-                     lane_params[26, i], lane_params[27, i], lane_params[28, i], lane_params[29, i])
-                action = _lane_action(q, s0[i], s1[i], low0, low1, span0, span1, c00, c01, c02, c10, c11, c12,
-                                      inv_two_sigma_sq, stream_uniform(base_a[i], step[i]), vector)
-                n0_, n1_, r, d = mountain_car_step(s0[i], s1[i], action, vector)
-                s0[i] = n0_
-                s1[i] = n1_
-                total[i] += r
-                done[i] = d
-                step[i] += 1
-                if record:
-                    tape_s0[tb, i] = n0_
-                    tape_s1[tb, i] = n1_
-                    tape_act[tb, i] = action
-                    tape_frc[tb, i] = CAR_THRUST * action
-                    tape_rew[tb, i] = r
-        # Scalar pass: finished lanes report and take the next episode; when none is left, the last live
-        # lane moves into the finished one's slot, so the live lanes stay in front and the lane loops
-        # shrink with them (a lane's arithmetic does not depend on its slot).
-        i = 0
-        while i < active:
-            if not (done[i] or step[i] == max_steps):
-                i += 1
-                continue
-            idx = ep[i]
-            p = idx // n_traj
-            totals[p, idx - p * n_traj] = total[i]
-            steps[p, idx - p * n_traj] = step[i]
+
+    @njit(cache=True, error_model="numpy")
+    def gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
+                    max_steps, first, last, lanes, totals, steps, vector, record, states, commands, applied, rewards):
+        """Flat episodes ``first..last-1`` of a batch, ``lanes`` at a time in structure-of-arrays form.
+
+        Each step runs the lanes through the same scalar functions as
+        :func:`gibbs_episode`, in the same order (features, logits in feature
+        order, softmax weights, toss, plant step), written as loops over lanes
+        so that LLVM vectorises them; a lane whose episode has ended takes the
+        next episode of the range. Every lane's arithmetic is that of the scalar
+        kernel, so each episode's total and steps are the scalar kernel's bits.
+        With ``record``, each step's post-step state, action, applied force and
+        reward go to the lane's tape (``TAPE_STEPS`` entries) in the lane loop;
+        a lane's run of entries is copied into row p * M + m of the per-step
+        arrays, laid out as :func:`gibbs_batch` records them, when its episode
+        ends, when it moves to another slot, and when the tape is full.
+        """
+        literally(vector)  # compile each maths separately: the choice folds away inside the lane loops
+        literally(record)  # likewise: without recording, the lane loops are those of the unrecorded kernel
+        n_traj = episodes.shape[1]
+        given_starts = starts.shape[0] == episodes.size
+        w = min(lanes, last - first)
+        block = LANE_BLOCK if vector else 1
+        width = -(-w // block) * block  # idle lanes pad the loops to whole vectors
+        s0 = np.zeros(width)
+        s1 = np.zeros(width)
+        done = np.zeros(width, dtype=np.bool_)
+        total = np.zeros(width)
+        pol = np.zeros(width, dtype=np.int64)
+        ep = np.zeros(width, dtype=np.int64)
+        step = np.zeros(width, dtype=np.int64)
+        base_a = np.zeros(width, dtype=np.uint64)
+        base_n = np.zeros(width, dtype=np.uint64)
+        tape_len = TAPE_STEPS if record else 1
+        # Recording: per step and lane the post-step state, action, applied force and reward (docstring).
+        tape_s0 = np.zeros((tape_len, width))
+        tape_s1 = np.zeros((tape_len, width))
+        tape_act = np.zeros((tape_len, width))
+        tape_frc = np.zeros((tape_len, width))
+        tape_rew = np.zeros((tape_len, width))
+        tape_from = np.zeros(width, dtype=np.int64)  # a lane's first entry not yet copied
+        tb = 0  # the tape entry this step writes
+        n_par = params.shape[1]
+        lane_params = np.zeros((n_par, width))  # lane-major copy: the lane loops read it contiguously
+        nxt = first
+        for i in range(w):
+            _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep, base_a,
+                        base_n, step, total)
             if record:
-                _flush_lane(i, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew, states,
-                            commands, applied, rewards)
-                tape_from[i] = tb + 1  # the slot's next episode starts at the next entry
-            if nxt < last:
-                _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
-                            base_a, base_n, step, total)
-                if record:
-                    states[nxt, 0, 0] = s0[i]
-                    states[nxt, 0, 1] = s1[i]
-                lane_params[:, i] = params[pol[i]]
-                nxt += 1
-                i += 1
-                continue
-            active -= 1
-            if i < active:  # slot i takes lane `active`, which this pass has still to check
-                if record:  # its steps so far go to its row first: its tape column is left behind
-                    _flush_lane(active, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew,
-                                states, commands, applied, rewards)
-                _move_lane(active, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_params)
-        if record:
-            if tb == tape_len - 1:  # tape full: every live lane's run goes to its row, the tape restarts
-                for i in range(active):
-                    _flush_lane(i, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew,
-                                states, commands, applied, rewards)
-                    tape_from[i] = 0
-                tb = 0
+                states[nxt, 0, 0] = s0[i]
+                states[nxt, 0, 1] = s1[i]
+            for k in range(n_par):
+                lane_params[k, i] = params[pol[i], k]
+            nxt += 1
+        active = w  # lanes 0..active-1 hold live episodes; the rest are idle
+        low0, low1, span0, span1 = low[0], low[1], span[0], span[1]
+        c00, c01, c02 = centres0[0], centres0[1], centres0[2]
+        c10, c11, c12 = centres1[0], centres1[1], centres1[2]
+        while active > 0:
+            # Lane loops (one per plant, so that no branch is left inside): vectorised by LLVM. They run over
+            # the live lanes rounded up to whole blocks.
+            looped = -(-active // block) * block
+            if pendulum:
+                for i in range(looped):
+                    q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
+                         lane_params[5, i], lane_params[6, i], lane_params[7, i], lane_params[8, i], lane_params[9, i],
+                         lane_params[10, i], lane_params[11, i], lane_params[12, i], lane_params[13, i],
+                         lane_params[14, i], lane_params[15, i], lane_params[16, i], lane_params[17, i],
+                         lane_params[18, i], lane_params[19, i], lane_params[20, i], lane_params[21, i],
+                         lane_params[22, i], lane_params[23, i], lane_params[24, i], lane_params[25, i],
+                         lane_params[26, i], lane_params[27, i], lane_params[28, i], lane_params[29, i])
+                    action = _lane_action(q, s0[i], s1[i], low0, low1, span0, span1, c00, c01, c02, c10, c11, c12,
+                                          inv_two_sigma_sq, stream_uniform(base_a[i], step[i]), vector)
+                    force = pendulum_force(action, stream_uniform(base_n[i], step[i]))
+                    n0_, n1_, r, d = pendulum_step(s0[i], s1[i], force, vector)
+                    s0[i] = n0_
+                    s1[i] = n1_
+                    total[i] += r
+                    done[i] = d
+                    step[i] += 1
+                    if record:
+                        tape_s0[tb, i] = n0_
+                        tape_s1[tb, i] = n1_
+                        tape_act[tb, i] = action
+                        tape_frc[tb, i] = force
+                        tape_rew[tb, i] = r
             else:
-                tb += 1
-        for i in range(active, looped):  # idle lanes step harmlessly from rest
-            s0[i] = 0.0
-            s1[i] = 0.0
-            step[i] = 0
+                for i in range(looped):
+                    q = (lane_params[0, i], lane_params[1, i], lane_params[2, i], lane_params[3, i], lane_params[4, i],
+                         lane_params[5, i], lane_params[6, i], lane_params[7, i], lane_params[8, i], lane_params[9, i],
+                         lane_params[10, i], lane_params[11, i], lane_params[12, i], lane_params[13, i],
+                         lane_params[14, i], lane_params[15, i], lane_params[16, i], lane_params[17, i],
+                         lane_params[18, i], lane_params[19, i], lane_params[20, i], lane_params[21, i],
+                         lane_params[22, i], lane_params[23, i], lane_params[24, i], lane_params[25, i],
+                         lane_params[26, i], lane_params[27, i], lane_params[28, i], lane_params[29, i])
+                    action = _lane_action(q, s0[i], s1[i], low0, low1, span0, span1, c00, c01, c02, c10, c11, c12,
+                                          inv_two_sigma_sq, stream_uniform(base_a[i], step[i]), vector)
+                    n0_, n1_, r, d = mountain_car_step(s0[i], s1[i], action, vector)
+                    s0[i] = n0_
+                    s1[i] = n1_
+                    total[i] += r
+                    done[i] = d
+                    step[i] += 1
+                    if record:
+                        tape_s0[tb, i] = n0_
+                        tape_s1[tb, i] = n1_
+                        tape_act[tb, i] = action
+                        tape_frc[tb, i] = CAR_THRUST * action
+                        tape_rew[tb, i] = r
+            # Scalar pass: finished lanes report and take the next episode; when none is left, the last live
+            # lane moves into the finished one's slot, so the live lanes stay in front and the lane loops
+            # shrink with them (a lane's arithmetic does not depend on its slot).
+            i = np.int64(0)  # not the literal 0: the calls below would compile for that type too
+            while i < active:
+                if not (done[i] or step[i] == max_steps):
+                    i += 1
+                    continue
+                idx = ep[i]
+                p = idx // n_traj
+                totals[p, idx - p * n_traj] = total[i]
+                steps[p, idx - p * n_traj] = step[i]
+                if record:
+                    _flush_lane(i, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew, states,
+                                commands, applied, rewards)
+                    tape_from[i] = tb + 1  # the slot's next episode starts at the next entry
+                if nxt < last:
+                    _start_lane(i, nxt, plant_id, episodes, starts, given_starts, n_traj, keys, s0, s1, pol, ep,
+                                base_a, base_n, step, total)
+                    if record:
+                        states[nxt, 0, 0] = s0[i]
+                        states[nxt, 0, 1] = s1[i]
+                    for k in range(n_par):
+                        lane_params[k, i] = params[pol[i], k]
+                    nxt += 1
+                    i += 1
+                    continue
+                active -= 1
+                if i < active:  # slot i takes lane `active`, which this pass has still to check
+                    if record:  # its steps so far go to its row first: its tape column is left behind
+                        _flush_lane(active, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew,
+                                    states, commands, applied, rewards)
+                    _move_lane(active, i, s0, s1, done, total, pol, ep, step, base_a, base_n, lane_params)
+            if record:
+                if tb == tape_len - 1:  # tape full: every live lane's run goes to its row, the tape restarts
+                    for i in range(active):
+                        _flush_lane(i, tb, tape_from, ep, step, tape_s0, tape_s1, tape_act, tape_frc, tape_rew,
+                                    states, commands, applied, rewards)
+                        tape_from[i] = 0
+                    tb = 0
+                else:
+                    tb += 1
+            for i in range(active, looped):  # idle lanes step harmlessly from rest
+                s0[i] = 0.0
+                s1[i] = 0.0
+                step[i] = 0
+    return gibbs_lanes
 
 
-@njit(cache=True, parallel=True)
+gibbs_lanes_pendulum = _gibbs_lanes_of(True)
+gibbs_lanes_mountain_car = _gibbs_lanes_of(False)
+
+
 def gibbs_lanes_batch(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys,
                       max_steps, lanes, chunks, totals, steps, vector, record, states, commands, applied, rewards):
     """:func:`gibbs_batch` in structure-of-arrays form: ``chunks`` ranges of episodes in parallel.
 
-    ``keys[p]`` is the rollout key of row p and recording is laid out as in :func:`gibbs_batch`.
+    ``keys[p]`` is the rollout key of row p and recording is laid out as in :func:`gibbs_batch`. Runs
+    :func:`gibbs_lanes_kernel` of the plant, maths and recording.
     """
-    n = episodes.size
-    for c in prange(chunks):
-        first = np.int64(c) * n // chunks
-        last = (np.int64(c) + 1) * n // chunks
-        if last <= first:
-            continue
-        # Constant flags per call of gibbs_lanes: each combination is compiled on its own (literally).
-        if vector:
-            if record:
-                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
-                            keys, max_steps, first, last, lanes, totals, steps, True, True, states, commands,
-                            applied, rewards)
+    gibbs_lanes_kernel(int(plant_id), bool(vector), bool(record))(
+        params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys, max_steps, lanes, chunks,
+        totals, steps, states, commands, applied, rewards)
+
+
+@functools.cache
+def gibbs_lanes_kernel(plant_id, vector, record):
+    """The compiled :func:`gibbs_lanes_batch` of plant ``plant_id``, ``vector`` maths or libm's, recording
+    or not: a numba dispatcher made on the first request (see :func:`gibbs_batch_kernel`). Each calls
+    :func:`gibbs_lanes` with the three as constants, so it compiles one lane loop of one kind."""
+
+    @njit(cache=True, parallel=True)
+    def batch(params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span, keys, max_steps, lanes,
+              chunks, totals, steps, states, commands, applied, rewards):
+        n = episodes.size
+        for c in prange(chunks):
+            first = np.int64(c) * n // chunks
+            last = (np.int64(c) + 1) * n // chunks
+            if last <= first:
+                continue
+            if plant_id == PENDULUM_ID:  # a constant: numba keeps one branch
+                gibbs_lanes_pendulum(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low,
+                                     span, keys, max_steps, first, last, lanes, totals, steps, vector, record, states,
+                                     commands, applied, rewards)
             else:
-                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
-                            keys, max_steps, first, last, lanes, totals, steps, True, False, states, commands,
-                            applied, rewards)
-        else:
-            if record:
-                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
-                            keys, max_steps, first, last, lanes, totals, steps, False, True, states, commands,
-                            applied, rewards)
-            else:
-                gibbs_lanes(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq, low, span,
-                            keys, max_steps, first, last, lanes, totals, steps, False, False, states, commands,
-                            applied, rewards)
+                gibbs_lanes_mountain_car(plant_id, params, episodes, starts, centres0, centres1, inv_two_sigma_sq,
+                                         low, span, keys, max_steps, first, last, lanes, totals, steps, vector, record,
+                                         states, commands, applied, rewards)
+
+    return batch
 
 
 # --------------------------------------------------------------------------
@@ -714,22 +762,32 @@ def acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, f
                     active -= 1
 
 
-@njit(cache=True, parallel=True)
 def acrobot_lanes_batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,
                         vector):
-    """:func:`acrobot_batch` without recording, in lanes: ``chunks`` ranges of policies in parallel."""
-    n = params.shape[0]
-    for c in prange(chunks):
-        first = np.int64(c) * n // chunks
-        last = (np.int64(c) + 1) * n // chunks
-        if last <= first:
-            continue
-        if vector:
+    """:func:`acrobot_batch` without recording, in lanes: ``chunks`` ranges of policies in parallel.
+
+    Runs :func:`acrobot_lanes_kernel` of the maths; call it through :func:`acrobot_rollout_lanes`.
+    """
+    acrobot_lanes_kernel(bool(vector))(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals,
+                                       steps, cutoffs)
+
+
+@functools.cache
+def acrobot_lanes_kernel(vector):
+    """The compiled :func:`acrobot_lanes_batch` with ``vector`` maths or libm's (see :func:`gibbs_batch_kernel`)."""
+
+    @njit(cache=True, parallel=True)
+    def batch(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs):
+        n = params.shape[0]
+        for c in prange(chunks):
+            first = np.int64(c) * n // chunks
+            last = (np.int64(c) + 1) * n // chunks
+            if last <= first:
+                continue
             acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps,
-                          cutoffs, True)
-        else:
-            acrobot_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, first, last, totals, steps,
-                          cutoffs, False)
+                          cutoffs, vector)
+
+    return batch
 
 
 def acrobot_rollout_lanes(params, trig1, trig2, m3, m4, inv_two_s_sq, gain, max_steps, chunks, totals, steps, cutoffs,

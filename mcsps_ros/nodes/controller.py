@@ -31,6 +31,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from .. import config, topics
+from .. import stopping
+from ..core import warmup
 from ..core.problems import make_problem
 from . import cdr, inbound
 from .common import STREAM_QOS, declare_parameters, run_node
@@ -54,7 +56,8 @@ class ControllerNode(Node):
             raise config.ConfigError(f"node {self.get_fully_qualified_name()}: parameter "
                                      f"'{topics.POLICY_PARAMETER}': {exc}") from None
         # Compile (or load) the policy kernel now, not on the first state of an episode.
-        self.problem.command(self.params, self.problem.plant.initial_state(0, 0), 0, 0, 0)
+        with stopping.prompt_exit("compiling the kernels"):
+            warmup.compile_kernels(self.benchmark, role="controller", log=self.get_logger().info)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.command_pub = self.create_publisher(JointState, topics.COMMAND, STREAM_QOS)
         self.command_encoder = cdr.JointStateEncoder([topics.COMMAND_JOINT[self.benchmark]])

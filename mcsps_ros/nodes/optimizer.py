@@ -42,6 +42,8 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .. import config, topics
+from .. import stopping
+from ..core import warmup
 from ..core.problems import make_problem
 from ..core.search import MonteCarloSwarmPolicySearch
 from ..recording import checkpoint
@@ -222,6 +224,13 @@ class OptimizerNode(Node):
             f"MCSPS on {p['benchmark']}: {p['swarm.size']} particles, {p['iterations']} iterations, "
             f"M = {p['trajectories']}, best re-tested on {p['retest_trajectories']} trajectories, seed {p['seed']}, "
             f"{p['evaluator']} evaluator")
+        # The kernels of this run, compiled (or loaded) now: one line first if they have to be compiled.
+        with stopping.prompt_exit("compiling the kernels"):
+            in_process = p["trajectories"] if p["evaluator"] == "batch" else p["retest_trajectories"]
+            warmup.compile_kernels(p["benchmark"], trajectories=in_process,
+                                   retest_trajectories=p["retest_trajectories"],
+                                   record_episodes=p["bag_episodes"] if self.bag_path() else 0,
+                                   log=self.get_logger().info)
 
         def after_iteration(record):
             self.report(record)

@@ -37,6 +37,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
 
 from .. import topics
+from .. import stopping
+from ..core import warmup
 from ..core.problems import make_problem
 from . import cdr, inbound
 from .common import CLOCK_QOS, LATCHED_QOS, STREAM_QOS, declare_parameters, run_node
@@ -58,7 +60,8 @@ class SimulatorNode(Node):
         self.dt_ns = int(round(self.plant.dt * 1e9))
         self.state_encoder = cdr.JointStateEncoder(topics.JOINTS[self.benchmark])
         # Compile (or load) the plant kernels now, not on the first command of an episode.
-        self.plant.step(self.plant.initial_state(0, 0), 0.0, 0, 0, 0)
+        with stopping.prompt_exit("compiling the kernels"):
+            warmup.compile_kernels(self.benchmark, role="simulator", log=self.get_logger().info)
 
         self.state_pub = self.create_publisher(JointState, topics.STATE, STREAM_QOS)
         self.reward_pub = self.create_publisher(Float64, topics.REWARD, STREAM_QOS)

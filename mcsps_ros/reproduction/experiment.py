@@ -69,6 +69,7 @@ import uuid
 import numpy as np
 
 from .. import stopping
+from ..core import warmup
 from ..core.cpu import wide_vector_environ
 from ..core.gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
 from ..core.lockstep import run_lockstep
@@ -594,6 +595,20 @@ def run_experiment(config, seed, out_dir, workers=None, progress=True, overwrite
     return path, interrupted
 
 
+def _compile_kernels(config, args):
+    """The trials' kernels, compiled (or loaded) here before the workers start, which then load them; one line
+    first if they have to be compiled. Not for a Dask cluster's workers, nor for workers whose CPU settings
+    differ from this process's (vector maths on AVX-512, :func:`~mcsps_ros.core.cpu.wide_vector_environ`)."""
+    maths = config["problem"].get("maths", "libm")
+    if args.scheduler or (maths == "vector" and min(args.workers, config["trials"]) > 1 and wide_vector_environ()):
+        return
+    with stopping.prompt_exit("compiling the kernels"):
+        warmup.compile_kernels(config["benchmark"], maths, trajectories=config["trajectories"],
+                               retest_trajectories=config["retest"], method=config["method"],
+                               gradient_batch=config["trajectories"],
+                               log=lambda line: print(f"experiment: {line}", file=sys.stderr, flush=True))
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -617,6 +632,7 @@ def main(argv=None):
         print(f"experiment: {cfg['benchmark']} / {cfg['method']}: {cfg['trials']} trials x {cfg['iterations']} "
               f"iterations, M = {cfg['trajectories']}, re-test {cfg['retest']}, seed {args.seed}, {extra}, "
               f"{where}{', resuming ' + args.out if args.resume else ''}", file=sys.stderr)
+    _compile_kernels(config, args)
     try:
         path, interrupted = run_experiment(config, args.seed, args.out, args.workers, not args.quiet,
                                            args.overwrite, scheduler=args.scheduler,
