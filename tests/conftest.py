@@ -204,6 +204,33 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.ros)
 
 
+def _argv(args):
+    return [args] if isinstance(args, (str, bytes, os.PathLike)) else list(args)
+
+
+def _runs_a_ros_executable(args, shell):
+    """Whether a command runs a ROS node or server: an executable of :data:`ROS_EXECUTABLES`, or Python with
+    ``-m`` one of :data:`ROS_MODULE_PREFIXES` or a script named like such an executable (``-c`` code is not
+    looked into: a script that starts a node does so through one of these)."""
+    argv = [os.fsdecode(a) for a in _argv(args)]
+    if shell and argv:
+        argv = argv[0].split() + argv[1:]
+    if not argv:
+        return False
+    if os.path.basename(argv[0]) in ROS_EXECUTABLES:
+        return True
+    if not os.path.basename(argv[0]).startswith("python"):
+        return False
+    for i, arg in enumerate(argv[1:], 1):
+        if arg == "-c":
+            return False
+        if arg == "-m":
+            return i + 1 < len(argv) and argv[i + 1].startswith(ROS_MODULE_PREFIXES)
+        if not arg.startswith("-"):   # the script
+            return os.path.splitext(os.path.basename(arg))[0] in ROS_EXECUTABLES
+    return False
+
+
 class _Guard:
     """Records what an unmarked test starts that only a `ros` test may: node processes, rclpy contexts,
     listening sockets."""
@@ -222,12 +249,8 @@ class _Guard:
         original_init = subprocess.Popen.__init__
 
         def popen_init(popen, args, *rest, **kwargs):
-            if guard.item is not None:
-                argv = [args] if isinstance(args, (str, bytes, os.PathLike)) else list(args)
-                argv = [os.fsdecode(a) for a in argv]
-                words = " ".join(argv).split()
-                if any(os.path.basename(w) in ROS_EXECUTABLES or w.startswith(ROS_MODULE_PREFIXES) for w in words):
-                    guard.note(f"a process {' '.join(argv)[:200]!r}")
+            if guard.item is not None and _runs_a_ros_executable(args, kwargs.get("shell", False)):
+                guard.note(f"a process {' '.join(map(os.fsdecode, _argv(args)))[:200]!r}")
             original_init(popen, args, *rest, **kwargs)
 
         subprocess.Popen.__init__ = popen_init
