@@ -14,7 +14,7 @@ import subprocess
 import sys
 
 # About equal shares of the compile work (the lane kernels take as long as all the rest of a plant's).
-PARTS = ("gibbs_single", "gibbs_lanes", "acrobot")
+PARTS = ("gibbs_single", "gibbs_lanes", "acrobot", "wide_vectors")
 
 
 def _gibbs(n_episodes, searches):
@@ -61,12 +61,39 @@ def _acrobot():
     MonteCarloSwarmPolicySearch(make_problem("acrobot"), seed=0, size=4, retest_trajectories=1).run(1)
 
 
+def _wide_vectors():
+    """The vector-maths lane kernels compiled for 512-bit vectors (a target of their own in numba's cache), as
+    tests/test_cpu.py runs them; nothing on a CPU without AVX-512."""
+    import numpy as np
+
+    from mcsps_ros.core.problems import make_problem
+
+    rng = np.random.default_rng(0)
+    for name in ("pendulum", "acrobot"):
+        problem = make_problem(name, maths="vector")
+        rows = rng.uniform(-3.0, 3.0, (40, problem.n_parameters))
+        problem.rollout(rows, np.arange(80).reshape(40, 2), 77)
+    problem = make_problem("pendulum", maths="vector")
+    problem.rollout(rng.uniform(-3.0, 3.0, (12, 30)), np.arange(12).reshape(12, 1), 78, record=True)
+
+
+def _environ(part):
+    if part != "wide_vectors":
+        return None
+    from mcsps_ros.core.cpu import wide_vector_environ
+
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CPU_FEATURES", "NUMBA_CPU_NAME")}
+    wide = wide_vector_environ()
+    return {**env, **wide} if wide else False
+
+
 def warm_in_parallel(parts=PARTS):
     """Warm every part, each in a process of its own, all at once; ``None`` or what failed."""
     here = os.path.dirname(os.path.abspath(__file__))
-    procs = {part: subprocess.Popen([sys.executable, os.path.abspath(__file__), part], cwd=here,
+    environs = {part: _environ(part) for part in parts}
+    procs = {part: subprocess.Popen([sys.executable, os.path.abspath(__file__), part], cwd=here, env=environs[part],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-             for part in parts}
+             for part in parts if environs[part] is not False}
     failed = []
     for part, proc in procs.items():
         _, err = proc.communicate()
@@ -79,4 +106,4 @@ def warm_in_parallel(parts=PARTS):
 if __name__ == "__main__":
     {"gibbs_single": lambda: _gibbs(2, True),    # one episode at a time (gibbs_batch), searches, gradient
      "gibbs_lanes": lambda: _gibbs(40, False),   # batches of 8 and more episodes (gibbs_lanes_batch)
-     "acrobot": _acrobot}[sys.argv[1]]()
+     "acrobot": _acrobot, "wide_vectors": _wide_vectors}[sys.argv[1]]()
