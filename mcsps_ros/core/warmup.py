@@ -32,8 +32,8 @@ from .problems import ACRO_LANE_MIN_POLICIES, LANE_MIN_EPISODES, make_problem
 # What the one line says the compile takes, per benchmark's search (the optimizer, train): the cold
 # CPU seconds that benchmarks/compile_time.py measures on a 2-core machine, rounded up (the compile runs
 # on one core, so an otherwise idle machine takes about as many seconds of wall time).
-COLD_SECONDS = {"pendulum": 40, "mountain_car": 40, "acrobot": 60}
-NODE_COLD_SECONDS = 10  # a simulator's or a controller's scalar kernels
+COLD_SECONDS = {"pendulum": 25, "mountain_car": 15, "acrobot": 20}
+NODE_COLD_SECONDS = 5  # a simulator's or a controller's scalar kernels
 ROLES = ("search", "simulator", "controller")
 METHODS = ("swarm", "gradient")
 
