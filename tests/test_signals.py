@@ -90,13 +90,13 @@ COMPILING = r"SIG(INT|TERM) while compiling the kernels: exiting"
 def assert_clean(proc, code, line):
     """Exit status ``code``, the interruption line (regex ``line``) logged, nothing broken in the output.
 
-    A signal while the kernels compile or load (mcsps_ros.core.warmup) ends any executable at once with 130,
-    saying so: that line and status are accepted instead.
+    A signal while the kernels compile or load (mcsps_ros.core.warmup) ends any executable at once with its
+    documented status, saying so: that line is accepted instead.
     """
     got = wait_exit(proc)
     output = text(proc)
     if re.search(COMPILING, output):
-        code, line = 130, COMPILING
+        line = COMPILING
     assert got == code, output
     for bad in BROKEN:
         assert bad not in output, output
@@ -443,8 +443,8 @@ def test_a_signal_at_any_instant_from_the_first_instruction(request, tmp_path, n
             assert not os.listdir(folder), what  # nothing of ours ran
             continue
         # While the kernels compile or load from numba's cache (mcsps_ros.core.warmup), every executable exits at
-        # once with 130 (nothing is written then), a serving node too.
-        expected = (130,) if re.search(COMPILING, output) else interrupted
+        # once (nothing is written then), with the status it has for any other stop.
+        expected = interrupted
         assert code in expected or code == finished, f"{what}: status {code}\n{output}"
         for bad in BROKEN + ("KeyboardInterrupt",):
             assert bad not in output, f"{what}:\n{output}"

@@ -56,7 +56,7 @@ class ControllerNode(Node):
             raise config.ConfigError(f"node {self.get_fully_qualified_name()}: parameter "
                                      f"'{topics.POLICY_PARAMETER}': {exc}") from None
         # Compile (or load) the policy kernel now, not on the first state of an episode.
-        with stopping.prompt_exit("compiling the kernels"):
+        with stopping.prompt_exit("compiling the kernels", status=0):  # a serving node stops with 0
             warmup.compile_kernels(self.benchmark, role="controller", log=self.get_logger().info)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.command_pub = self.create_publisher(JointState, topics.COMMAND, STREAM_QOS)

@@ -60,7 +60,7 @@ class SimulatorNode(Node):
         self.dt_ns = int(round(self.plant.dt * 1e9))
         self.state_encoder = cdr.JointStateEncoder(topics.JOINTS[self.benchmark])
         # Compile (or load) the plant kernels now, not on the first command of an episode.
-        with stopping.prompt_exit("compiling the kernels"):
+        with stopping.prompt_exit("compiling the kernels", status=0):  # a serving node stops with 0
             warmup.compile_kernels(self.benchmark, role="simulator", log=self.get_logger().info)
 
         self.state_pub = self.create_publisher(JointState, topics.STATE, STREAM_QOS)
