@@ -17,6 +17,16 @@ import sys
 PARTS = ("gibbs_single", "gibbs_lanes", "acrobot", "wide_vectors")
 
 
+def _as_the_nodes_do(benchmarks):
+    """What the optimizer, simulator and controller compile at their start (mcsps_ros.core.warmup)."""
+    from mcsps_ros.core import warmup
+
+    for benchmark in benchmarks:
+        for maths in ("libm", "vector"):
+            for role in warmup.ROLES:
+                warmup.compile_kernels(benchmark, maths=maths, role=role, record_episodes=3, log=lambda line: None)
+
+
 def _gibbs(n_episodes, searches):
     import numpy as np
 
@@ -104,6 +114,7 @@ def warm_in_parallel(parts=PARTS):
 
 
 if __name__ == "__main__":
-    {"gibbs_single": lambda: _gibbs(2, True),    # one episode at a time (gibbs_batch), searches, gradient
+    # One episode at a time (gibbs_batch), searches, gradient, and what the nodes compile at their start:
+    {"gibbs_single": lambda: (_gibbs(2, True), _as_the_nodes_do(["pendulum", "mountain_car"])),
      "gibbs_lanes": lambda: _gibbs(40, False),   # batches of 8 and more episodes (gibbs_lanes_batch)
-     "acrobot": _acrobot, "wide_vectors": _wide_vectors}[sys.argv[1]]()
+     "acrobot": lambda: (_acrobot(), _as_the_nodes_do(["acrobot"])), "wide_vectors": _wide_vectors}[sys.argv[1]]()
