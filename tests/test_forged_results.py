@@ -46,6 +46,9 @@ def test_a_forged_end_event_of_the_live_episode_is_dropped_and_the_history_is_un
     resets = {}    # request -> (key, episode), as the evaluator sent it
     forged = {}    # request -> the forged end event
     end_pub = node.create_publisher(String, topics.EPISODE, STREAM_QOS)
+    # The session's executor may still hold events of this node's subscriptions after it is destroyed: the
+    # forger must not publish then, through a publisher that is gone (a failure in whichever test spins next).
+    closed = []
 
     def on_reset(msg):
         data = [int(v) for v in msg.data]
@@ -56,7 +59,7 @@ def test_a_forged_end_event_of_the_live_episode_is_dropped_and_the_history_is_un
         event = json.loads(msg.data)
         request = event.get("request")
         # The simulator's start of a reset we saw: the episode is live, its true end some steps away.
-        if event.get("event") != "start" or request not in resets or request in forged:
+        if closed or event.get("event") != "start" or request not in resets or request in forged:
             return
         key, episode = resets[request]
         lie = {"event": "end", "benchmark": "pendulum", "mode": "lockstep", "key": key, "episode": episode,
@@ -84,6 +87,7 @@ def test_a_forged_end_event_of_the_live_episode_is_dropped_and_the_history_is_un
             [output(p) for p in procs]
         assert alive(), [output(p) for p in procs]
     finally:
+        closed.append(True)
         probe.close()
         codes = stop(*reversed(procs))
     texts = {p.node_name: "".join(output(p)) for p in procs}
