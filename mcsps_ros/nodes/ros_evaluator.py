@@ -55,6 +55,11 @@ RESTART_AFTER = 1.0  # s without progress before the reset is sent again (a heal
 # the server, not that the server's reply writer has matched this client yet: on a loaded machine the first
 # reply can be lost. Both requests are idempotent (read a parameter; set the same policy), so resending is safe.
 RESEND_AFTER = 2.0
+# s spun after every pair looks ready, before the first episode. Discovery runs both ways apart: our
+# subscriptions can see the simulator's publishers a moment before the simulator's publishers know our
+# subscriptions, and a reward or state sent in that moment never reaches us; an end event the streams then
+# cannot confirm costs an episode timeout and a re-run. One second covers that lag on a loaded 2-core machine.
+MATCH_SETTLE = 1.0
 
 
 class ResentCall:
@@ -547,6 +552,7 @@ class RosRollouts:
                                      f"same benchmark and namespace")
         for pair in self.pairs:
             pair.check_benchmark(self.executor, timeout)
+        spin_until(self.executor, lambda: False, MATCH_SETTLE)  # the other direction of discovery (see above)
 
     def _drop(self, pair, why):
         self.node.get_logger().warning(f"dropping the pair {pair.name}: {why}; its episode runs again on another "
