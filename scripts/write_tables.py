@@ -48,6 +48,7 @@ ROW_FIELDS = {
     "ros_loop": ("setup", "steps_per_s", "same_returns"),
     "reproduce": ("run", "experiment", "wall_seconds", "headline"),
     "realtime_rate": ("check", "measured", "target", "unit", "bounds", "ok"),
+    "compile_time": ("case",),
 }
 HEADLINE_FIELDS = ("benchmark", "method", "trials", "final_metric_mean", "final_metric_std", "final_metric_median",
                    "final_metric_best", "final_metric_worst", "trajectories_final_mean", "iterations")
@@ -255,6 +256,44 @@ def readme_results_table(doc):
     return table(["benchmark", "paper", "here (reduced run)"], out)
 
 
+COMPILE_FIELDS = ("runs_as", "cold_s", "warm_s", "kernels_compiled")
+RUN_FIELDS_OPTIMIZER = ("cache", "compile_line_s", "iteration0_s", "total_s")
+
+
+def _compile_rows(doc):
+    """``(per-executable rows, {cache: the quick start's optimizer run})``, each field checked."""
+    kernels, runs = [], {}
+    for i, r in enumerate(doc["rows"]):
+        fields = RUN_FIELDS_OPTIMIZER if r["case"] == "optimizer-run" else COMPILE_FIELDS
+        for field in fields:
+            if field not in r:
+                raise TableError(f"{doc['_file']}: missing field 'rows[{i}].{field}'")
+        if r["case"] == "optimizer-run":
+            runs[r["cache"]] = r
+        else:
+            kernels.append(r)
+    return kernels, runs
+
+
+def compile_time_table(doc):
+    """Each executable's warm-up: compiling its kernels into an empty cache, and loading them from the cache."""
+    kernels, _ = _compile_rows(doc)
+    return table(["runs as", "kernels compiled", "compile (empty cache), s", "load (warm cache), s"],
+                 [[f"`{r['runs_as']}`", r["kernels_compiled"], number(r["cold_s"]), number(r["warm_s"])]
+                  for r in kernels])
+
+
+def readme_first_run_table(doc):
+    """The quick start's optimizer: its first run (compiling) and a later one (the kernels from the cache)."""
+    _, runs = _compile_rows(doc)
+    rows = []
+    for cache, what in (("cold", "first run (compiles the kernels)"), ("warm", "every later run")):
+        if cache in runs:
+            r = runs[cache]
+            rows.append([what, number(r["iteration0_s"]), number(r["total_s"])])
+    return table(["`.venv/bin/optimizer`", "iteration 0 logged after, s", "exits after, s"], rows)
+
+
 # The command that writes each data file (on a quiet machine).
 COMMANDS = {
     "rollout": "python benchmarks/rollout.py --json docs/data/rollout.json",
@@ -264,6 +303,7 @@ COMMANDS = {
     "realtime_rate": "python benchmarks/realtime_rate.py --json docs/data/realtime_rate.json",
     "reproduce": "python benchmarks/reproduce.py --quiet --json docs/data/reproduce.json",
     "reproduce_full": "python benchmarks/reproduce.py --full --quiet --json docs/data/reproduce_full.json",
+    "compile_time": "python benchmarks/compile_time.py --optimizer --json docs/data/compile_time.json",
 }
 
 # NAME: (data file, its benchmark, how to draw it)
@@ -277,6 +317,8 @@ TABLES = {
     "reproduce": ("reproduce", "reproduce", reproduce_table),
     "reproduce_full": ("reproduce_full", "reproduce", reproduce_table),
     "readme_results": ("reproduce", "reproduce", readme_results_table),
+    "compile_time": ("compile_time", "compile_time", compile_time_table),
+    "readme_first_run": ("compile_time", "compile_time", readme_first_run_table),
 }
 
 
