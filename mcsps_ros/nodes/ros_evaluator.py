@@ -55,11 +55,6 @@ RESTART_AFTER = 1.0  # s without progress before the reset is sent again (a heal
 # the server, not that the server's reply writer has matched this client yet: on a loaded machine the first
 # reply can be lost. Both requests are idempotent (read a parameter; set the same policy), so resending is safe.
 RESEND_AFTER = 2.0
-# s spun after every pair looks ready, before the first episode. Discovery runs both ways apart: our
-# subscriptions can see the simulator's publishers a moment before the simulator's publishers know our
-# subscriptions, and a reward or state sent in that moment never reaches us; an end event the streams then
-# cannot confirm costs an episode timeout and a re-run. One second covers that lag on a loaded 2-core machine.
-MATCH_SETTLE = 1.0
 
 
 class ResentCall:
@@ -173,6 +168,14 @@ class EpisodeRun:
                                            f"{end['steps']} steps, return {end['return']!r}")
         self.ends = []
         self.phase, self.end, self.progress_at = self.DONE, end, now
+
+    def on_reward(self, received, now):
+        """The ``received``-th reward since the reset arrived. While an end event waits for the rewards that
+        confirm it, each one short of its step count is progress: the reward stream can lag the state stream
+        by more than :data:`RESTART_AFTER` on a loaded machine, and restarting then would throw the episode
+        away. Bounded: past the largest candidate's step count (a flood of forged rewards) nothing counts."""
+        if self.phase != self.DONE and self.ends and received <= max(end["steps"] for end in self.ends):
+            self.progress_at = now
 
     def on_state(self, tag, now):
         if tag is not None and (tag[0], tag[1]) == (self.key, self.episode) and tag[2] > 0:
@@ -301,6 +304,7 @@ class Pair:
         if self.run is not None:
             self.rewards.append(inbound.float64(serialized, "reward"))
             self.rewards_received += 1
+            self.run.on_reward(len(self.rewards), time.monotonic())
             if len(self.rewards) > 2 * self.problem.max_steps:
                 # Only the last max_steps can belong to an end event: a flood of foreign rewards stays bounded.
                 del self.rewards[:-self.problem.max_steps]
@@ -552,7 +556,6 @@ class RosRollouts:
                                      f"same benchmark and namespace")
         for pair in self.pairs:
             pair.check_benchmark(self.executor, timeout)
-        spin_until(self.executor, lambda: False, MATCH_SETTLE)  # the other direction of discovery (see above)
 
     def _drop(self, pair, why):
         self.node.get_logger().warning(f"dropping the pair {pair.name}: {why}; its episode runs again on another "
