@@ -36,7 +36,7 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 
 from .. import config, topics
 from ..recording.bag import DEFINITIONS
-from .common import CLOCK_QOS, LATCHED_QOS, STREAM_QOS, UPDATE_QOS, run_node
+from .common import CLOCK_QOS, LATCHED_QOS, PROGRESS_QOS, STREAM_QOS, UPDATE_QOS, run_node
 
 INSTALL_HINT = "pip install 'mcsps_ros[foxglove]'"
 DEFAULT_HOST = "127.0.0.1"
@@ -52,7 +52,8 @@ FORWARDED = {
     topics.APPLIED: (Float64, "std_msgs/msg/Float64", STREAM_QOS),
     topics.REWARD: (Float64, "std_msgs/msg/Float64", STREAM_QOS),
     topics.EPISODE: (String, "std_msgs/msg/String", STREAM_QOS),
-    topics.PROGRESS: (Float64MultiArray, "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
+    # The optimizer keeps every iteration for late joiners: a bridge that matches it late gets them all.
+    topics.PROGRESS: (Float64MultiArray, "std_msgs/msg/Float64MultiArray", PROGRESS_QOS),
     topics.SWARM_FITNESS: (Float64MultiArray, "std_msgs/msg/Float64MultiArray", UPDATE_QOS),
     topics.BEST_POLICY: (Float64MultiArray, "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
     topics.CLOCK: (Clock, "rosgraph_msgs/msg/Clock", CLOCK_QOS),
