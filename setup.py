@@ -74,9 +74,11 @@ setup(
         "plots": ["matplotlib>=3.7"],
         "foxglove": ["foxglove-sdk>=0.30"],   # the bridge executable (live view in Foxglove)
         "cluster": ["dask[distributed]>=2024.1"],   # experiment --scheduler; the `dask` command
+        "gym": ["gymnasium>=1.0"],   # train/experiment --gym ENV_ID
+        "baselines": ["cma>=3.3", "nevergrad>=1.0"],   # experiment --method cmaes / nevergrad:NAME
         "test": ["pytest>=8", "pytest-xdist>=3.6", "psutil>=5", "hypothesis>=6", "rosbags>=0.9", "matplotlib>=3.7",
                  "mcap>=1.1", "mcap-ros2-support>=0.5", "foxglove-sdk>=0.30", "websockets>=12",
-                 "dask[distributed]>=2024.1"],
+                 "dask[distributed]>=2024.1", "gymnasium>=1.0", "cma>=3.3", "nevergrad>=1.0", "scipy>=1.10"],
     },
     zip_safe=True,
     cmdclass=CMDCLASS,
