@@ -28,11 +28,12 @@ from typing import Any, Optional
 
 import yaml
 
+from .core.external import RESET_TYPES
 from .core.problems import PROBLEMS, PROTOCOL
 from .core.swarm import PERSONAL_BEST_MODES, UPDATES
 
 TOPOLOGIES = ("von_neumann", "ring", "global")
-EVALUATORS = ("batch", "ros")
+EVALUATORS = ("batch", "ros", "external")
 SIMULATOR_MODES = ("realtime", "lockstep")
 # Parameters rclpy itself declares on every node (``ros2 param dump`` writes them), allowed in any block and
 # on any command line: their values are rclpy's business. ``qos_overrides.<topic>.<entity>.<policy>`` names
@@ -137,14 +138,46 @@ SCHEMA = {
         "swarm.personal_best": Param("str", "reestimate", "noisy problems: reestimate (paper), keep or average the "
                                      "personal best's estimate", choices=PERSONAL_BEST_MODES),
         "evaluator": Param("str", "batch", "batch: compiled rollouts in-process; ros: episodes through the "
-                           "simulator and controller nodes in lockstep", choices=EVALUATORS),
+                           "simulator and controller nodes in lockstep; external: tune the external.parameters "
+                           "of any node against any episodic simulator (docs/tuning.md)", choices=EVALUATORS),
         "episode_timeout": Param("float", 5.0, "ros evaluator: seconds without a step (a reward) before the "
-                                 "episode is declared failed (s)", low=0.01, high=3600.0),
+                                 "episode is declared failed; external: the longest an episode may take from the "
+                                 "reset's answer to its end, and a service call to be answered (s)", low=0.01,
+                                 high=3600.0),
         "pairs": Param("str_list", None, "ros evaluator: namespaces of the simulator/controller pairs to run "
                        "episodes on, one episode per free pair (e.g. [/mcsps/p0, /mcsps/p1], as `fleet` starts "
-                       "them); unset: the one pair in the optimizer's namespace"),
-        "startup_timeout": Param("float", 30.0, "ros evaluator: seconds to wait for the simulator and controller "
-                                 "to appear (s)", low=0.1, high=3600.0),
+                       "them); unset: the one pair in the optimizer's namespace. external: the namespaces of the "
+                       "copies of the user's system, every external name taken inside each"),
+        "startup_timeout": Param("float", 30.0, "ros and external evaluators: seconds to wait for the simulator "
+                                 "and controller (the external nodes, services and topics) to appear (s)",
+                                 low=0.1, high=3600.0),
+        # The external evaluator (mcsps_ros/core/external.py, mcsps_ros/nodes/external_evaluator.py).
+        "external.target_node": Param("str", "", "external: the node whose parameters are tuned (e.g. "
+                                      "/pid_controller; relative names resolve in the optimizer's namespace)"),
+        "external.parameters": Param("str_list", None, "external: the target's double parameters to tune, in "
+                                     "order (e.g. [kp, ki, kd]); name[i] tunes element i of a double-array "
+                                     "parameter"),
+        "external.lower": Param("float_list", None, "external: the search box's lower bound, one per entry of "
+                                "external.parameters; nothing below it is ever set"),
+        "external.upper": Param("float_list", None, "external: the search box's upper bound, one per entry of "
+                                "external.parameters; nothing above it is ever set"),
+        "external.reset_service": Param("str", "", "external: the service that starts an episode (e.g. /reset)"),
+        "external.reset_type": Param("str", "std_srvs/srv/Trigger", "external: the reset service's type",
+                                     choices=RESET_TYPES),
+        "external.seed_parameter": Param("str", "", "external: NODE:NAME of an integer parameter set to each "
+                                         "episode's seed before its reset (e.g. /motor_simulator:seed); empty: "
+                                         "none"),
+        "external.reward_topic": Param("str", "", "external: std_msgs/msg/Float64 reward per step, summed in "
+                                       "float64 from 0.0 in arrival order (set this or external.return_topic)"),
+        "external.return_topic": Param("str", "", "external: std_msgs/msg/Float64 return, one per episode (set "
+                                       "this or external.reward_topic)"),
+        "external.episode_duration": Param("float", 0.0, "external: an episode ends this many seconds after its "
+                                           "reset's answer, of /clock time with use_sim_time, else wall time (s; "
+                                           "0: unset, set this or external.done_topic)", low=0.0, high=1e6),
+        "external.done_topic": Param("str", "", "external: std_msgs/msg/Bool, true when the episode ends (set "
+                                     "this or external.episode_duration)"),
+        "external.apply_best": Param("bool", True, "external: at the end, set the best values on the target "
+                                     "node(s)"),
         "bag_path": Param("str", "", "MCAP of the final best policy; empty: bags/<benchmark>_best_<seed>.mcap; "
                           "'none': no file"),
         "bag_episodes": Param("int", 3, "episodes of the final best policy recorded in the MCAP", low=1,

@@ -321,7 +321,7 @@ class ExternalProblem(Problem):
     name = "external"
     metric_name = "mean_return"
     metric_format = "12.6g"  # returns are of any scale: significant digits, not decimals, in the log lines
-    selection_tolerance = 0.0  # returns have no known resolution: only exact ties are candidates
+    selection_tolerance = 1e308  # returns have no known resolution: the 8 best stored estimates race
     max_fitness = None
     uses_cutoffs = False
 

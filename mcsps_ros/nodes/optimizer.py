@@ -5,7 +5,12 @@ iterations, M = 1, the best re-tested on 500 fresh trajectories) with the
 in-process ``batch`` evaluator, logs progress, writes an MCAP of the final
 best policy to ``bags/<benchmark>_best_<seed>.mcap`` and exits 0. With
 ``evaluator: ros`` every fitness estimate runs through a lockstep
-simulator/controller pair in its namespace (:mod:`.ros_evaluator`).
+simulator/controller pair in its namespace (:mod:`.ros_evaluator`). With
+``evaluator: external`` it tunes the ``external.parameters`` of any node
+against any episodic simulator (:mod:`.external_evaluator`, ``docs/tuning.md``):
+the fitness is the episode's return, no MCAP is written, and at the end the best
+values are set on the target node (``external.apply_best``) and printed on
+stdout as a params-file block.
 
 Published (see ``msg_docs/optimizer.md``): ``progress`` after every iteration,
 ``swarm_fitness`` (the stored estimate of every personal best) and
@@ -16,11 +21,11 @@ current best. Before it exits, the node waits (at most :data:`SETTLE_SECONDS`)
 until ``best_policy``'s subscribers have the last best and the display
 controller holds it: what a process leaves behind would otherwise go with it.
 
-Exit status: 0 done, 1 the ros evaluator failed or the MCAP could not be
+Exit status: 0 done, 1 the ros or external evaluator failed or the MCAP could not be
 written (message logged), 2 bad configuration, 130 interrupted by SIGINT or
 SIGTERM at any moment (a line logged saying what was interrupted: start-up,
-the iteration, the wait for the last best to be taken, or the MCAP write,
-whose unfinished file is removed).
+the iteration, the final selection, setting the best values, the wait for
+the last best to be taken, or the MCAP write, whose unfinished file is removed).
 """
 
 if __name__ == "__main__":  # python -m: the signal handler goes in before the imports below
@@ -44,15 +49,19 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from .. import config, topics
 from .. import stopping
 from ..core import warmup
+from ..core.external import ExternalProblem, ExternalTask, params_file_block, target_values
 from ..core.problems import make_problem
 from ..core.search import MonteCarloSwarmPolicySearch
 from ..recording import checkpoint
 from . import signals
 from .common import LATCHED_QOS, PROGRESS_QOS, UPDATE_QOS, declare_parameters, policy_request, resolve, run_node
+from .external_evaluator import ExternalRollouts
 from .ros_evaluator import ResentCall, RosEvaluationError, RosRollouts, make_ros_evaluator
 
 EVALUATION_CONTROLLER = "controller"  # the ros evaluator's controller, in the optimizer's namespace
 SETTLE_SECONDS = 10.0  # at most this long at the end for the last best to reach its subscribers and the display
+# external: re-tests of more episodes than this get a warning (the protocol defaults are for the built-in plants)
+EXTERNAL_RETEST_WARNING = 50
 
 
 def array_msg(values, label):
@@ -71,14 +80,30 @@ class OptimizerNode(Node):
         super().__init__("optimizer", **kwargs)
         self.p = p = declare_parameters(self, "optimizer")
         p["pairs"] = self._declare_pairs()
-        self.problem = make_problem(p["benchmark"])
+        external = self._declare_external()
+        self.task = None
+        options = {}
         try:
+            if p["evaluator"] == "external":
+                self.task = ExternalTask.from_values(external)
+                self.problem = ExternalProblem(self.task.names, self.task.lower, self.task.upper,
+                                               target=self.task.target_node)
+                # One particle per request: a look-ahead's unused rows would be real episodes thrown away.
+                options["ahead"] = 1
+                if self.task.episode_duration > 0 and not self.get_parameter("use_sim_time").value \
+                        and p["episode_timeout"] <= self.task.episode_duration:
+                    raise ValueError(f"episode_timeout = {p['episode_timeout']!r} s must exceed "
+                                     f"external.episode_duration = {self.task.episode_duration!r} s (wall time)")
+            else:
+                self.problem = make_problem(p["benchmark"])
             self.search = MonteCarloSwarmPolicySearch(
                 self.problem, seed=p["seed"], trajectories=p["trajectories"],
                 retest_trajectories=p["retest_trajectories"], size=p["swarm.size"], topology=p["swarm.topology"],
-                update=p["swarm.update"], personal_best=p["swarm.personal_best"])
+                update=p["swarm.update"], personal_best=p["swarm.personal_best"], **options)
         except ValueError as exc:
             raise config.ConfigError(f"node {self.get_fully_qualified_name()}: {exc}") from None
+        # best_policy's layout label says what its entries are: the tuned values' names for external.
+        self.best_label = ",".join(self.task.names) if self.task is not None else topics.POLICY_PARAMETER
         self.progress_pub = self.create_publisher(Float64MultiArray, topics.PROGRESS, PROGRESS_QOS)
         self.fitness_pub = self.create_publisher(Float64MultiArray, topics.SWARM_FITNESS, UPDATE_QOS)
         self.best_pub = self.create_publisher(Float64MultiArray, topics.BEST_POLICY, LATCHED_QOS)
@@ -98,11 +123,33 @@ class OptimizerNode(Node):
         config.check_value("optimizer", "pairs", list(value), f"node {self.get_fully_qualified_name()}")
         return [resolve(self, ns).rstrip("/") or "/" for ns in value]
 
+    def _declare_external(self):
+        """The external.* parameters (the arrays are declared typed, without default: unset is ``None``)."""
+        values = {}
+        typed = {"str_list": Parameter.Type.STRING_ARRAY, "float_list": Parameter.Type.DOUBLE_ARRAY}
+        source = f"node {self.get_fully_qualified_name()}"
+        for name, spec in config.SCHEMA["optimizer"].items():
+            if not name.startswith("external."):
+                continue
+            if spec.kind not in typed:
+                values[name] = self.p[name]
+                continue
+            try:
+                value = self.declare_parameter(name, typed[spec.kind],
+                                               ParameterDescriptor(description=spec.doc, read_only=True)).value
+            except Exception as exc:  # rclpy's type errors name neither file nor key clearly
+                raise config.ConfigError(f"{source}: parameter '{name}': {exc}") from None
+            if value is not None:
+                value = list(value)
+                config.check_value("optimizer", name, value, source)
+            values[name] = value
+        return values
+
     def _evaluation_controllers(self):
         return [f"{ns.rstrip('/')}/{EVALUATION_CONTROLLER}" for ns in self.p["pairs"] or [self.get_namespace()]]
 
     def _display_client(self, name):
-        if not name:
+        if not name or self.p["evaluator"] == "external":  # external: no controller of ours to show the best
             return None
         target = resolve(self, name)
         if self.p["evaluator"] == "ros" and target in self._evaluation_controllers():
@@ -126,14 +173,18 @@ class OptimizerNode(Node):
         if record.iteration % self.p["log_every"] == 0 or record.iteration == self.p["iterations"]:
             self.get_logger().info(
                 f"iteration {record.iteration:5d}  best estimate {record.best_estimate:10.4f}  "
-                f"{self.problem.metric_name} {record.best_metric:8.1f}  trajectories {record.trajectories_used}  "
-                f"{record.seconds:.3f} s")
+                f"{self.problem.metric_name} {self._metric(record.best_metric)}  trajectories "
+                f"{record.trajectories_used}  {record.seconds:.3f} s")
+
+    def _metric(self, value):
+        # The built-in plants' metrics are step counts; an external return has any scale.
+        return f"{value:{getattr(self.problem, 'metric_format', '8.1f')}}"
 
     def publish_best(self, position):
         """Publish ``position`` on ``best_policy`` unless it is the last one published; push it to the display."""
         if self.best_position is None or not np.array_equal(position, self.best_position):
             self.best_position = position
-            self.best_pub.publish(array_msg(position, topics.POLICY_PARAMETER))
+            self.best_pub.publish(array_msg(position, self.best_label))
         self._push(position)
 
     def _push(self, position):
@@ -220,17 +271,25 @@ class OptimizerNode(Node):
             batch = self.search.evaluator
             self.search.evaluator = make_ros_evaluator(rollouts, like=batch)
             self.search.evaluator.trajectories_used = batch.trajectories_used  # a resumed run's count
+        if p["evaluator"] == "external":
+            status = self.start_external(executor)
+            if status is not None:
+                return status
+            subject = f"{self.task.target_node}'s {', '.join(self.task.names)}"
+        else:
+            subject = p["benchmark"]
         self.get_logger().info(
-            f"MCSPS on {p['benchmark']}: {p['swarm.size']} particles, {p['iterations']} iterations, "
+            f"MCSPS on {subject}: {p['swarm.size']} particles, {p['iterations']} iterations, "
             f"M = {p['trajectories']}, best re-tested on {p['retest_trajectories']} trajectories, seed {p['seed']}, "
             f"{p['evaluator']} evaluator")
-        # The kernels of this run, compiled (or loaded) now: one line first if they have to be compiled.
-        with stopping.prompt_exit("compiling the kernels"):
-            in_process = p["trajectories"] if p["evaluator"] == "batch" else p["retest_trajectories"]
-            warmup.compile_kernels(p["benchmark"], trajectories=in_process,
-                                   retest_trajectories=p["retest_trajectories"],
-                                   record_episodes=p["bag_episodes"] if self.bag_path() else 0,
-                                   log=self.get_logger().info)
+        if p["evaluator"] != "external":
+            # The kernels of this run, compiled (or loaded) now: one line first if they have to be compiled.
+            with stopping.prompt_exit("compiling the kernels"):
+                in_process = p["trajectories"] if p["evaluator"] == "batch" else p["retest_trajectories"]
+                warmup.compile_kernels(p["benchmark"], trajectories=in_process,
+                                       retest_trajectories=p["retest_trajectories"],
+                                       record_episodes=p["bag_episodes"] if self.bag_path() else 0,
+                                       log=self.get_logger().info)
 
         def after_iteration(record):
             self.report(record)
@@ -247,8 +306,8 @@ class OptimizerNode(Node):
                                       f"of {p['iterations']}; stopping without writing the MCAP")
             return 130
         except RosEvaluationError as exc:
-            self.get_logger().error(f"ros evaluator failed at iteration {self.search.swarm.iteration}: {exc}; "
-                                    f"stopping")
+            self.get_logger().error(f"{p['evaluator']} evaluator failed at iteration {self.search.swarm.iteration}: "
+                                    f"{exc}; stopping")
             return 1
         finally:
             if checkpoints is not None:  # stopped (signal, failed pair): the last whole iteration, if not yet written
@@ -256,21 +315,82 @@ class OptimizerNode(Node):
         last = history[-1]
         metric, chosen, position = last.best_metric, "", self.search.best()[0]
         if p["final_selection"]:
-            sel = self.search.final_selection()
+            try:  # external: the selection's episodes run on the user's system too
+                sel = self.search.final_selection()
+            except signals.Interrupted as exc:
+                self.get_logger().warning(f"{exc.signal_name}: interrupted during the final selection; stopping")
+                return 130
+            except RosEvaluationError as exc:
+                self.get_logger().error(f"{p['evaluator']} evaluator failed during the final selection: {exc}; "
+                                        f"stopping")
+                return 1
             metric, position = sel.metric, sel.position
             chosen = f", final selection: {sel.choice()}, {sel.trajectories_used} selection trajectories"
             self.publish_best(position)
         self.get_logger().info(
-            f"final best: {self.problem.metric_name} {metric:.1f} (mean over {p['retest_trajectories']} "
-            f"fresh trajectories), {last.trajectories_used} trajectories, {sum(r.seconds for r in history):.1f} s"
-            f"{chosen}")
+            f"final best: {self.problem.metric_name} {self._metric(metric).strip()} (mean over "
+            f"{p['retest_trajectories']} fresh trajectories), {last.trajectories_used} trajectories, "
+            f"{sum(r.seconds for r in history):.1f} s{chosen}")
+        after = "writing the MCAP"
+        if self.task is not None:
+            after = "setting the best values"
+            try:
+                self.finish_external(executor, position)
+            except signals.Interrupted as exc:
+                self.get_logger().warning(f"{exc.signal_name}: interrupted while setting the best values on "
+                                          f"the target; stopping")
+                return 130
         try:
             self.settle(executor, position)
         except signals.Interrupted as exc:
             self.get_logger().warning(f"{exc.signal_name}: interrupted before the last best reached its "
-                                      f"subscribers; stopping without writing the MCAP")
+                                      f"subscribers; stopping without {after}")
             return 130
-        return self.write_bag()
+        return self.write_bag() if self.task is None else 0
+
+    # -- the external evaluator ---------------------------------------------------------------------
+    def start_external(self, executor):
+        """Find the copies of the user's system and make the problem's episodes run on them; ``None`` to go
+        on, else the exit status (1: none can serve, 130: interrupted)."""
+        p, task = self.p, self.task
+        rollouts = ExternalRollouts(self, executor, task, p["pairs"], use_sim_time=self.get_parameter(
+            "use_sim_time").value, episode_timeout=p["episode_timeout"], first_timeout=p["startup_timeout"])
+        self.get_logger().info(f"external evaluator: waiting up to {p['startup_timeout']:.0f} s for "
+                               f"{task.target_node}, {task.reset_service} and "
+                               f"{task.reward_topic or task.return_topic} in {rollouts.describe()}")
+        if p["retest_trajectories"] > EXTERNAL_RETEST_WARNING:
+            self.get_logger().warning(f"retest_trajectories = {p['retest_trajectories']}: every new best is "
+                                      f"re-tested on that many episodes of the system (and the final selection "
+                                      f"runs as many per round); set it in the task file for a faster run")
+        try:
+            rollouts.wait_ready(p["startup_timeout"])
+        except signals.Interrupted as exc:
+            self.get_logger().warning(f"{exc.signal_name} while waiting for the system to tune: stopping")
+            return 130
+        except RosEvaluationError as exc:
+            self.get_logger().error(f"external evaluator: {exc}; stopping")
+            return 1
+        self.external = rollouts
+        self.problem.runner = rollouts
+        return None
+
+    def finish_external(self, executor, position):
+        """Print the best values as a params-file block (stdout) and set them on the target(s) if asked."""
+        task = self.task
+        shown = ", ".join(f"{n} {float(v)!r}" for n, v in zip(task.names, position))
+        # With copies in namespaces, the block names the target as it sits inside a copy.
+        node_name = self.external.copies[0].target if not self.p["pairs"] else "/" + task.target_node.lstrip("/")
+        block = params_file_block(node_name, target_values(task.parameters, position,
+                                                           self.external.copies[0].arrays))
+        self.get_logger().info(f"best values: {shown} (as a params-file block on stdout)")
+        print(block, flush=True)
+        if not task.apply_best:
+            return
+        for copy, why in self.external.apply(position, self.p["episode_timeout"]):
+            if why is None:
+                self.get_logger().info(f"set the best values on {copy.target}")
+            else:
+                self.get_logger().warning(f"could not set the best values on {copy.target}: {why}")
 
     def bag_path(self):
         """Where the final best policy's MCAP goes (``None``: not recorded)."""
