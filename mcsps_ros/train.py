@@ -2,6 +2,9 @@
 
 Defaults are the paper's pendulum protocol: 25 particles, 200 iterations,
 M = 1 trajectory per estimate, the best re-tested on 500 fresh trajectories.
+``--gym ENV_ID`` searches a policy on a Gymnasium environment instead (the
+``gym`` extra; docs/gym.md): 50 iterations, M = 1, re-tests on 100 episodes
+unless told otherwise.
 ``--checkpoint PATH`` saves the run as it goes and continues it when PATH
 exists (:mod:`mcsps_ros.recording.checkpoint`).
 """
@@ -19,6 +22,7 @@ import sys
 
 from . import stopping
 from .core import warmup
+from .core.gym_problem import DEFAULT_CENTRES, FAMILIES, GYM_PROTOCOL, GymProblem
 from .core.problems import PROBLEMS, PROTOCOL, make_problem
 from .core.search import MonteCarloSwarmPolicySearch
 from .core.swarm import PERSONAL_BEST_MODES, UPDATES
@@ -42,7 +46,16 @@ def at_least(low):
 def build_parser():
     p = argparse.ArgumentParser(prog="train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--benchmark", default="pendulum", choices=sorted(PROBLEMS))
+    problem = p.add_mutually_exclusive_group()
+    problem.add_argument("--benchmark", default="pendulum", choices=sorted(PROBLEMS))
+    problem.add_argument("--gym", metavar="ENV_ID",
+                         help="search a policy on this Gymnasium environment instead of a benchmark (a Box "
+                              "observation, Discrete or Box actions; needs the gym extra; docs/gym.md)")
+    p.add_argument("--gym-policy", choices=FAMILIES,
+                   help="--gym: linear (default: a linear score per action, or tanh of a linear map for Box "
+                        "actions) or rbf (the same on Gaussian RBF features of the scaled observation)")
+    p.add_argument("--gym-centres", type=at_least(1), metavar="K",
+                   help=f"--gym-policy rbf: centres per observation dimension, K^d in all (default {DEFAULT_CENTRES})")
     p.add_argument("--iterations", type=at_least(0), help="swarm sweeps (paper: 200 / 50 / 4000)")
     p.add_argument("--trajectories", type=at_least(1),
                    help="M, trajectories per fitness estimate (paper: 1 / 30 / 1)")
@@ -66,18 +79,35 @@ def build_parser():
     return p
 
 
+def gym_options(parser, args):
+    """The :class:`~mcsps_ros.core.gym_problem.GymProblem` options of ``--gym``, ``--gym-policy`` and
+    ``--gym-centres`` (``None`` without ``--gym``); a misplaced option is an argparse error (exit 2)."""
+    if args.gym is None:
+        for name in ("gym_policy", "gym_centres"):
+            if getattr(args, name) is not None:
+                parser.error(f"--{name.replace('_', '-')} applies to --gym only")
+        return None
+    family = args.gym_policy or "linear"
+    if args.gym_centres is not None and family != "rbf":
+        parser.error("--gym-centres applies to --gym-policy rbf only")
+    return {"env_id": args.gym, "family": family,
+            "centres": DEFAULT_CENTRES if args.gym_centres is None else args.gym_centres}
+
+
 def main(argv=None):
-    args = build_parser().parse_args(argv)
-    iterations, m, retest = PROTOCOL[args.benchmark]
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    gym = gym_options(parser, args)
+    iterations, m, retest = PROTOCOL[args.benchmark] if gym is None else GYM_PROTOCOL
     iterations = iterations if args.iterations is None else args.iterations
     m = m if args.trajectories is None else args.trajectories
     retest = retest if args.retest is None else args.retest
     try:
-        problem = make_problem(args.benchmark)
+        problem = make_problem(args.benchmark) if gym is None else GymProblem(**gym)
         search = MonteCarloSwarmPolicySearch(problem, seed=args.seed, trajectories=m, retest_trajectories=retest,
                                              size=args.swarm_size, topology=args.topology, update=args.update,
                                              personal_best=args.personal_best)
-    except ValueError as exc:
+    except ValueError as exc:  # a GymError too: the environment and what is wrong with it, in one line
         print(f"train: {exc}", file=sys.stderr)
         return 2
     checkpointer, resumed = None, None
@@ -92,14 +122,15 @@ def main(argv=None):
         except checkpoint.CheckpointError as exc:
             print(f"train: {exc}", file=sys.stderr)
             return 2
-    print(f"MCSPS on {args.benchmark}: {args.swarm_size} particles, {iterations} iterations, M = {m}, "
-          f"best re-tested on {retest} trajectories, seed {args.seed}")
+    print(f"MCSPS on {args.benchmark if gym is None else problem.describe()}: {args.swarm_size} particles, "
+          f"{iterations} iterations, M = {m}, best re-tested on {retest} trajectories, seed {args.seed}")
     if resumed is not None:
         print(f"resuming from {args.checkpoint} at iteration {resumed}", flush=True)
 
-    with stopping.prompt_exit("compiling the kernels"):  # one line first if they have to be compiled
-        warmup.compile_kernels(args.benchmark, trajectories=m, retest_trajectories=retest,
-                               log=lambda line: print(f"train: {line}", flush=True))
+    if gym is None:  # a gym run compiles only the swarm's small kernels (about a second), on first use
+        with stopping.prompt_exit("compiling the kernels"):  # one line first if they have to be compiled
+            warmup.compile_kernels(args.benchmark, trajectories=m, retest_trajectories=retest,
+                                   log=lambda line: print(f"train: {line}", flush=True))
 
     selecting = False
 
@@ -145,5 +176,7 @@ def main(argv=None):
         return 130
     finally:
         restore_signals()
+        if gym is not None:
+            problem.close()
     return 0
 
