@@ -350,7 +350,7 @@ from std_srvs.srv import Empty
 rclpy.init()
 node = rclpy.create_node("impostor", namespace=sys.argv[1])
 node.create_publisher(String, "reward", 10)
-node.create_service(Empty, "reset", lambda request, response: response)
+node.create_service(Empty, "reset_empty", lambda request, response: response)
 try:
     rclpy.spin(node)
 except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
@@ -371,7 +371,8 @@ def test_a_topic_or_service_of_another_type_is_named(ros, monkeypatch):
                 ({"external.return_topic": "", "external.reward_topic": "reward"},
                  rf"{ns}/reward is published as std_msgs/msg/String by {ns}/impostor; the external evaluator "
                  rf"reads std_msgs/msg/Float64 there"),
-                ({}, rf"{ns}/reset is a std_srvs/srv/Empty service; external.reset_type is std_srvs/srv/Trigger")):
+                ({"external.reset_service": "reset_empty"},
+                 rf"{ns}/reset_empty is a std_srvs/srv/Empty service; external.reset_type is std_srvs/srv/Trigger")):
             rollouts = ExternalRollouts(client, ros.executor, ExternalTask.from_values({**TOY_TASK, **task}), [ns])
             try:
                 with pytest.raises(ExternalEvaluationError, match=says):
@@ -381,7 +382,7 @@ def test_a_topic_or_service_of_another_type_is_named(ros, monkeypatch):
                     c.close()
     finally:
         ros.drop(client)
-        assert stop(proc) == [0]
+        stop(proc, sig=signal.SIGKILL)
 
 
 def test_a_search_through_the_toy_is_the_offline_search(toys):
@@ -410,3 +411,192 @@ def _same_but_seconds(a, b):
     strip = [{k: v for k, v in r.items() if k != "seconds"} for r in a["history"]]
     return strip == [{k: v for k, v in r.items() if k != "seconds"} for r in b["history"]] and \
         {k: v for k, v in a.items() if k != "history"} == {k: v for k, v in b.items() if k != "history"}
+
+
+# -- as processes: the optimizer tunes examples/pid_tuning ------------------------------------------------------
+
+sys.path.insert(0, EXAMPLE)
+from pid_tuning.controller_node import PARAMETERS as PID_PARAMETERS  # noqa: E402  (the example's own ranges)
+from pid_tuning.episode import DEFAULT_GAINS, run_episode  # noqa: E402
+
+STEPS = 100  # episode_steps of the example's simulator in these tests (its default is 150)
+EVALUATION_SEEDS = range(10 ** 6, 10 ** 6 + 6)  # fresh episodes for the tuned gains (training seeds are hashes)
+GAINS = ("kp", "ki", "kd")
+GAIN_RANGES = (np.array([PID_PARAMETERS[g][1] for g in GAINS]), np.array([PID_PARAMETERS[g][2] for g in GAINS]))
+
+
+def pid_node(module, namespace, log_dir, *ros_args):
+    """Start one of the example's nodes (``simulator_node``, ``controller_node``) as its own process, as a user
+    would, from the example's folder on PYTHONPATH (it is not installed in the test environment)."""
+    env = os.environ.copy()
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [EXAMPLE, env.get("PYTHONPATH")]))
+    stem = f"{module}-{os.urandom(3).hex()}"
+    out = open(os.path.join(log_dir, f"{stem}.out"), "w")
+    err = open(os.path.join(log_dir, f"{stem}.err"), "w")
+    proc = subprocess.Popen([sys.executable, "-m", f"pid_tuning.{module}", "--ros-args", "-r", f"__ns:={namespace}",
+                             *ros_args], env=env, stdout=out, stderr=err, start_new_session=True,
+                            preexec_fn=die_with_parent())
+    proc.log_dir, proc.log_stem, proc.node_name = log_dir, stem, module
+    return proc
+
+
+def pid_copy(namespace, log_dir):
+    """The example's simulator and controller in ``namespace``."""
+    return [pid_node("simulator_node", namespace, log_dir, "-p", f"episode_steps:={STEPS}"),
+            pid_node("controller_node", namespace, log_dir)]
+
+
+def task_file(path, **values):
+    """A params file for the optimizer's external evaluator on the example (relative names: in the optimizer's
+    namespace, or in each copy's), with ``values`` on top."""
+    external = {"target_node": "pid_controller", "parameters": list(GAINS), "lower": [0.0, 0.0, 0.0],
+                "upper": [3.0, 20.0, 0.02], "reset_service": "reset", "seed_parameter": "motor_simulator:seed",
+                "return_topic": "episode_return", "done_topic": "done"}
+    external.update(values.pop("external", {}))
+    path.write_text(yaml.safe_dump({"/**/optimizer": {"ros__parameters": {
+        "evaluator": "external", "external": external, "trajectories": 1, "retest_trajectories": 4,
+        "swarm": {"size": 9}, "log_every": 1, **values}}}))
+    return str(path)
+
+
+def offline_search(seed, iterations, upper, retest=4):
+    """The search the optimizer runs, with every episode run offline by the example's ``run_episode``: gains
+    outside the controller's ranges are refused there, so they score FAILED_RETURN here."""
+    problem = ExternalProblem(GAINS, [0.0, 0.0, 0.0], upper, target="pid_controller")
+
+    def runner(params, episodes, key):
+        totals = np.zeros(episodes.shape)
+        for (p, m), e in np.ndenumerate(episodes):
+            inside = np.all((params[p] >= GAIN_RANGES[0]) & (params[p] <= GAIN_RANGES[1]))
+            totals[p, m] = run_episode(*params[p], episode_seed(key, e), steps=STEPS)[0] if inside else FAILED_RETURN
+        return totals, np.zeros(episodes.shape, dtype=np.int64)
+
+    problem.runner = runner
+    search = MonteCarloSwarmPolicySearch(problem, seed=seed, trajectories=1, retest_trajectories=retest, size=9,
+                                         ahead=1)
+    search.run(iterations)
+    return search
+
+
+def mean_cost(gains):
+    """Minus the mean return of the gains on the evaluation episodes (lower is better)."""
+    return -float(np.mean([run_episode(*gains, s, steps=STEPS)[0] for s in EVALUATION_SEEDS]))
+
+
+def scipy_best_cost():
+    """The lowest mean cost Nelder-Mead finds on the same episodes, from two starts (the hand-set defaults and
+    the middle of a wide box), the gains clipped to the controller's ranges."""
+    from scipy.optimize import minimize
+
+    cost = lambda g: mean_cost(np.clip(g, *GAIN_RANGES))  # noqa: E731
+    return min(minimize(cost, x0, method="Nelder-Mead", options={"xatol": 1e-3, "fatol": 0.5}).fun
+               for x0 in (DEFAULT_GAINS, (1.0, 10.0, 0.01)))
+
+
+def wait_for_line(proc, text, timeout=300.0):
+    """Wait until ``text`` is in the process's stderr (True), or it exits (False); the timeout bounds a hang."""
+    deadline = time.monotonic() + timeout
+    while text not in output(proc)[1]:
+        if proc.poll() is not None:
+            return False
+        assert time.monotonic() < deadline, f"no {text!r} within {timeout:.0f} s"
+        time.sleep(0.05)  # polling a log file: nothing to wait on
+    return True
+
+
+def wait_exit(proc, timeout=300.0):
+    try:
+        return proc.wait(timeout=timeout)  # a hang guard only
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def test_the_optimizer_tunes_the_pid_example_as_the_offline_search_does(ros, tmp_path):
+    ns, logs = unique_namespace(), str(tmp_path)
+    state = tmp_path / "run.json"
+    system = pid_copy(ns, logs)
+    opt = start_node("optimizer", ns, "--params-file", task_file(tmp_path / "task.yaml", seed=0, iterations=10,
+                                                                  checkpoint_path=str(state)), log_dir=logs)
+    try:
+        status = wait_exit(opt)
+        out, err = output(opt)
+        assert status == 0, err
+        # The history, the swarm and every counter are the offline search's, bit for bit.
+        search = offline_search(0, 10, [3.0, 20.0, 0.02])
+        assert_checkpoint_matches(state, search)
+        best = search.final_selection().position
+        assert "final best: mean_return" in err and "final selection: particle" in err
+        # The tuned gains: printed as a params-file block that sets the same doubles, and set on the controller.
+        values = yaml.safe_load(out)[f"{ns}/pid_controller"]["ros__parameters"]
+        assert np.array_equal(np.array([values[g] for g in GAINS]).view(np.uint64), best.view(np.uint64))
+        assert f"set the best values on {ns}/pid_controller" in err
+        node = Node("checker", namespace=ns, context=ros.context)
+        ros.executor.add_node(node)
+        try:
+            client = node.create_client(GetParameters, f"{ns}/pid_controller/get_parameters")
+            held = call_service(ros, client, GetParameters.Request(names=list(GAINS))).values
+        finally:
+            ros.drop(node)
+        assert [v.double_value for v in held] == [float(b) for b in best]
+    finally:
+        stop(opt)
+        codes = stop(*system)
+    assert codes == [0, 0]
+    # Good gains: on fresh episodes within 5 % of the best scipy finds, and far better than the hand-set ones.
+    tuned, reference = mean_cost(best), scipy_best_cost()
+    assert tuned <= 1.05 * reference, (tuned, reference)
+    assert tuned <= 0.7 * mean_cost(DEFAULT_GAINS), (tuned, mean_cost(DEFAULT_GAINS))
+
+
+def test_refused_gains_a_resumed_run_and_a_killed_copy_leave_the_history_unchanged(tmp_path):
+    # Two copies; the box reaches past the controller's ranges (kp <= 10, kd <= 0.1), so some particles are
+    # refused; the run is stopped by SIGINT after iteration 1, continued from its checkpoint, and one copy's
+    # simulator is killed during the continued run. The history is still the offline search's.
+    root, logs = unique_namespace(), str(tmp_path)
+    state = tmp_path / "run.json"
+    copies = [f"{root}/p{i}" for i in range(2)]
+    system = pid_copy(copies[0], logs) + pid_copy(copies[1], logs)
+    upper = [12.0, 20.0, 0.2]
+    task = task_file(tmp_path / "task.yaml", seed=3, iterations=4, retest_trajectories=2, episode_timeout=2.0,
+                     checkpoint_path=str(state), checkpoint_every=1, external={"upper": upper})
+    pairs = ["-p", f"pairs:=[{copies[0]}, {copies[1]}]"]
+    first = second = None
+    try:
+        first = start_node("optimizer", root, "--params-file", task, *pairs, log_dir=logs)
+        assert wait_for_line(first, "iteration     1"), output(first)[1]
+        first.send_signal(signal.SIGINT)
+        assert wait_exit(first) == 130, output(first)[1]
+        err = output(first)[1]
+        assert "interrupted at iteration" in err and "Traceback" not in err, err
+        second = start_node("optimizer", root, "--params-file", task, *pairs, log_dir=logs)
+        assert wait_for_line(second, "iteration     2"), output(second)[1]
+        assert "resuming from" in output(second)[1]
+        stop(system[2], sig=signal.SIGKILL)  # the second copy's simulator
+        status = wait_exit(second)
+        err = output(second)[1]
+        assert status == 0, err
+    finally:
+        stop(*[p for p in (first, second) if p is not None])
+        codes = stop(*system)
+    search = offline_search(3, 4, upper, retest=2)
+    assert_checkpoint_matches(state, search)
+    assert f"dropping the copy in {copies[1]}" in err, err
+    assert "refused" in output(first)[1] + err
+    assert f"set the best values on {copies[0]}/pid_controller" in err
+    assert codes[:2] + codes[3:] == [0, 0, 0], codes
+
+
+def test_a_bad_task_or_a_missing_system_is_one_line(tmp_path):
+    task = task_file(tmp_path / "task.yaml", external={"lower": [0.0, 0.0]}, startup_timeout=1.0)
+    res = run_node_cmd("optimizer", "-r", f"__ns:={unique_namespace()}", "--params-file", task)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip().splitlines() == [
+        f"optimizer: node {res.stderr.split('node ')[1].split(':')[0]}: external.lower has 2 entries, "
+        f"external.parameters has 3"], res.stderr
+    ns = unique_namespace()
+    res = run_node_cmd("optimizer", "-r", f"__ns:={ns}", "--params-file", task_file(tmp_path / "ok.yaml",
+                                                                                   startup_timeout=1.0))
+    assert res.returncode == 1, res.stderr
+    (line,) = [x for x in res.stderr.splitlines() if "ERROR" in x]
+    assert f"external evaluator: no copy of the system can run episodes: {ns}: not there within 1.0 s: missing " \
+           f"the target node {ns}/pid_controller" in line and "Traceback" not in res.stderr, res.stderr

@@ -149,7 +149,6 @@ class Copy:
         self.job = None
         self.phase = None
         self.call = None             # the pending ResentCall (values, seed) or reset future
-        self._reset_epoch = 0        # bumped per reset request: only the latest one's answer starts the episode
         self.clock_seen = None       # the latest /clock time (the highest, while a reset is pending)
 
     def full(self, name):
@@ -257,6 +256,7 @@ class Copy:
                                  for i in self.node.get_publishers_info_by_topic(topic)})) or "none"
 
     def _on_score(self, serialized):
+        self._answered()
         try:
             value = cdr.read_float64(serialized)
         except ValueError as exc:
@@ -275,11 +275,13 @@ class Copy:
                 self._completed = True
 
     def _on_done(self, serialized):
+        self._answered()
         done = inbound.message(serialized, Bool).data
         if done and self.phase == self.RUNNING:
             self._end()
 
     def _on_clock(self, serialized):
+        self._answered()
         clock = inbound.message(serialized, Clock).clock
         t = clock.sec + clock.nanosec * 1e-9
         if self.phase == self.RESETTING and self.clock_seen is not None and t < self.clock_seen:
@@ -330,30 +332,26 @@ class Copy:
         if not again:
             self.reset_first = now
         self.reset_sent = now
-        self._reset_epoch += 1
-        epoch = self._reset_epoch
         self.total, self.steps, self.returned, self.nonfinite = 0.0, 0, None, None
         self.clock_start = self.clock_last = self.clock_restart = None
         self._completed = False
         self.reset_refused = None
-        future = self.reset.call_async(self.reset_type.Request())
-        self.call = future
+        self.call = self.reset.call_async(self.reset_type.Request())
 
-        def answered(f):
-            # Runs inside the response's handling (rclpy's client futures have no executor), before any
-            # later message's callback: what arrives from here on belongs to this episode.
-            if epoch != self._reset_epoch or self.phase != self.RESETTING or f.cancelled():
-                return
-            response = f.result()
-            if self.reset_type is Trigger and not response.success:
-                self.reset_refused = response.message
-                return
-            self.phase = self.RUNNING
-            self.started = time.monotonic()
-            if self.clock_restart is not None:
-                self.clock_start = self.clock_last = self.clock_restart
-
-        future.add_done_callback(answered)
+    def _answered(self):
+        """Move a reset whose answer is in to RUNNING. Called first in every message callback and poll: the
+        answer's future is done as soon as its response has been handled, so a message handled after that
+        belongs to the new episode. (Not a done callback: the executor runs those later, as tasks.)"""
+        if self.phase != self.RESETTING or self.reset_refused is not None or not self.call.done():
+            return
+        response = self.call.result()
+        if self.reset_type is Trigger and not response.success:
+            self.reset_refused = response.message
+            return
+        self.phase = self.RUNNING
+        self.started = time.monotonic()
+        if self.clock_restart is not None:
+            self.clock_start = self.clock_last = self.clock_restart
 
     def poll(self, now):
         """``(index, total, steps)`` once the job's episode is scored, else ``None``."""
@@ -380,6 +378,7 @@ class Copy:
             self.loaded = np.array(self.job[3], dtype=np.float64)
             self._seed(now)
             return None
+        self._answered()
         if self.phase == self.RESETTING:
             if self.reset_refused is not None:
                 raise PairFailed(f"{self.reset_name} refused to reset: {self.reset_refused!r}")

@@ -362,6 +362,9 @@ class OptimizerNode(Node):
             self.get_logger().warning(f"retest_trajectories = {p['retest_trajectories']}: every new best is "
                                       f"re-tested on that many episodes of the system (and the final selection "
                                       f"runs as many per round); set it in the task file for a faster run")
+        # The swarm's own kernels, loaded (or compiled) now, not in the middle of the first sweep's episodes.
+        with stopping.prompt_exit("loading the swarm's kernels"):
+            warmup._swarm_moves(self.problem)
         try:
             rollouts.wait_ready(p["startup_timeout"])
         except signals.Interrupted as exc:
