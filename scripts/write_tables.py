@@ -49,6 +49,7 @@ ROW_FIELDS = {
     "reproduce": ("run", "experiment", "wall_seconds", "headline"),
     "realtime_rate": ("check", "measured", "target", "unit", "bounds", "ok"),
     "compile_time": ("case",),
+    "external_loop": ("setup", "copies", "episodes", "steps", "episodes_per_s", "steps_per_s", "same_returns"),
 }
 HEADLINE_FIELDS = ("benchmark", "method", "trials", "final_metric_mean", "final_metric_std", "final_metric_median",
                    "final_metric_best", "final_metric_worst", "trajectories_final_mean", "iterations")
@@ -179,6 +180,13 @@ def ros_fleet_table(doc):
     return table(["setup", "steps/s", "vs one pair", "same returns"], out)
 
 
+def external_loop_table(doc):
+    """Episodes and steps per second of the external evaluator and of the built-in ros route."""
+    out = [[r["setup"], number(r["episodes_per_s"]), f"{r['steps_per_s']:,}", number(r["steps"] / r["episodes"]),
+            "yes" if r["same_returns"] else "**no**"] for r in doc["rows"]]
+    return table(["setup", "episodes/s", "steps/s", "steps per episode", "same returns as offline"], out)
+
+
 def realtime_rate_table(doc):
     out = [[r["check"], f"{r['measured']:.4g} {r['unit']}".strip(), f"{r['target']:.4g} {r['unit']}".strip(),
             f"{r['bounds'][0]:g} to {r['bounds'][1]:g}", "ok" if r["ok"] else "**out of bounds**"]
@@ -304,6 +312,7 @@ COMMANDS = {
     "reproduce": "python benchmarks/reproduce.py --quiet --json docs/data/reproduce.json",
     "reproduce_full": "python benchmarks/reproduce.py --full --quiet --json docs/data/reproduce_full.json",
     "compile_time": "python benchmarks/compile_time.py --optimizer --json docs/data/compile_time.json",
+    "external_loop": "python benchmarks/external_loop.py --json docs/data/external_loop.json",
 }
 
 # NAME: (data file, its benchmark, how to draw it)
@@ -319,6 +328,7 @@ TABLES = {
     "readme_results": ("reproduce", "reproduce", readme_results_table),
     "compile_time": ("compile_time", "compile_time", compile_time_table),
     "readme_first_run": ("compile_time", "compile_time", readme_first_run_table),
+    "external_loop": ("external_loop", "external_loop", external_loop_table),
 }
 
 
