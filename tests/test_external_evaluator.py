@@ -325,7 +325,8 @@ def test_a_silent_copy_is_dropped_and_its_episode_runs_on_another(toys):
 
 @pytest.mark.parametrize("task, says", [
     ({"external.target_node": "nobody"}, r"no copy of the system can run episodes: .*/c0: not there within 1.0 s: "
-                                         r"missing the target node .*/c0/nobody \(no service .*/c0/nobody/set_parameters_atomically\)"),
+                                         r"missing the target node .*/c0/nobody \(no service "
+                                         r".*/c0/nobody/set_parameters_atomically\)"),
     ({"external.parameters": ["gain", "gian"], "external.lower": [0.0, 0.0], "external.upper": [1.0, 1.0]},
      r"the target node .*/c0/toy_ctl has no parameter 'gian'"),
     ({"external.parameters": ["steps"], "external.lower": [0.0], "external.upper": [1.0]},
