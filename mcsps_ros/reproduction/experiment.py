@@ -17,6 +17,11 @@ acrobot        300     4000        1    1       (Fig. 3b; deterministic)
 The gradient method's defaults: 20,000 steps of N = 10 trajectories (the
 paper's 200,000-trajectory budget), re-tested every 10 steps.
 
+``--gym ENV_ID`` (instead of ``--benchmark``) runs the swarm on a Gymnasium
+environment (:mod:`mcsps_ros.core.gym_problem`, ``docs/gym.md``): 10 trials
+of 50 iterations, M = 1, re-tests on 100 episodes unless told otherwise; the
+results file's benchmark is ``gym``, its ``problem`` the environment and policy.
+
 Seeds: trial k uses the k-th child of ``SeedSequence(seed)``, so a trial's
 result does not depend on how many trials run, in which order, or where.
 
@@ -72,6 +77,7 @@ from .. import stopping
 from ..core import warmup
 from ..core.cpu import wide_vector_environ
 from ..core.gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
+from ..core.gym_problem import DEFAULT_BOUND, DEFAULT_CENTRES, FAMILIES, GYM_PROTOCOL, GymError, GymProblem
 from ..core.lockstep import run_lockstep
 from ..core.problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
 from ..core.search import MonteCarloSwarmPolicySearch, default_ahead as search_default_ahead
@@ -79,6 +85,8 @@ from ..core.swarm import PERSONAL_BEST_MODES, UPDATES
 from .results import FILENAME, ResultsWriter, format_headline, headline, load_results, read_for_resume, torn_note
 
 TRIALS = {"pendulum": 1000, "mountain_car": 1000, "acrobot": 300}
+GYM = "gym"  # the benchmark name of a --gym run's configuration
+GYM_TRIALS = 10
 GRADIENT_ITERATIONS = 20000
 METHODS = ("swarm", "gradient")
 LOCKSTEP_MAX = 64  # default cap on the trials of one lockstep group (see default_lockstep)
@@ -88,7 +96,14 @@ LOCKSTEP_GROUPS_PER_WORKER = 2  # default least number of lockstep groups per wo
 def build_parser():
     p = argparse.ArgumentParser(prog="experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--benchmark", default="pendulum", help=f"one of {sorted(PROBLEMS)}")
+    problem = p.add_mutually_exclusive_group()
+    problem.add_argument("--benchmark", default="pendulum", help=f"one of {sorted(PROBLEMS)}")
+    problem.add_argument("--gym", metavar="ENV_ID",
+                         help="run the swarm on this Gymnasium environment instead of a benchmark (a Box "
+                              "observation, Discrete or Box actions; needs the gym extra; docs/gym.md)")
+    p.add_argument("--gym-policy", choices=FAMILIES, help="--gym: linear (default) or rbf policy")
+    p.add_argument("--gym-centres", type=int, metavar="K",
+                   help=f"--gym-policy rbf: centres per observation dimension (default {DEFAULT_CENTRES})")
     p.add_argument("--method", default="swarm", choices=METHODS)
     p.add_argument("--trials", type=int, help="independent trials (paper: 1000 / 1000 / 300)")
     p.add_argument("--iterations", type=int,
@@ -141,25 +156,48 @@ def build_parser():
     return p
 
 
+def gym_config(args):
+    """The problem options of ``--gym`` (``None`` without it); ``ValueError`` for a misplaced gym option."""
+    if args.gym is None:
+        for name in ("gym_policy", "gym_centres"):
+            if getattr(args, name) is not None:
+                raise ValueError(f"--{name.replace('_', '-')} applies to --gym only")
+        return None
+    family = args.gym_policy or "linear"
+    if args.gym_centres is not None and family != "rbf":
+        raise ValueError("--gym-centres applies to --gym-policy rbf only")
+    if args.gym_centres is not None and args.gym_centres < 1:
+        raise ValueError(f"--gym-centres must be >= 1, got {args.gym_centres}")
+    if args.fitness is not None or args.maths is not None:
+        raise ValueError(f"--{'fitness' if args.fitness is not None else 'maths'} applies to the built-in "
+                         f"benchmarks only, not --gym")
+    if args.method == "gradient":
+        raise ValueError("the gradient method needs a Gibbs policy: --gym runs the swarm")
+    return {"env_id": args.gym, "family": family,
+            "centres": DEFAULT_CENTRES if args.gym_centres is None else args.gym_centres, "bound": DEFAULT_BOUND}
+
+
 def make_config(args):
-    """The full configuration dict of a run from parsed arguments; ``ValueError`` on bad input."""
-    if args.benchmark not in PROBLEMS:
+    """The full configuration dict of a run from parsed arguments; ``ValueError`` on bad input (a
+    :class:`~mcsps_ros.core.gym_problem.GymError` for an environment that cannot be used)."""
+    gym = gym_config(args)
+    if gym is None and args.benchmark not in PROBLEMS:
         raise ValueError(f"unknown benchmark {args.benchmark!r}; choose one of {sorted(PROBLEMS)}")
-    iterations, m, retest = PROTOCOL[args.benchmark]
+    iterations, m, retest = PROTOCOL[args.benchmark] if gym is None else GYM_PROTOCOL
     if args.method == "gradient":
         if args.benchmark == "acrobot":
             raise ValueError("the gradient method needs a Gibbs policy: use pendulum or mountain_car")
         iterations, m = GRADIENT_ITERATIONS, DEFAULT_BATCH
     config = {
-        "benchmark": args.benchmark, "method": args.method,
-        "trials": TRIALS[args.benchmark] if args.trials is None else args.trials,
+        "benchmark": args.benchmark if gym is None else GYM, "method": args.method,
+        "trials": (TRIALS[args.benchmark] if gym is None else GYM_TRIALS) if args.trials is None else args.trials,
         "iterations": iterations if args.iterations is None else args.iterations,
         "trajectories": m if args.trajectories is None else args.trajectories,
         "retest": retest if args.retest is None else args.retest,
         "stop_at": args.stop_at,
         "final_selection": bool(args.final_selection),
-        "problem": {**({} if args.fitness is None else {"fitness": args.fitness}),
-                    **({} if args.maths is None else {"maths": args.maths})},
+        "problem": gym if gym is not None else {**({} if args.fitness is None else {"fitness": args.fitness}),
+                                                **({} if args.maths is None else {"maths": args.maths})},
         "swarm": {"size": args.swarm_size, "topology": args.topology, "update": args.update,
                   "personal_best": args.personal_best},
         "gradient": {"learning_rate": args.learning_rate, "discount": args.discount,
@@ -201,9 +239,16 @@ def trial_seeds(seed, n):
     return [trial_seed(seed, k) for k in range(n)]
 
 
+def build_problem(config):
+    """The problem of ``config``: its benchmark with its options, or (benchmark ``gym``) a :class:`GymProblem`."""
+    if config["benchmark"] == GYM:
+        return GymProblem(**config["problem"])
+    return make_problem(config["benchmark"], **config["problem"])
+
+
 def build_method(config, seed, ahead=None):
     """The search of one trial: a swarm search (asking ``ahead`` particles at once) or a :class:`PolicyGradient`."""
-    problem = make_problem(config["benchmark"], **config["problem"])
+    problem = build_problem(config)
     if config["method"] == "gradient":
         g = config["gradient"]
         return PolicyGradient(problem, seed=seed, batch=config["trajectories"],
@@ -251,7 +296,7 @@ def run_trials(config, trials, ahead=None):
     :func:`default_ahead`). A record's ``seconds`` and ``wall_seconds`` are the group's wall time over that
     trial's iterations.
     """
-    problem = make_problem(config["benchmark"], **config["problem"])
+    problem = build_problem(config)
     if ahead is None:
         ahead = default_ahead(config, problem, len(trials))
     return run_lockstep([trial_requests(config, index, seed, ahead) for index, seed in trials], problem)
@@ -600,6 +645,8 @@ def _compile_kernels(config, args):
     first if they have to be compiled. Not for a Dask cluster's workers, nor for workers whose CPU settings
     differ from this process's (vector maths on AVX-512, :func:`~mcsps_ros.core.cpu.wide_vector_environ`)."""
     maths = config["problem"].get("maths", "libm")
+    if config["benchmark"] == GYM:  # no rollout kernel: the swarm's small ones compile on first use (~1 s)
+        return
     if args.scheduler or (maths == "vector" and min(args.workers, config["trials"]) > 1 and wide_vector_environ()):
         return
     with stopping.prompt_exit("compiling the kernels"):
@@ -622,6 +669,8 @@ def main(argv=None):
         parser.error("--out is required (or --resume OUT)")
     try:
         config = make_config(args)
+    except GymError as exc:  # one line (no usage): the environment and what is wrong with it
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
     except ValueError as exc:
         parser.error(str(exc))
     if not args.quiet:
@@ -629,7 +678,8 @@ def main(argv=None):
         extra = (f"swarm {cfg['swarm']}" if cfg["method"] == "swarm" else f"gradient {cfg['gradient']}")
         where = (f"on the Dask cluster at {args.scheduler}" if args.scheduler
                  else f"{min(args.workers, cfg['trials'])} workers")
-        print(f"experiment: {cfg['benchmark']} / {cfg['method']}: {cfg['trials']} trials x {cfg['iterations']} "
+        name = cfg["benchmark"] if cfg["benchmark"] != GYM else f"gym {cfg['problem']['env_id']}"
+        print(f"experiment: {name} / {cfg['method']}: {cfg['trials']} trials x {cfg['iterations']} "
               f"iterations, M = {cfg['trajectories']}, re-test {cfg['retest']}, seed {args.seed}, {extra}, "
               f"{where}{', resuming ' + args.out if args.resume else ''}", file=sys.stderr)
     _compile_kernels(config, args)
