@@ -16,6 +16,7 @@ import pytest
 
 from mcsps_ros.core.problems import make_problem
 from mcsps_ros.recording.bag import CHANNELS, DEFINITIONS, FORMAT, read_recording, record_best_policy
+from mcsps_ros.recording import replay
 from mcsps_ros.recording.replay import PUBLISHABLE, png_size
 
 pytestmark = pytest.mark.ros  # starts ROS node processes or servers
@@ -240,10 +241,15 @@ def craft(path, messages, metadata, definitions=None):
     return path
 
 
+def replay_modes(tmp_path):
+    """The two things replay does with a file: publish it, render it."""
+    return (["--wait-for-subscribers", "0"], ["--png", str(tmp_path / "out.png")])
+
+
 def run_replay(path, tmp_path):
-    """(publishing, rendering) results of ``replay`` on ``path``."""
+    """(publishing, rendering) results of the ``replay`` executable on ``path``."""
     return [subprocess.run(replay_command(str(path), *extra), capture_output=True, text=True, timeout=60)
-            for extra in (["--wait-for-subscribers", "0"], ["--png", str(tmp_path / "out.png")])]
+            for extra in replay_modes(tmp_path)]
 
 
 def with_event(index, body):
@@ -306,8 +312,21 @@ def test_crafted_well_formed_file_is_accepted(tmp_path):
 
 
 @pytest.mark.parametrize("case", sorted(MALFORMED))
-def test_malformed_content_gives_one_error_line_and_exit_2(tmp_path, case):
+def test_malformed_content_gives_one_error_line_and_exit_2(tmp_path, case, capsys):
+    # replay's main() in this process, publishing and rendering (the file is refused before either starts);
+    # the executable itself is run on one of the cases below.
     messages, metadata, expected = MALFORMED[case]
+    path = craft(tmp_path / "bad.mcap", messages, metadata or good_metadata())
+    for extra in replay_modes(tmp_path):
+        assert replay.main([str(path), *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert err.startswith(f"replay: error: {path}: ") and expected in err, err
+        assert "Traceback" not in err and err.count("\n") == 1, err
+    assert not (tmp_path / "out.png").exists()
+
+
+def test_the_executable_says_the_same_line_of_malformed_content(tmp_path):
+    messages, metadata, expected = MALFORMED["reward bytes cut short"]
     path = craft(tmp_path / "bad.mcap", messages, metadata or good_metadata())
     for result in run_replay(path, tmp_path):
         assert result.returncode == 2, (result.args, result.stderr)

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from mcsps_ros.reproduction import experiment
+from mcsps_ros.reproduction import experiment, report
 from mcsps_ros.reproduction.results import FILENAME, load_results
 
 # About 1 s per trial on an idle core: a SIGKILL after two trials lands mid-way.
@@ -194,21 +194,41 @@ def fast_lines(tmp_path_factory):
     return path.read_text().splitlines()
 
 
-@pytest.mark.parametrize("case", CASES)
-def test_a_malformed_results_file_is_one_line_and_exit_2(tmp_path, fast_lines, case):
+def damaged_dir(tmp_path, fast_lines, case):
+    """A results folder holding the damaged file: (folder, file, its bytes, the line every reader must print)."""
     lines, says = damaged(fast_lines, case)
-    path = tmp_path / FILENAME
+    folder = tmp_path / case.replace(" ", "_").replace(",", "")
+    folder.mkdir()
+    path = folder / FILENAME
     path.write_text("\n".join(lines) + "\n")
-    before = path.read_bytes()
-    line = f"{path}, {says}"
-    resume = subprocess.run([executable("experiment"), *FAST, "--workers", "1", "--quiet", "--resume", str(tmp_path)],
+    return folder, path, path.read_bytes(), f"{path}, {says}"
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_a_malformed_results_file_is_one_line_and_exit_2(tmp_path, fast_lines, case, capsys):
+    # experiment --resume and report in this process (their main(), as the executables call it); the
+    # executables themselves are run on one of the cases below.
+    folder, path, before, line = damaged_dir(tmp_path, fast_lines, case)
+    with pytest.raises(SystemExit) as stopped:
+        experiment.main([*FAST, "--workers", "1", "--quiet", "--resume", str(folder)])
+    assert (stopped.value.code, capsys.readouterr().err) == (2, f"experiment: error: {line}\n")
+    out = folder / "figures"
+    with pytest.raises(SystemExit) as stopped:
+        report.main([str(folder), "--out", str(out)])
+    assert (stopped.value.code, capsys.readouterr().err) == (2, f"report: error: {line}\n")
+    assert path.read_bytes() == before and not out.exists()  # nothing written, nothing changed
+
+
+def test_the_executables_say_the_same_line_of_a_malformed_file(tmp_path, fast_lines):
+    folder, path, before, line = damaged_dir(tmp_path, fast_lines, "wrong entry")
+    resume = subprocess.run([executable("experiment"), *FAST, "--workers", "1", "--quiet", "--resume", str(folder)],
                             capture_output=True, text=True, timeout=300)
     assert (resume.returncode, resume.stderr) == (2, f"experiment: error: {line}\n"), resume.stderr
-    out = tmp_path / "figures"
-    drawn = subprocess.run([executable("report"), str(tmp_path), "--out", str(out)], capture_output=True, text=True,
+    out = folder / "figures"
+    drawn = subprocess.run([executable("report"), str(folder), "--out", str(out)], capture_output=True, text=True,
                            timeout=300)
     assert (drawn.returncode, drawn.stderr) == (2, f"report: error: {line}\n"), drawn.stderr
-    assert path.read_bytes() == before and not out.exists()  # nothing written, nothing changed
+    assert path.read_bytes() == before and not out.exists()
 
 
 def test_a_torn_last_line_is_named_and_the_rest_is_read(tmp_path, fast_lines, capsys):
