@@ -174,8 +174,11 @@ class Pair:
     """The test's view of one motor_simulator / pid_controller pair: parameter and reset clients, and
     everything the simulator publishes at the end of a step or an episode."""
 
+    TOPICS = ("reward", "episode_return", "done", "clock")
+
     def __init__(self, ros, namespace):
         from rcl_interfaces.srv import GetParameters, SetParameters
+        from rosgraph_msgs.msg import Clock
         from std_msgs.msg import Bool, Float64
         from std_srvs.srv import Trigger
 
@@ -187,10 +190,14 @@ class Pair:
         self.get_controller = self.node.create_client(GetParameters, "pid_controller/get_parameters")
         self.set_simulator = self.node.create_client(SetParameters, "motor_simulator/set_parameters")
         self.reset = self.node.create_client(Trigger, "reset")
-        self.rewards, self.returns, self.dones = [], [], []
-        for topic, kind, into in (("reward", Float64, self.rewards), ("episode_return", Float64, self.returns),
-                                  ("done", Bool, self.dones)):
-            self.node.create_subscription(kind, topic, lambda msg, into=into: into.append(msg.data), STREAM_QOS)
+        self.received = {topic: [] for topic in self.TOPICS}
+        self.rewards, self.returns, self.dones, self.clock = (self.received[t] for t in self.TOPICS)
+        self.subscriptions = []
+        for topic, kind in zip(self.TOPICS, (Float64, Float64, Bool, Clock)):
+            into = self.received[topic]
+            take = ((lambda msg, into=into: into.append(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec))
+                    if kind is Clock else (lambda msg, into=into: into.append(msg.data)))
+            self.subscriptions.append(self.node.create_subscription(kind, topic, take, STREAM_QOS))
 
     def wait(self, done, timeout=TIMEOUT):
         from mcsps_ros.nodes.common import spin_until
@@ -210,18 +217,40 @@ class Pair:
         values = call_service(self.ros, self.get_controller, GetParameters.Request(names=["kp", "ki", "kd"])).values
         return tuple(v.double_value for v in values)
 
-    def episode(self, steps):
-        """Reset once and wait for the whole episode: ``steps`` rewards, its return and done. Returns (reply
-        or None, seconds from the reset's request to the last message). The reply to a service's first call
-        can be lost on a loaded machine (the reply writer matched late); the episode runs regardless."""
+    def warm_up(self):
+        """One-step episodes until each of the four topics has brought a message: a writer can learn of a
+        reader after the reader has seen it, and it sends nothing to it until then. Every later message then
+        arrives; a warm-up episode's may still come, before the next episode's on each topic."""
         from std_srvs.srv import Trigger
 
-        self.rewards.clear(), self.returns.clear(), self.dones.clear()
+        assert self.wait(lambda: all(s.get_publisher_count() == 1 for s in self.subscriptions))
+        assert all(r.successful for r in self.set(self.set_simulator, episode_steps=1))
+        deadline = time.monotonic() + TIMEOUT
+        while not all(self.received.values()):
+            assert time.monotonic() < deadline, {topic: len(got) for topic, got in self.received.items()}
+            self.reset.call_async(Trigger.Request())    # replies are not needed (the first can be lost)
+            self.wait(lambda: all(self.received.values()), 1.0)   # the pace of the retries, not a limit
+        assert all(r.successful for r in self.set(self.set_simulator, episode_steps=motor.EPISODE_STEPS))
+
+    def episode(self, trace):
+        """Reset once and wait for the episode whose steps ``trace`` (run_episode's) holds: its last reward,
+        its return, done and the clock at its end. Returns (the reply or None, seconds from the reset's request
+        to the last reward). Waits on what the episode's own messages hold, so a message of an earlier
+        abandoned episode still on its way (it comes first on its topic) cannot be taken for them."""
+        from std_srvs.srv import Trigger
+
+        for got in self.received.values():
+            got.clear()
+        last_reward, end = bits(trace[-1][4]), len(trace) * round(motor.DT * 1e9)
         started = time.monotonic()
         future = self.reset.call_async(Trigger.Request())
-        assert self.wait(lambda: len(self.rewards) >= steps and self.returns and self.dones), (
-            f"episode not complete: {len(self.rewards)} rewards, returns {self.returns}, dones {self.dones}")
+        assert self.wait(lambda: len(self.rewards) >= len(trace) and bits(self.rewards[-1]) == last_reward), (
+            f"episode not complete: {len(self.rewards)} rewards, the last {self.rewards[-1:]}")
         took = time.monotonic() - started
+        # /clock: the episode's time at each step and at its end (keep-last: the end's is never lost).
+        assert self.wait(lambda: self.returns and self.dones and self.clock and self.clock[-1] == end), (
+            self.returns, self.dones, self.clock[-3:], end)
+        assert all(t % round(motor.DT * 1e9) == 0 for t in self.clock) and all(self.dones)
         self.wait(future.done, 5.0)   # bounds the wait for a reply that was lost; its absence is not failed
         if not future.done():
             self.reset.remove_pending_request(future)
@@ -230,18 +259,19 @@ class Pair:
 
 @pytest.mark.ros
 def test_the_nodes_run_the_offline_episode_bit_for_bit(ros, tmp_path):
-    """Through ROS, two seeds x two gain sets: every reward and the return equal run_episode's bit for bit;
-    a reset in the middle of an episode abandons it and the next episode is exact too; rclpy refuses a gain
-    outside its range and the gains stay; SIGINT and SIGTERM stop the nodes with status 0, no traceback."""
+    """Through ROS, two seeds x two gain sets: every reward and the return equal run_episode's bit for bit,
+    and /clock follows the episode's time; a reset in the middle of an episode abandons it and the next
+    episode is exact too; rclpy refuses a gain outside its range and the gains stay; SIGINT and SIGTERM stop
+    the nodes with status 0, no traceback."""
     namespace = unique_namespace()
-    simulator = start("simulator_node", namespace, tmp_path)
+    simulator = start("simulator_node", namespace, tmp_path, "-p", "publish_clock:=true",
+                      "-r", f"/clock:={namespace}/clock")   # /clock is global: into the test's namespace
     controller = start("controller_node", namespace, tmp_path)
     try:
         pair = Pair(ros, namespace)
         clients = (pair.set_controller, pair.get_controller, pair.set_simulator, pair.reset)
         assert pair.wait(lambda: all(c.service_is_ready() for c in clients)), "the pair's services never appeared"
-        assert pair.wait(lambda: all(pair.node.count_publishers(f"{namespace}/{t}") == 1
-                                     for t in ("reward", "episode_return", "done")))
+        pair.warm_up()
         replies, rates = [], []
         for gains in (DEFAULT_GAINS, (1.0, 6.5, 0.001)):
             assert all(r.successful for r in pair.set(pair.set_controller, kp=gains[0], ki=gains[1], kd=gains[2]))
@@ -249,10 +279,10 @@ def test_the_nodes_run_the_offline_episode_bit_for_bit(ros, tmp_path):
                 assert all(r.successful for r in pair.set(pair.set_simulator, seed=seed))
                 trace = []
                 want, steps = run_episode(*gains, seed, trace=trace)
-                reply, took = pair.episode(steps)
-                assert_bits_equal(pair.rewards, [row[4] for row in trace], f"rewards, seed {seed}, gains {gains}")
-                assert_bits_equal(pair.returns, [want], f"return, seed {seed}, gains {gains}")
-                assert pair.dones == [True]
+                reply, took = pair.episode(trace)
+                assert_bits_equal(pair.rewards[-steps:], [row[4] for row in trace],
+                                  f"rewards, seed {seed}, gains {gains}")
+                assert_bits_equal(pair.returns[-1], want, f"return, seed {seed}, gains {gains}")
                 replies.append((seed, reply))
                 rates.append(steps / took)
         answered = [(seed, reply) for seed, reply in replies if reply is not None]
@@ -261,16 +291,18 @@ def test_the_nodes_run_the_offline_episode_bit_for_bit(ros, tmp_path):
             assert reply.success and f"seed {seed}" in reply.message, reply
         print(f"lockstep rate: {', '.join(f'{r:.0f}' for r in rates)} steps/s")
 
-        # A reset while an episode runs: the long episode is abandoned, and the next one is exact.
+        # A reset while an episode runs: the long episode is abandoned (it would end only after 10**6
+        # steps), and the next one is exact.
         assert all(r.successful for r in pair.set(pair.set_simulator, seed=11, episode_steps=10 ** 6))
         pair.rewards.clear()
         pair.reset.call_async(pair.reset.srv_type.Request())
         assert pair.wait(lambda: len(pair.rewards) >= 20)
         assert all(r.successful for r in pair.set(pair.set_simulator, seed=12, episode_steps=motor.EPISODE_STEPS))
-        pair.returns.clear(), pair.dones.clear()
-        pair.reset.call_async(pair.reset.srv_type.Request())
-        assert pair.wait(lambda: pair.returns and pair.dones)
-        assert_bits_equal(pair.returns, [run_episode(*gains, 12)[0]], "the return after a reset mid-episode")
+        trace = []
+        want, steps = run_episode(*gains, 12, trace=trace)
+        pair.episode(trace)
+        assert_bits_equal(pair.rewards[-steps:], [row[4] for row in trace], "rewards after a reset mid-episode")
+        assert_bits_equal(pair.returns, [want], "the return after a reset mid-episode")
 
         # The target's own validation: out of range (and of the wrong type) is refused, the gains stay.
         before = pair.gains()

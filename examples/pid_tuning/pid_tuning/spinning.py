@@ -2,7 +2,7 @@
 
 A tuning run is nothing but lockstep round trips between the two nodes, and the EventsExecutor
 (rclpy.experimental, Jazzy) turns them several times faster than ``rclpy.spin``'s SingleThreadedExecutor
-(README.md, "How fast"). Its own ``spin()`` does not return on a signal, so the loop asks ``rclpy.ok()``
+(README.md, "The nodes"). Its own ``spin()`` does not return on a signal, so the loop asks ``rclpy.ok()``
 between short ``spin_once`` calls instead.
 """
 
