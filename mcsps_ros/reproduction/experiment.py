@@ -17,6 +17,13 @@ acrobot        300     4000        1    1       (Fig. 3b; deterministic)
 The gradient method's defaults: 20,000 steps of N = 10 trajectories (the
 paper's 200,000-trajectory budget), re-tested every 10 steps.
 
+The baselines (``--method cmaes``, ``nevergrad:NAME``, ``random``;
+:mod:`mcsps_ros.core.baselines`, ``docs/baselines.md``; the baselines extra)
+get the swarm's budget: ``--iterations`` and ``--trajectories`` are the
+swarm's (defaults as above), the method may use the training trajectories the
+swarm uses for them, and each history row is the policy the method reports at
+the swarm's trajectory count of that iteration, re-tested as the swarm's best.
+
 ``--gym ENV_ID`` (instead of ``--benchmark``) runs the swarm on a Gymnasium
 environment (:mod:`mcsps_ros.core.gym_problem`, ``docs/gym.md``): 10 trials
 of 50 iterations, M = 1, re-tests on 100 episodes unless told otherwise; the
@@ -74,7 +81,7 @@ import uuid
 import numpy as np
 
 from .. import stopping
-from ..core import warmup
+from ..core import baselines, warmup
 from ..core.cpu import wide_vector_environ
 from ..core.gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
 from ..core.gym_problem import DEFAULT_BOUND, DEFAULT_CENTRES, FAMILIES, GYM_PROTOCOL, GymError, GymProblem
@@ -93,6 +100,23 @@ LOCKSTEP_MAX = 64  # default cap on the trials of one lockstep group (see defaul
 LOCKSTEP_GROUPS_PER_WORKER = 2  # default least number of lockstep groups per worker (see default_lockstep)
 
 
+KNOWN_METHODS = METHODS + (baselines.CMAES, baselines.RANDOM, baselines.NEVERGRAD + "NAME")
+
+
+def method_name(text):
+    """``--method``'s value, checked (a nevergrad name against its registry); argparse's error if unknown."""
+    if text in METHODS:
+        return text
+    if not baselines.is_baseline(text):
+        raise argparse.ArgumentTypeError(f"unknown method {text!r}; choose one of {', '.join(KNOWN_METHODS)}")
+    try:
+        return baselines.check_method_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{exc}; methods: {', '.join(KNOWN_METHODS)}") from None
+    except baselines.MissingExtra:
+        return text  # said in one line by main(), where the method is built
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -104,7 +128,10 @@ def build_parser():
     p.add_argument("--gym-policy", choices=FAMILIES, help="--gym: linear (default) or rbf policy")
     p.add_argument("--gym-centres", type=int, metavar="K",
                    help=f"--gym-policy rbf: centres per observation dimension (default {DEFAULT_CENTRES})")
-    p.add_argument("--method", default="swarm", choices=METHODS)
+    p.add_argument("--method", default="swarm", type=method_name, metavar="METHOD",
+                   help=f"{', '.join(KNOWN_METHODS)} (NAME: an optimiser of nevergrad's registry, e.g. "
+                        f"{', '.join(baselines.NEVERGRAD_EXAMPLES)}; the baselines need the baselines extra: "
+                        f"{baselines.EXTRA})")
     p.add_argument("--trials", type=int, help="independent trials (paper: 1000 / 1000 / 300)")
     p.add_argument("--iterations", type=int,
                    help="swarm sweeps (paper: 200 / 50 / 4000) or gradient steps (default 20000)")
@@ -149,6 +176,17 @@ def build_parser():
     s.add_argument("--topology", default="von_neumann", choices=("von_neumann", "ring", "global"))
     s.add_argument("--update", default="asynchronous", choices=UPDATES)
     s.add_argument("--personal-best", default="reestimate", choices=PERSONAL_BEST_MODES)
+    b = p.add_argument_group("baselines (cmaes, nevergrad:NAME, random)")
+    b.add_argument("--population", type=int, metavar="P",
+                   help="cmaes: the population (default pycma's, 4 + 3 ln n); nevergrad: the optimiser's popsize "
+                        "(DE, PSO and other families that have one), asked P at a time (num_workers = P; default: "
+                        "the registry's optimiser, one at a time)")
+    b.add_argument("--sigma", type=float, default=baselines.DEFAULT_SIGMA,
+                   help="cmaes: initial step size as a fraction of the parameter box's width (default %(default)s)")
+    b.add_argument("--pick", choices=baselines.PICKS, default=baselines.DEFAULT_PICK,
+                   help="the policy a baseline reports and re-tests: its own recommendation (CMA-ES's mean, "
+                        "nevergrad's recommend(); random search: its best estimate) or the candidate with the "
+                        "best estimate so far (default %(default)s)")
     g = p.add_argument_group("gradient")
     g.add_argument("--learning-rate", type=float, default=DEFAULT_LEARNING_RATE)
     g.add_argument("--discount", type=float, default=DEFAULT_DISCOUNT, help="forgetting factor gamma in (0, 1]")
@@ -203,8 +241,12 @@ def make_config(args):
         "gradient": {"learning_rate": args.learning_rate, "discount": args.discount,
                      "retest_every": args.retest_every},
     }
-    if args.final_selection and args.method != "swarm":
-        raise ValueError("--final-selection applies to the swarm method only")
+    if baselines.is_baseline(args.method):
+        config["baseline"] = {"population": args.population, "sigma": args.sigma, "pick": args.pick}
+    elif args.population is not None:
+        raise ValueError("--population applies to the baselines (cmaes, nevergrad:NAME) only")
+    if args.final_selection and args.method == "gradient":
+        raise ValueError("--final-selection applies to the swarm and the baselines only")
     if args.fitness is not None and args.benchmark != "pendulum":
         raise ValueError("--fitness applies to the pendulum only")
     for name in ("trials", "trajectories", "retest"):
@@ -247,8 +289,15 @@ def build_problem(config):
 
 
 def build_method(config, seed, ahead=None):
-    """The search of one trial: a swarm search (asking ``ahead`` particles at once) or a :class:`PolicyGradient`."""
+    """The search of one trial: a swarm search (asking ``ahead`` particles at once), a :class:`PolicyGradient`
+    or a baseline (:func:`mcsps_ros.core.baselines.make_baseline`, on the swarm's budget and checkpoints)."""
     problem = build_problem(config)
+    if baselines.is_baseline(config["method"]):
+        b, sw = config["baseline"], config["swarm"]
+        return baselines.make_baseline(config["method"], problem, seed=seed, trajectories=config["trajectories"],
+                                       retest_trajectories=config["retest"], population=b["population"],
+                                       sigma=b["sigma"], pick=b["pick"], swarm_size=sw["size"],
+                                       personal_best=sw["personal_best"])
     if config["method"] == "gradient":
         g = config["gradient"]
         return PolicyGradient(problem, seed=seed, batch=config["trajectories"],
@@ -276,6 +325,8 @@ def trial_requests(config, index, seed, ahead=None):
 
     history = yield from method.requests(config["iterations"], callback)
     extra = {}
+    if baselines.is_baseline(config["method"]):
+        extra["method_settings"] = method.settings()  # as in force: the libraries' defaults resolved
     if config.get("final_selection"):
         # After the search and its re-tests: the history is the paper's pick, unchanged. (Its batches are
         # large already: it runs alone, in this trial's last round.)
@@ -650,8 +701,10 @@ def _compile_kernels(config, args):
     if args.scheduler or (maths == "vector" and min(args.workers, config["trials"]) > 1 and wide_vector_environ()):
         return
     with stopping.prompt_exit("compiling the kernels"):
+        # A baseline's rollouts are the swarm's kinds (batches of M episodes, re-tests): its kernels.
         warmup.compile_kernels(config["benchmark"], maths, trajectories=config["trajectories"],
-                               retest_trajectories=config["retest"], method=config["method"],
+                               retest_trajectories=config["retest"],
+                               method="gradient" if config["method"] == "gradient" else "swarm",
                                gradient_batch=config["trajectories"],
                                log=lambda line: print(f"experiment: {line}", file=sys.stderr, flush=True))
 
@@ -671,11 +724,14 @@ def main(argv=None):
         config = make_config(args)
     except GymError as exc:  # one line (no usage): the environment and what is wrong with it
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    except baselines.MissingExtra as exc:  # one line (no usage): which extra to install
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
     except ValueError as exc:
         parser.error(str(exc))
     if not args.quiet:
         cfg = config
-        extra = (f"swarm {cfg['swarm']}" if cfg["method"] == "swarm" else f"gradient {cfg['gradient']}")
+        extra = (f"swarm {cfg['swarm']}" if cfg["method"] == "swarm" else f"gradient {cfg['gradient']}"
+                 if cfg["method"] == "gradient" else f"baseline {cfg['baseline']} on the swarm's budget")
         where = (f"on the Dask cluster at {args.scheduler}" if args.scheduler
                  else f"{min(args.workers, cfg['trials'])} workers")
         name = cfg["benchmark"] if cfg["benchmark"] != GYM else f"gym {cfg['problem']['env_id']}"
