@@ -4,8 +4,8 @@ A results file is a text file of JSON objects, one per line:
 
 1. ``{"kind": "header", ...}``: format name and version, package version,
    creation time, the full configuration (benchmark, method, trials,
-   iterations, M, re-test trajectories, swarm or gradient options, problem
-   options), the run seed and a description of every per-trial field.
+   iterations, M, re-test trajectories, swarm, gradient or baseline options,
+   problem options), the run seed and a description of every per-trial field.
 2. ``{"kind": "trial", ...}`` per finished trial, in the order they finish
    (``trial`` gives the index): its seed, and per history row ``iteration``,
    ``estimate`` (stored fitness estimate of the best particle, equation 4, or
@@ -17,6 +17,9 @@ A results file is a text file of JSON objects, one per line:
    ``--final-selection`` add ``final_selection`` per trial (the chosen
    personal best, its re-test metrics and the trajectories it used; see
    :class:`mcsps_ros.core.search.FinalSelection`); older files simply lack it.
+   A baseline's trials (``cmaes``, ``nevergrad:NAME``, ``random``) add
+   ``method_settings``, the method's settings as in force (library defaults
+   resolved, library version); their rows are at the swarm's trajectory counts.
 3. ``{"kind": "footer", ...}`` when the run ends: completed or interrupted,
    trials finished (and of those, kept from before a resume), wall time.
 
@@ -56,12 +59,14 @@ FILENAME = "results.jsonl"
 
 FIELDS = {
     "iteration": "swarm sweep (0 = initial swarm) or gradient step (0 = initial policy)",
-    "estimate": "stored fitness estimate of the best (equation 4; gradient: latest batch fitness)",
+    "estimate": "stored fitness estimate of the best (equation 4; gradient: latest batch fitness; baselines: the best "
+                "estimate so far of any candidate)",
     "metric": "mean metric of that policy over the re-test trajectories (units: steps)",
     "trajectories": "cumulative training trajectories (re-tests excluded)",
     "seconds": "wall time of the history row in s",
     "initial_best": "parameter vector of the best after initialisation",
     "final_best": "parameter vector of the best at the end",
+    "method_settings": "baselines only: the method's settings as in force (library defaults resolved)",
     "final_selection": "only with --final-selection: the personal best chosen after the run among those close "
                        "to the best (index, position, estimate, fitness and selection_metric on the selection "
                        "trajectories, metric on further fresh confirmation trajectories, candidates, "
@@ -180,9 +185,15 @@ class Results:
 
     @property
     def label(self):
-        """Short name of the run for legends: method, and the personal-best mode of a swarm."""
+        """Short name of the run for legends: method, and the personal-best mode of a swarm, a baseline's settings."""
         if self.method == "swarm":
             return f"swarm ({self.config['swarm']['personal_best']})"
+        if self.method != "gradient":
+            settings = dict(self.config["baseline"])
+            resolved = self.trials[0].get("method_settings") if self.trials else None
+            if isinstance(resolved, dict) and isinstance(resolved.get("population"), int):
+                settings["population"] = resolved["population"]  # the library's default, resolved
+            return baseline_label(self.method, settings)
         g = self.config["gradient"]
         return f"gradient (alpha={g['learning_rate']:g}, gamma={g['discount']:g}, N={self.config['trajectories']})"
 
@@ -218,6 +229,19 @@ class Results:
         return it, traj
 
 
+def baseline_label(method, settings):
+    """A baseline's name with its settings as given, for legends and tables: ``CMA-ES (sigma 0.3 of the box,
+    population 14)``, ``nevergrad PSO``, ``random search``; the pick when it is not the recommendation."""
+    population = settings.get("population")
+    if method == "cmaes":
+        label = f"CMA-ES (sigma {settings['sigma']:g} of the box, population {population or 'default'})"
+    elif method == "random":
+        label = "random search"
+    else:
+        label = f"nevergrad {method[len(NEVERGRAD):]}" + (f" (population {population})" if population else "")
+    return label + (", best estimate" if settings.get("pick") == "estimate" and method != "random" else "")
+
+
 class ResultsFileError(ValueError):
     """A results file that cannot be read; the message is one line naming the file, the line and the field."""
 
@@ -226,6 +250,9 @@ class ResultsFileError(ValueError):
 # reading a file needs no compiled kernel.
 BENCHMARKS = ("acrobot", "mountain_car", "pendulum")
 METHODS = ("swarm", "gradient")
+# The baselines (mcsps_ros.core.baselines), named here so that reading a file needs neither library.
+BASELINES = ("cmaes", "random")
+NEVERGRAD = "nevergrad:"
 PERSONAL_BEST_MODES = ("reestimate", "keep", "average")
 KINDS = ("header", "trial", "footer")
 # Per-row lists of a trial: name -> what each entry is ("int": integer >= 0, "number": finite number or null).
@@ -325,7 +352,10 @@ def _check_header(line):
     line.choice("format", (FORMAT,))
     config = line.object("config")
     config.choice("benchmark", BENCHMARKS)
-    method = config.choice("method", METHODS)
+    method = config.get("method")
+    if not (method in METHODS + BASELINES or (isinstance(method, str) and method.startswith(NEVERGRAD)
+                                              and len(method) > len(NEVERGRAD))):
+        raise config.wrong("method", "one of " + ", ".join(METHODS + BASELINES) + f", {NEVERGRAD}NAME", method)
     config.integer("trials", 1)
     config.integer("iterations", 0)
     config.integer("trajectories", 1)
@@ -335,6 +365,11 @@ def _check_header(line):
         swarm = config.object("swarm")
         swarm.integer("size", 1)
         swarm.choice("personal_best", PERSONAL_BEST_MODES)
+    elif method != "gradient":
+        baseline = config.object("baseline")
+        baseline.integer("population", 1, optional=True)
+        baseline.number("sigma")
+        baseline.choice("pick", ("recommendation", "estimate"))
     else:
         gradient = config.object("gradient")
         gradient.number("learning_rate")
@@ -559,6 +594,46 @@ def headline(results):
                    mean_trajectories_to_3000=float(np.mean(traj[reached])) if reached.any() else float("nan"),
                    median_trajectories_to_3000=float(np.median(traj[reached])) if reached.any() else float("nan"))
     return out
+
+
+def metric_at(results, trajectories):
+    """Per trial: the re-test metric of its last row with at most ``trajectories`` training trajectories (NaN
+    if it has none): every method's policy at the same trajectory budget. A trial stopped early
+    (``--stop-at``) keeps its last policy."""
+    out = np.full(len(results.trials), np.nan)
+    for k, t in enumerate(results.trials):
+        rows = [i for i, used in enumerate(t["trajectories"]) if used <= trajectories]
+        if rows and t["metric"][rows[-1]] is not None:
+            out[k] = t["metric"][rows[-1]]
+    return out
+
+
+def budget_of(results):
+    """The training trajectories a trial of ``results`` may use: the longest trial's last count."""
+    return max(t["trajectories"][-1] for t in results.trials)
+
+
+def comparison_row(results, budget):
+    """One method's line of the comparison at ``budget`` training trajectories, as a dict of plain numbers.
+
+    ``at_budget_*``: mean, std, median and quartiles over trials of :func:`metric_at`; on the pendulum,
+    the trials whose re-test reached 3000 steps within the budget and their trajectories to it (mean,
+    median; ``None`` when none got there).
+    """
+    at = metric_at(results, budget)
+    q25, median, q75 = (float(v) for v in np.nanpercentile(at, (25, 50, 75))) if np.isfinite(at).any() else [None] * 3
+    row = {"benchmark": results.benchmark, "method": results.method, "label": results.label,
+           "trials": len(results.trials), "budget": int(budget), "trial_budget": int(budget_of(results)),
+           "at_budget_mean": float(np.nanmean(at)) if np.isfinite(at).any() else None,
+           "at_budget_std": float(np.nanstd(at)) if np.isfinite(at).any() else None,
+           "at_budget_median": median, "at_budget_q25": q25, "at_budget_q75": q75}
+    if results.benchmark == "pendulum":
+        _, trajectories = results.first_reaching(PENDULUM_TARGET)
+        reached = np.isfinite(trajectories) & (trajectories <= budget)
+        row.update(reached_3000=int(reached.sum()),
+                   trajectories_to_3000_mean=float(np.mean(trajectories[reached])) if reached.any() else None,
+                   trajectories_to_3000_median=float(np.median(trajectories[reached])) if reached.any() else None)
+    return row
 
 
 def share_text(share, trials):
