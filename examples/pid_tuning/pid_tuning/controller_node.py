@@ -46,6 +46,8 @@ WARN_EVERY = 5.0   # s: the least time between two warnings about dropped measur
 
 
 class PidController(Node):
+    """The node of the module docstring: one PID, answering each measurement with a command."""
+
     def __init__(self):
         super().__init__("pid_controller")
         for name, (default, low, high, doc) in PARAMETERS.items():

@@ -19,6 +19,8 @@ Topics (reliable, keep-last 10 (reward: 1000), relative to the node's namespace)
     reward (std_msgs/Float64, out)             the step's reward (motor.py)
     episode_return (std_msgs/Float64, out)     at the end: the float64 sum of the rewards, from 0.0 in order
     done (std_msgs/Bool, out)                  at the end: true
+    /clock (rosgraph_msgs/Clock, out)          with publish_clock: k dt with each measurement and at the end
+        (a global name, remappable; it goes back to 0 at each reset)
 
 Lockstep: after measurement k the node waits for exactly one command, applies it for one step, publishes
 the reward and measurement k + 1; after the last step it publishes the last reward, then episode_return and
@@ -56,6 +58,8 @@ SEED_MAX = 2 ** 63 - 1    # the largest ROS integer parameter
 
 
 class MotorSimulator(Node):
+    """The node of the module docstring: one Motor, stepped once per awaited command."""
+
     def __init__(self):
         super().__init__("motor_simulator")
         self.declare_parameter("seed", 0, ParameterDescriptor(
