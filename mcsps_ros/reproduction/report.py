@@ -7,7 +7,10 @@
   iteration, median over trials with the 25-75 % band between the quartiles;
   the paper draws mean +- std, which leaves the bounds 0 and 3000 of a
   mostly-saturated metric; ``fig1_keep.png`` etc. for the other
-  personal-best modes, ``fig1_gradient.png`` for the policy gradient);
+  personal-best modes, ``fig1_gradient.png`` for the policy gradient,
+  ``fig1_<method>.png`` for a baseline, e.g. ``fig1_cmaes.png``; the same
+  suffixes on ``fig2a`` and ``fig3b`` for the other benchmarks' non-swarm runs,
+  which get no heat maps or Fig. 3c);
 * mountain car: ``fig2a.png`` (Fig. 2a: steps to goal vs epoch) and
   ``fig2b.png`` / ``fig2c.png`` (Fig. 2b, 2c: mean steps to goal from a 50 x 50
   grid of start states, colour clipped at 200, for the initial and the final
@@ -19,7 +22,11 @@
 
 and across files: ``comparison.png`` (pendulum balancing steps vs training
 trajectories for the swarm and the gradient, with the table of trajectories
-to a 3000-step policy) when both methods are given, ``ablation.png``
+to a 3000-step policy) when both methods are given, ``comparison_<benchmark>.png``
+per benchmark that has a baseline run (``experiment --method cmaes`` etc.:
+every method's re-test metric against training trajectories, median and
+quartile band, with the table of every method's metric at the swarm's
+trajectory budget), ``ablation.png``
 (personal best re-estimated / kept / averaged) when several swarm modes are
 given, and ``summary.md`` with every table. The heat maps and Fig. 3c
 simulate the stored parameter vectors (deterministic given the results
@@ -44,7 +51,8 @@ from ..core.problems import make_problem
 from ..core.rng import rollout_key
 from ..files import save_figure, write_text
 from ..recording.replay import mark_acrobot_goal, wrap_breaks
-from .results import PENDULUM_TARGET, format_headline, headline, load_results, share_text, torn_note
+from .results import (PENDULUM_TARGET, budget_of, comparison_row, format_headline, headline, load_results, share_text,
+                      torn_note)
 
 DPI = 100
 # Figure sizes in inches; at DPI these are the PNG sizes in pixels (tests check them).
@@ -119,7 +127,8 @@ def _curve_figure(results, path, xlabel, title, keep=None):
 def figure1(results, path, keep=None):
     """Fig. 1: median and quartiles over trials of the best's balancing steps (re-test mean) vs iteration."""
     cfg = results.config
-    what = "gradient step" if results.method == "gradient" else "iteration"
+    what = {"swarm": "iteration", "gradient": "gradient step"}.get(results.method,
+                                                                 "swarm iteration of the same trajectory count")
     return _curve_figure(results, path, what,
                          f"Pendulum, {results.label}: best re-tested on {cfg['retest']} trajectories", keep)
 
@@ -288,6 +297,80 @@ def comparison_figure(runs, path, keep=None):
     return _save(fig, path, keep)
 
 
+def method_slug(res):
+    """The file-name suffix of a non-swarm run: ``gradient``, ``cmaes``, ``nevergrad_ngopt`` (plus ``_p<P>``
+    for a population and ``_estimate`` for the best-estimate pick)."""
+    if res.method == "gradient":
+        return "gradient"
+    settings = res.config["baseline"]
+    slug = res.method.replace(":", "_").lower()
+    if settings.get("population"):
+        slug += f"_p{settings['population']}"
+    return slug + ("_estimate" if settings.get("pick") == "estimate" else "")
+
+
+def _is_baseline(res):
+    return res.method not in ("swarm", "gradient")
+
+
+def compared_runs(runs):
+    """Per benchmark with a baseline run: ``(benchmark, budget, runs)``, the runs in legend order: the swarm
+    (its first run with re-estimated personal bests), the gradient, then the baselines as given. ``budget``:
+    the swarm run's trajectories per trial (else the smallest of the others'), where the table compares."""
+    out = []
+    for benchmark in dict.fromkeys(r.benchmark for r in runs):
+        mine = [r for r in runs if r.benchmark == benchmark]
+        if not any(_is_baseline(r) for r in mine):
+            continue
+        swarm = [r for r in mine if r.method == "swarm" and r.config["swarm"]["personal_best"] == "reestimate"][:1]
+        others = [r for r in mine if r.method == "gradient"] + [r for r in mine if _is_baseline(r)]
+        budget = budget_of(swarm[0]) if swarm else min(budget_of(r) for r in others)
+        out.append((benchmark, budget, swarm + others))
+    return out
+
+
+def methods_figure(benchmark, budget, runs, path, keep=None):
+    """Every method's re-test metric against training trajectories on one benchmark (median and quartile
+    band over trials, log axis), the swarm's budget marked."""
+    fig, ax = _figure("wide")
+    for k, res in enumerate(runs):
+        x = np.maximum(_nominal_trajectories(res), 1)
+        _median_band(ax, x, res.matrix("metric"), label=f"{res.label}, {len(res.trials)} trials", color=f"C{k}")
+    ax.axvline(budget, color="grey", lw=0.8, ls=":", label=f"the swarm's budget, {budget:,} trajectories")
+    ax.set_xscale("log")
+    ax.set_xlabel("training trajectories")
+    ax.set_ylabel(f"{METRIC_LABEL[benchmark]} (median, 25-75 %)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(f"{benchmark.replace('_', ' ').capitalize()}: MCSPS against the baselines, re-tested on "
+                 f"{runs[0].config['retest']} trajectories", fontsize=10)
+    return _save(fig, path, keep)
+
+
+def _number(value, digits=0):
+    return "-" if value is None or not np.isfinite(value) else f"{value:,.{digits}f}"
+
+
+def methods_table(benchmark, budget, runs):
+    """Markdown table: every method's re-test metric at ``budget`` training trajectories (and, on the
+    pendulum, the trials at 3000 steps within it and the trajectories they needed)."""
+    pendulum = benchmark == "pendulum"
+    header = ["method", "trials", f"{METRIC_LABEL[benchmark]} at {budget:,} trajectories: median (quartiles)",
+              "mean +- std"] + (["reached 3000", "trajectories to 3000: mean", "median"] if pendulum else [])
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for res in runs:
+        row = comparison_row(res, budget)
+        cells = [res.label, str(row["trials"]),
+                 f"{_number(row['at_budget_median'], 1)} ({_number(row['at_budget_q25'], 1)} to "
+                 f"{_number(row['at_budget_q75'], 1)})",
+                 f"{_number(row['at_budget_mean'], 1)} +- {_number(row['at_budget_std'], 1)}"]
+        if pendulum:
+            cells += [f"{row['reached_3000']} of {row['trials']}", _number(row["trajectories_to_3000_mean"]),
+                      _number(row["trajectories_to_3000_median"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _ablation_table(runs):
     lines = ["| personal best | trials | final balancing steps (mean +- std) | at 3000 at the end | "
              "reached 3000 | mean iteration to 3000 | training trajectories |", "|---|---|---|---|---|---|---|"]
@@ -336,12 +419,17 @@ def draw(paths, out_dir, grid_trajectories=10, keep=None):
     for res in runs:
         summary += ["```", format_headline(headline(res)), "```", ""]
         if res.benchmark == "pendulum":
-            if res.method == "gradient":
-                name = "fig1_gradient.png"
+            if res.method != "swarm":
+                name = f"fig1_{method_slug(res)}.png"
             else:
                 mode = res.config["swarm"]["personal_best"]
                 name = "fig1.png" if mode == "reestimate" else f"fig1_{mode}.png"
             written.append(figure1(res, os.path.join(out_dir, name), keep))
+        elif res.method != "swarm":  # no heat maps or Fig. 3c: those show the swarm's policies
+            if res.benchmark == "mountain_car":
+                written.append(figure2a(res, os.path.join(out_dir, f"fig2a_{method_slug(res)}.png"), keep))
+            elif res.benchmark == "acrobot":
+                written.append(figure3b(res, os.path.join(out_dir, f"fig3b_{method_slug(res)}.png"), keep))
         elif res.benchmark == "mountain_car":
             written.append(figure2a(res, os.path.join(out_dir, "fig2a.png"), keep))
             written += figures2bc(res, out_dir, grid_trajectories, keep=keep)[0]
@@ -355,6 +443,11 @@ def draw(paths, out_dir, grid_trajectories=10, keep=None):
             r for r in pendulum if r.method == "gradient"]
         written.append(comparison_figure(compared, os.path.join(out_dir, "comparison.png"), keep))
         summary += ["## Trajectories to a 3000-step pendulum policy", "", _trajectory_table(compared), ""]
+    for benchmark, budget, compared in compared_runs(runs):
+        written.append(methods_figure(benchmark, budget, compared, os.path.join(out_dir, f"comparison_{benchmark}.png"),
+                                      keep))
+        summary += [f"## {benchmark.replace('_', ' ').capitalize()}: every method at the swarm's budget", "",
+                    methods_table(benchmark, budget, compared), ""]
     if len({r.config["swarm"]["personal_best"] for r in swarms}) > 1:
         order = {"reestimate": 0, "keep": 1, "average": 2}
         ablation = sorted(swarms, key=lambda r: order[r.config["swarm"]["personal_best"]])
