@@ -31,6 +31,21 @@
     checkpoint_every: 10           # iterations between two checkpoints
     final_selection: true          # after the run, pick the best of the personal bests tied with the best
 
+    # ---- optimizer, evaluator external: tune another node's parameters (docs/tuning.md) ---------
+    external:
+      target_node: ""              # external: the node whose parameters are tuned (e.g. /pid_controller)
+      # external.parameters: [kp, ki, kd]   # external: its double parameters (name[i]: an array element); unset
+      # external.lower: [0.0, 0.0, 0.0]     # external: the search box's lower bounds, one per parameter; unset
+      # external.upper: [2.5, 20.0, 0.01]   # external: its upper bounds (nothing outside the box is set); unset
+      reset_service: ""            # external: the service that starts an episode (e.g. /reset)
+      reset_type: std_srvs/srv/Trigger   # external: the reset service's type (or std_srvs/srv/Empty)
+      seed_parameter: ""           # external: NODE:NAME of an integer parameter set to each episode's seed
+      reward_topic: ""             # external: std_msgs/msg/Float64 per step, summed (or return_topic)
+      return_topic: ""             # external: std_msgs/msg/Float64, the episode's return (or reward_topic)
+      episode_duration: 0.0        # external: s per episode, /clock time with use_sim_time (0: use done_topic)
+      done_topic: ""               # external: std_msgs/msg/Bool, true at the episode's end
+      apply_best: true             # external: at the end, set the best values on the target
+
     # ---- simulator ---------------------------------------------------------------------------------
     mode: realtime                 # realtime: timer at dt = 0.01 s (paper); lockstep: one step per command
     key: 0                         # realtime: rollout key of the episodes played
