@@ -71,9 +71,16 @@ def test_three_processes_train_through_the_ros_evaluator(tmp_path):
     assert codes == [0, 0], [output(p) for p in pair]
 
 
+# The paper's pendulum search with M = 3 (long enough to outlast discovery), 100 re-test trajectories, no
+# final selection and no MCAP.
+SEARCH_OUTLASTING_DISCOVERY = ["-p", "bag_path:=none", "-p", "trajectories:=3", "-p", "retest_trajectories:=100",
+                               "-p", "final_selection:=false"]
+
+
 def test_monitor_shows_live_progress(ros, tmp_path):
     # The run must outlast discovery (about 2 s): latched data goes with its publisher's process. The
-    # default run takes about 4 s on a quiet machine, too close; M = 3 makes it about three times longer.
+    # default run takes about 4 s on a quiet machine, too close; M = 3 makes its search about three times
+    # longer. The re-tests (100 trajectories) and no final selection keep the rest of its work small.
     # A controller in the namespace gets each new best pushed (the display pair of a realtime simulator).
     ns = unique_namespace()
     monitor = start_node("monitor", ns, log_dir=str(tmp_path))
@@ -81,7 +88,7 @@ def test_monitor_shows_live_progress(ros, tmp_path):
     probe = Probe(ros, ns, {topics.BEST_POLICY: Float64MultiArray}, qos=LATCHED_QOS)
     getter = probe.node.create_client(GetParameters, f"{ns}/controller/get_parameters")
     assert probe.wait(getter.service_is_ready, 30.0)
-    opt = start_node("optimizer", ns, "-p", "bag_path:=none", "-p", "trajectories:=3", log_dir=str(tmp_path))
+    opt = start_node("optimizer", ns, *SEARCH_OUTLASTING_DISCOVERY, log_dir=str(tmp_path))
     try:
         assert probe.wait(lambda: probe.messages[topics.BEST_POLICY] or opt.poll() is not None, 60.0)
         # How many bests the probe sees depends on when discovery completes (the best may have settled
@@ -114,7 +121,7 @@ def test_a_display_controller_that_never_answers_delays_the_exit_a_bounded_time(
     # As in the monitor test, M = 3 makes the run outlast discovery.
     ns = unique_namespace()
     mute = Node("controller", namespace=ns, context=ros.context)
-    args = ["-p", "bag_path:=none", "-p", "trajectories:=3"]
+    args = SEARCH_OUTLASTING_DISCOVERY
     found = f"found {ns}/controller/set_parameters"
     procs = []
     try:
