@@ -442,11 +442,12 @@ def test_train_killed_at_random_points_ends_with_the_uninterrupted_history(tmp_p
 WRITER = """
 import sys
 from mcsps_ros.recording import checkpoint
-n = 0
+n = int(sys.argv[2])
 while True:
     doc = {"format": checkpoint.FORMAT, "version": checkpoint.VERSION, "iteration": n, "configuration": {},
            "state": {"values": [n + k / 7 for k in range(60000)]}}
     checkpoint.write(sys.argv[1], doc)
+    print(n, flush=True)  # written: the file under its name is this one
     n += 1
 """
 
@@ -456,14 +457,14 @@ def test_a_writer_killed_at_random_moments_always_leaves_a_whole_file(tmp_path):
     rng = random.Random(3)
     last = -1
     for _ in range(15):
-        proc = subprocess.Popen([sys.executable, "-c", WRITER, path])
-        deadline = time.monotonic() + 60
-        while file_iteration(path) <= last:  # this writer has replaced the file at least once
-            assert proc.poll() is None and time.monotonic() < deadline
-            time.sleep(0.005)
+        # Each writer goes on from the last iteration on file, so a newer whole file is always told apart.
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, path, str(last + 1)], stdout=subprocess.PIPE,
+                                text=True)
+        assert proc.stdout.readline().strip() == str(last + 1)  # the event: its first whole file is in place
         time.sleep(rng.uniform(0.0, 0.05))  # a 60,000-float write takes tens of ms: kills land inside writes
         proc.kill()
         proc.wait(timeout=30)
+        proc.stdout.close()
         doc = checkpoint.read(path)  # never torn
         assert doc["iteration"] > last
         assert doc["state"]["values"][-1] == doc["iteration"] + 59999 / 7
