@@ -55,7 +55,7 @@ EVENT_FIELDS = st.fixed_dictionaries(
 EVENTS = st.builds(lambda text: String(data=text), st.one_of(TEXT, st.builds(json.dumps, EVENT_FIELDS)))
 
 
-def issue_8_cases():
+def earlier_breaking_cases():
     """The messages that stopped a node in an earlier release, per topic."""
     empty = JointState()
     no_positions = joint_state(0, 0, "mcsps:1:2:3", ["pole"], [], [0.0], [])
@@ -105,7 +105,7 @@ def test_random_well_formed_messages_never_stop_training_nor_change_its_history(
                                                              for n, c in readers.items()) or not alive(),
                           TIMEOUT), [output(p) for p in procs]
         assert alive(), [output(p) for p in procs]
-        for name, messages in issue_8_cases().items():
+        for name, messages in earlier_breaking_cases().items():
             for msg in messages:
                 send(name, msg)
         flood()

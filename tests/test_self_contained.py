@@ -24,8 +24,9 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 _ISSUE = "iss" + "ue"
-# The word followed by a number ("... 10", "... #3", plural, hyphenated); not the possessive, "tissue" or "issued".
-ISSUE_NUMBER = re.compile(r"\b" + _ISSUE + r"s?[ \t]*[-#]?[ \t]*#?\d+", re.IGNORECASE)
+# The word followed by a number ("... 10", "... #3", plural, hyphenated, in an identifier as "..._8"); not the
+# possessive, "tissue" or "issued".
+ISSUE_NUMBER = re.compile(r"(?<![a-z])" + _ISSUE + r"s?[ \t_]*[-#]?[ \t_]*#?\d+", re.IGNORECASE)
 OUTSIDE_PATHS = [
     re.compile(re.escape("../" + "shared")),
     re.compile(r"\b" + "shared" + r"/(?:reference|paper)\b"),
