@@ -50,6 +50,8 @@ ROW_FIELDS = {
     "realtime_rate": ("check", "measured", "target", "unit", "bounds", "ok"),
     "compile_time": ("case",),
     "external_loop": ("setup", "copies", "episodes", "steps", "episodes_per_s", "steps_per_s", "same_returns"),
+    "tune_baselines": ("stage", "setting", "method", "label", "benchmark", "trials", "final_mean", "final_median",
+                       "final_min", "final_max"),
 }
 HEADLINE_FIELDS = ("benchmark", "method", "trials", "final_metric_mean", "final_metric_std", "final_metric_median",
                    "final_metric_best", "final_metric_worst", "trajectories_final_mean", "iterations")
@@ -209,7 +211,7 @@ def headline_text(h):
         text += (f"; at 3000 at the end {count(h.get('share_final_at_3000'), n)}; reached 3000 at some re-test "
                  f"{count(h.get('share_reached_3000'), n)}")
         if h.get("share_reached_3000"):
-            if h["method"] == "gradient":
+            if h["method"] != "swarm":  # a gradient step or a baseline's row is no swarm iteration
                 text += f", after {number(h.get('mean_trajectories_to_3000'), 0)} trajectories on average"
             else:
                 text += (f", first at iteration {number(h.get('mean_iteration_to_3000'))} on average "
@@ -231,6 +233,58 @@ def reproduce_table(doc):
                     f"{r['wall_seconds']:.0f} s"])
     out.append(["all runs", "", "", "", f"{doc.get('all_runs_seconds', sum(r['wall_seconds'] for r in doc['rows'])):.0f} s"])
     return table(["run", "trials x iterations", "headline", "training trajectories per trial", "wall"], out)
+
+
+COMPARISON_FIELDS = ("benchmark", "label", "trials", "budget", "at_budget_median", "at_budget_q25", "at_budget_q75",
+                     "at_budget_mean", "at_budget_std")
+
+
+def methods_table(doc):
+    """Every method's re-test metric at the swarm's trajectory budget, per benchmark (the ``comparison`` of
+    benchmarks/reproduce.py's JSON: MCSPS, the gradient and the baselines on the same trajectories)."""
+    rows = doc.get("comparison")
+    if not rows:
+        return ("*This data file has no comparison yet (it predates the baselines): "
+                f"`{COMMANDS['reproduce_full' if doc.get('scale') == 'full' else 'reproduce']}`, then "
+                "`python scripts/write_tables.py`.*")
+    for i, r in enumerate(rows):
+        for field in COMPARISON_FIELDS:
+            if field not in r:
+                raise TableError(f"{doc['_file']}: missing field 'comparison[{i}].{field}'")
+    out = []
+    for r in rows:
+        pendulum = r["benchmark"] == "pendulum"
+        reached = (f"{r['reached_3000']} of {r['trials']}: {number(r.get('trajectories_to_3000_mean'), 0)} "
+                   f"(median {number(r.get('trajectories_to_3000_median'), 0)})" if pendulum else "")
+        out.append([PLANT.get(r["benchmark"], r["benchmark"]), r["label"], r["trials"], f"{r['budget']:,}",
+                    f"{number(r['at_budget_median'])} ({number(r['at_budget_q25'])} to {number(r['at_budget_q75'])})",
+                    f"{number(r['at_budget_mean'])} +- {number(r['at_budget_std'])}", reached])
+    return table(["benchmark", "method", "trials", "budget (trajectories)", "re-test metric at the budget: median "
+                  "(quartiles)", "mean +- std", "pendulum: trials at 3000 within it, trajectories to 3000 mean "
+                  "(median)"], out)
+
+
+def tune_baselines_table(doc):
+    """The tuning grid of benchmarks/tune_baselines.py: each setting's final re-test metric per benchmark, and
+    the choice."""
+    by = {}
+    for r in doc["rows"]:
+        by.setdefault((r["stage"], r["setting"], r["label"]), {})[r["benchmark"]] = r
+    choice = doc.get("choice", {})
+    chosen = {choice.get("cmaes", {}).get("setting"), choice.get("de", {}).get("setting")}
+    ranks = {**choice.get("cma_mean_ranks", {}), **choice.get("de_mean_ranks", {})}
+    out = []
+    for (stage, setting, label), cells in by.items():
+        row = [stage, label + (" (chosen)" if stage == 1 and setting in chosen else "")]
+        for bench in ("pendulum", "mountain_car"):
+            r = cells.get(bench)
+            row.append("-" if r is None else f"{number(r['final_mean'])} (median {number(r['final_median'])}, "
+                       f"{number(r['final_min'])} to {number(r['final_max'])})"
+                       + (f"; {r['reached_3000']} of {r['trials']} reached 3000" if "reached_3000" in r else ""))
+        row.append(number(ranks.get(setting), 2) if stage == 1 else "-")
+        out.append(row)
+    return table(["stage", "setting", "pendulum: final balancing steps, mean (median, range)",
+                  "mountain car: final steps to goal, mean (median, range)", "mean rank (stage 1)"], out)
 
 
 # The paper's own claims (text of the paper, not measured here), by run.
@@ -313,6 +367,7 @@ COMMANDS = {
     "reproduce_full": "python benchmarks/reproduce.py --full --quiet --json docs/data/reproduce_full.json",
     "compile_time": "python benchmarks/compile_time.py --optimizer --json docs/data/compile_time.json",
     "external_loop": "python benchmarks/external_loop.py --json docs/data/external_loop.json",
+    "tune_baselines": "python benchmarks/tune_baselines.py --json docs/data/tune_baselines.json",
 }
 
 # NAME: (data file, its benchmark, how to draw it)
@@ -326,6 +381,9 @@ TABLES = {
     "reproduce": ("reproduce", "reproduce", reproduce_table),
     "reproduce_full": ("reproduce_full", "reproduce", reproduce_table),
     "readme_results": ("reproduce", "reproduce", readme_results_table),
+    "reproduce_methods": ("reproduce", "reproduce", methods_table),
+    "reproduce_full_methods": ("reproduce_full", "reproduce", methods_table),
+    "tune_baselines": ("tune_baselines", "tune_baselines", tune_baselines_table),
     "compile_time": ("compile_time", "compile_time", compile_time_table),
     "readme_first_run": ("compile_time", "compile_time", readme_first_run_table),
     "external_loop": ("external_loop", "external_loop", external_loop_table),
