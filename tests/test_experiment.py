@@ -122,8 +122,9 @@ def test_torn_last_line_is_ignored(tmp_path):
 
 def test_ctrl_c_keeps_finished_trials(tmp_path):
     """SIGINT to the whole process group (as a terminal's Ctrl-C) mid-run: valid file, finished trials kept."""
+    # --lockstep 1: trials finish one by one, so the signal comes two trials in, not after a lockstep group's.
     cmd = [sys.executable, "-m", "mcsps_ros.reproduction.experiment", "--benchmark", "pendulum", "--trials", "60",
-           "--iterations", "40", "--retest", "50", "--workers", "2", "--out", str(tmp_path)]
+           "--iterations", "40", "--retest", "50", "--workers", "2", "--lockstep", "1", "--out", str(tmp_path)]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     path = tmp_path / FILENAME
     deadline = time.monotonic() + 300   # a hang guard: waits for two finished trials, however loaded the machine
