@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -21,14 +20,16 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rcl_interfaces.srv import GetParameters
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Bool, Float64, String
+from std_msgs.msg import Bool, Float64, Float64MultiArray
 from std_srvs.srv import Empty, Trigger
 
-from mcsps_ros.core.external import FAILED_RETURN, ExternalProblem, ExternalTask, episode_seed, target_values
+from mcsps_ros import topics
+from mcsps_ros.core.external import FAILED_RETURN, ExternalProblem, ExternalTask, episode_seed
 from mcsps_ros.core.search import MonteCarloSwarmPolicySearch
 from mcsps_ros.nodes import external_evaluator
+from mcsps_ros.nodes.common import PROGRESS_QOS
 from mcsps_ros.nodes.external_evaluator import ExternalEvaluationError, ExternalRollouts
-from ros_helpers import (assert_checkpoint_matches, call_service, die_with_parent, output, run_node_cmd, spin_until,
+from ros_helpers import (Probe, assert_checkpoint_matches, call_service, die_with_parent, output, run_node_cmd,
                          start_node, stop, unique_namespace)
 
 pytestmark = pytest.mark.ros  # rclpy nodes in this process, and node processes
@@ -494,15 +495,16 @@ def scipy_best_cost():
                for x0 in (DEFAULT_GAINS, (1.0, 10.0, 0.01)))
 
 
-def wait_for_line(proc, text, timeout=300.0):
-    """Wait until ``text`` is in the process's stderr (True), or it exits (False); the timeout bounds a hang."""
-    deadline = time.monotonic() + timeout
-    while text not in output(proc)[1]:
-        if proc.poll() is not None:
-            return False
-        assert time.monotonic() < deadline, f"no {text!r} within {timeout:.0f} s"
-        time.sleep(0.05)  # polling a log file: nothing to wait on
-    return True
+def wait_for_iteration(ros, namespace, proc, iteration, timeout=300.0):
+    """Wait until the optimizer in ``namespace`` has published the progress of ``iteration`` (True), or ``proc``
+    has exited (False); the timeout bounds a hang."""
+    probe = Probe(ros, namespace, {topics.PROGRESS: Float64MultiArray}, qos=PROGRESS_QOS)
+    try:
+        probe.wait(lambda: any(m.data[0] >= iteration for m in probe.messages[topics.PROGRESS])
+                   or proc.poll() is not None, timeout)
+        return any(m.data[0] >= iteration for m in probe.messages[topics.PROGRESS])
+    finally:
+        probe.close()
 
 
 def wait_exit(proc, timeout=300.0):
@@ -549,7 +551,7 @@ def test_the_optimizer_tunes_the_pid_example_as_the_offline_search_does(ros, tmp
     assert tuned <= 0.7 * mean_cost(DEFAULT_GAINS), (tuned, mean_cost(DEFAULT_GAINS))
 
 
-def test_refused_gains_a_resumed_run_and_a_killed_copy_leave_the_history_unchanged(tmp_path):
+def test_refused_gains_a_resumed_run_and_a_killed_copy_leave_the_history_unchanged(ros, tmp_path):
     # Two copies; the box reaches past the controller's ranges (kp <= 10, kd <= 0.1), so some particles are
     # refused; the run is stopped by SIGINT after iteration 1, continued from its checkpoint, and one copy's
     # simulator is killed during the continued run. The history is still the offline search's.
@@ -564,13 +566,13 @@ def test_refused_gains_a_resumed_run_and_a_killed_copy_leave_the_history_unchang
     first = second = None
     try:
         first = start_node("optimizer", root, "--params-file", task, *pairs, log_dir=logs)
-        assert wait_for_line(first, "iteration     1"), output(first)[1]
+        assert wait_for_iteration(ros, root, first, 1), output(first)[1]
         first.send_signal(signal.SIGINT)
         assert wait_exit(first) == 130, output(first)[1]
         err = output(first)[1]
         assert "interrupted at iteration" in err and "Traceback" not in err, err
         second = start_node("optimizer", root, "--params-file", task, *pairs, log_dir=logs)
-        assert wait_for_line(second, "iteration     2"), output(second)[1]
+        assert wait_for_iteration(ros, root, second, 2), output(second)[1]
         assert "resuming from" in output(second)[1]
         stop(system[2], sig=signal.SIGKILL)  # the second copy's simulator
         status = wait_exit(second)
