@@ -355,9 +355,10 @@ class OptimizerNode(Node):
         p, task = self.p, self.task
         rollouts = ExternalRollouts(self, executor, task, p["pairs"], use_sim_time=self.get_parameter(
             "use_sim_time").value, episode_timeout=p["episode_timeout"], first_timeout=p["startup_timeout"])
+        where = f" in each of the copies {rollouts.describe()}" if p["pairs"] else ""
         self.get_logger().info(f"external evaluator: waiting up to {p['startup_timeout']:.0f} s for "
                                f"{task.target_node}, {task.reset_service} and "
-                               f"{task.reward_topic or task.return_topic} in {rollouts.describe()}")
+                               f"{task.reward_topic or task.return_topic}{where}")
         if p["retest_trajectories"] > EXTERNAL_RETEST_WARNING:
             self.get_logger().warning(f"retest_trajectories = {p['retest_trajectories']}: every new best is "
                                       f"re-tested on that many episodes of the system (and the final selection "
