@@ -47,7 +47,8 @@ def build_parser():
     p = argparse.ArgumentParser(prog="train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     problem = p.add_mutually_exclusive_group()
-    problem.add_argument("--benchmark", default="pendulum", choices=sorted(PROBLEMS))
+    # No default here (pendulum, set after parsing): argparse then sees any --benchmark next to --gym.
+    problem.add_argument("--benchmark", choices=sorted(PROBLEMS), help="default pendulum")
     problem.add_argument("--gym", metavar="ENV_ID",
                          help="search a policy on this Gymnasium environment instead of a benchmark (a Box "
                               "observation, Discrete or Box actions; needs the gym extra; docs/gym.md)")
@@ -98,6 +99,8 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     gym = gym_options(parser, args)
+    if args.benchmark is None:
+        args.benchmark = "pendulum"
     iterations, m, retest = PROTOCOL[args.benchmark] if gym is None else GYM_PROTOCOL
     iterations = iterations if args.iterations is None else args.iterations
     m = m if args.trajectories is None else args.trajectories

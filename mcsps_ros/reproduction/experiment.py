@@ -121,7 +121,8 @@ def build_parser():
     p = argparse.ArgumentParser(prog="experiment", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     problem = p.add_mutually_exclusive_group()
-    problem.add_argument("--benchmark", default="pendulum", help=f"one of {sorted(PROBLEMS)}")
+    # No default here (make_config sets pendulum): argparse then sees any --benchmark next to --gym.
+    problem.add_argument("--benchmark", help=f"one of {sorted(PROBLEMS)} (default pendulum)")
     problem.add_argument("--gym", metavar="ENV_ID",
                          help="run the swarm on this Gymnasium environment instead of a benchmark (a Box "
                               "observation, Discrete or Box actions; needs the gym extra; docs/gym.md)")
@@ -218,6 +219,8 @@ def gym_config(args):
 def make_config(args):
     """The full configuration dict of a run from parsed arguments; ``ValueError`` on bad input (a
     :class:`~mcsps_ros.core.gym_problem.GymError` for an environment that cannot be used)."""
+    if args.benchmark is None:
+        args.benchmark = "pendulum"
     gym = gym_config(args)
     if gym is None and args.benchmark not in PROBLEMS:
         raise ValueError(f"unknown benchmark {args.benchmark!r}; choose one of {sorted(PROBLEMS)}")

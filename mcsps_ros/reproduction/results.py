@@ -249,6 +249,8 @@ class ResultsFileError(ValueError):
 # What the reader accepts; the names of the benchmarks (tested to be mcsps_ros.core.problems.PROBLEMS), so
 # reading a file needs no compiled kernel.
 BENCHMARKS = ("acrobot", "mountain_car", "pendulum")
+# ``experiment --gym``'s runs: the problem options name the Gymnasium environment (metric: mean return).
+GYM = "gym"
 METHODS = ("swarm", "gradient")
 # The baselines (mcsps_ros.core.baselines), named here so that reading a file needs neither library.
 BASELINES = ("cmaes", "random")
@@ -351,7 +353,7 @@ class _Line:
 def _check_header(line):
     line.choice("format", (FORMAT,))
     config = line.object("config")
-    config.choice("benchmark", BENCHMARKS)
+    config.choice("benchmark", BENCHMARKS + (GYM,))
     method = config.get("method")
     if not (method in METHODS + BASELINES or (isinstance(method, str) and method.startswith(NEVERGRAD)
                                               and len(method) > len(NEVERGRAD))):
@@ -555,7 +557,8 @@ def read_for_resume(path, config, seed):
 def headline(results):
     """The paper's headline numbers for one results file, as a dict (see ``benchmarks/reproduce.py``)."""
     cfg = results.config
-    out = {"benchmark": results.benchmark, "method": results.method, "label": results.label,
+    out = {"benchmark": results.benchmark if results.benchmark != GYM
+           else f"gym {cfg['problem'].get('env_id')}", "method": results.method, "label": results.label,
            "trials": len(results.trials), "trials_requested": cfg["trials"],
            "interrupted": bool(results.footer and results.footer["interrupted"]) or results.footer is None,
            "wall_seconds": results.footer["wall_seconds"] if results.footer else float("nan"),
@@ -650,7 +653,7 @@ def format_headline(h):
     if h["trials"] == 0:
         return head
     name = {"pendulum": "balancing steps", "mountain_car": "steps to goal", "acrobot": "steps in goal box"}
-    body = (f"  final {name[h['benchmark']]} (iteration {h['iterations']}): mean {h['final_metric_mean']:.1f} "
+    body = (f"  final {name.get(h['benchmark'], 'return')} (iteration {h['iterations']}): mean {h['final_metric_mean']:.1f} "
             f"+- {h['final_metric_std']:.1f}, median {h['final_metric_median']:.1f}, best "
             f"{h['final_metric_best']:.1f}, worst {h['final_metric_worst']:.1f}; training trajectories per trial "
             f"{h['trajectories_final_mean']:.0f}")
