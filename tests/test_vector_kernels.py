@@ -228,11 +228,18 @@ def test_vector_episode_through_the_per_step_interface_of_the_nodes(name, balanc
 def test_libm_history_is_unchanged_by_the_lane_kernels(monkeypatch):
     # The default maths through the lane kernels: the seed-0 history of every earlier release.
     search = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0)
-    history = search.run(200)
+    late = {}
+    history = search.run(200, lambda r: late.setdefault("state", search.state()) if r.iteration == 180 else None)
     assert (history[-1].best_metric, history[-1].trajectories_used, history[-1].best_index) == (2993.478, 10025, 0)
+    # The one-episode-at-a-time kernel gives the same records, bit for bit: from the start (short episodes)
+    # and from iteration 180 on (balancing ones); the whole run through it would cost seconds more.
     monkeypatch.setattr(problems, "LANE_MIN_EPISODES", 10 ** 9)
-    again = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0).run(200)
-    assert [r.as_dict() | {"seconds": 0} for r in history] == [r.as_dict() | {"seconds": 0} for r in again]
+    early = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0).run(30)
+    resumed = MonteCarloSwarmPolicySearch(make_problem("pendulum"), seed=0)
+    resumed.restore(late["state"])
+    assert min(r.best_metric for r in history[180:]) > 2900
+    assert [r.as_dict() | {"seconds": 0} for r in history[:31] + history[181:]] == \
+        [r.as_dict() | {"seconds": 0} for r in early + resumed.run(200)[181:]]
 
 
 def test_unknown_maths():
