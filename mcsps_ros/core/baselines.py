@@ -69,8 +69,10 @@ PICKS = ("recommendation", "estimate")
 DEFAULT_PICK = "recommendation"
 # CMA-ES: the initial step size as a fraction of the box's width, and the population (None: pycma's
 # 4 + floor(3 ln n), 14 for the 30-parameter Gibbs policies, 20 for the acrobot's 257). Chosen on the
-# tuning seed by benchmarks/tune_baselines.py (grid and choice: docs/baselines.md).
-DEFAULT_SIGMA = 0.3
+# tuning seed by benchmarks/tune_baselines.py (grid and choice: docs/baselines.md): twice pycma's population
+# ranked last on both benchmarks; sigma 0.1, 0.3 and 0.5 tied (mean rank 2 of 6), the grid's first kept.
+# The pick there too: the recommendation beat the best estimate for CMA-ES and DE on both benchmarks but one.
+DEFAULT_SIGMA = 0.1
 DEFAULT_CMA_POPULATION = None
 # Random search draws this many candidates per request (the swarm's size; the draws, so the result, do
 # not depend on it).
@@ -94,11 +96,12 @@ def is_baseline(method):
     return method in (CMAES, RANDOM) or method.startswith(NEVERGRAD)
 
 
-def nevergrad_registry():
-    """nevergrad's optimiser registry (name -> optimiser factory); :class:`MissingExtra` without nevergrad."""
+def nevergrad_registry(method=NEVERGRAD + "NAME"):
+    """nevergrad's optimiser registry (name -> optimiser factory); :class:`MissingExtra` (naming ``method``)
+    without nevergrad."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # nevergrad warns about optional packages it lacks when imported
-        ng = _import("nevergrad", "nevergrad:NAME")
+        ng = _import("nevergrad", method)
     return ng.optimizers.registry
 
 
@@ -112,7 +115,7 @@ def check_method_name(method):
         _import("cma", method)
     elif method.startswith(NEVERGRAD):
         name = method[len(NEVERGRAD):]
-        registry = nevergrad_registry()
+        registry = nevergrad_registry(method)
         if name not in registry:
             close = difflib.get_close_matches(name, list(registry), n=4, cutoff=0.6)
             raise ValueError(f"unknown nevergrad optimiser {name!r}"
@@ -487,7 +490,7 @@ class NevergradSearch(_Baseline):
                  **options):
         super().__init__(problem, seed, trajectories, retest_trajectories, **options)
         self.method = NEVERGRAD + name
-        registry = nevergrad_registry()
+        registry = nevergrad_registry(self.method)
         check_method_name(self.method)
         self.name = name
         self.factory = registry[name]
