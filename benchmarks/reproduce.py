@@ -18,6 +18,15 @@ and training trajectories, the swarm-vs-gradient table and the
 personal-best ablation table. ``--json [PATH]`` also writes the run as one JSON document
 (``benchmarks/run_info.py``: machine, date, command, commit; a row per run with its experiment
 arguments, wall time and headline), from which ``scripts/write_tables.py`` writes docs/results.md.
+
+The comparison (docs/baselines.md): on each benchmark, CMA-ES, nevergrad's NGOpt and PSO and random
+search (``experiment --method ...``, the baselines extra) with the swarm's trajectory budget, and the
+policy gradient on the mountain car (the pendulum's gradient run above serves the pendulum); ``report``
+draws ``comparison_<benchmark>.png`` and the JSON gets a ``comparison`` list: every method's re-test
+metric at the swarm's budget (and, on the pendulum, the trials at 3000 steps within it and their
+trajectories to it). The reduced run gives each of these :data:`COMPARISON_TRIALS` trials (nevergrad's
+own work, about a millisecond per candidate, is most of their cost); ``--comparison-trials N`` changes
+it, ``--no-comparison`` leaves them out.
 """
 
 import argparse
@@ -28,7 +37,7 @@ import time
 
 import run_info
 from mcsps_ros.reproduction import experiment, report
-from mcsps_ros.reproduction.results import FILENAME, format_headline, headline, load_results
+from mcsps_ros.reproduction.results import FILENAME, comparison_row, format_headline, headline, load_results
 
 # (run name, experiment arguments). Reduced sizes run in minutes on 2 cores; the
 # gradient gets a 20,000-trajectory budget (the swarm's 200 iterations use 10,025) and a re-test every
@@ -44,6 +53,30 @@ REDUCED = [
     ("mountain_car", ["--benchmark", "mountain_car", "--trials", "20"]),
     ("acrobot", ["--benchmark", "acrobot", "--trials", "4", "--iterations", "500"]),
 ]
+# The comparison's runs: the baselines on every benchmark with the swarm's budget, the gradient on the mountain car
+# (the pendulum_gradient run above is the pendulum's). Reduced: few trials, the acrobot at the reduced run's 500
+# iterations; paper scale: 100 trials (20 on the acrobot, whose 100,025 trajectories per trial take minutes).
+BASELINES = [("cmaes", "cmaes"), ("ngopt", "nevergrad:NGOpt"), ("pso", "nevergrad:PSO"), ("random", "random")]
+COMPARISON_TRIALS = 2
+# The mountain car's gradient: the swarm's 75,750 trajectories in steps of N = 10, re-tested (on 1000) every 75.
+CAR_GRADIENT = ["--benchmark", "mountain_car", "--method", "gradient", "--iterations", "7575", "--retest-every", "75"]
+
+
+def comparison(trials, acrobot_trials, acrobot_iterations=()):
+    """The comparison's ``(run name, experiment arguments)``."""
+    runs = []
+    for bench, count, extra in (("pendulum", trials, []), ("mountain_car", trials, []),
+                                ("acrobot", acrobot_trials, list(acrobot_iterations))):
+        for name, method in BASELINES:
+            runs.append((f"{bench}_{name}", ["--benchmark", bench, "--method", method, "--trials", str(count)] + extra))
+    runs.append(("mountain_car_gradient", CAR_GRADIENT + ["--trials", str(trials)]))
+    return runs
+
+
+COMPARED = {name for name, _ in comparison(1, 1)}  # run names of the comparison
+
+REDUCED += comparison(COMPARISON_TRIALS, COMPARISON_TRIALS, ["--iterations", "500"])
+
 # Paper scale (swarm.md, "Protocol of the paper's figures"); the gradient gets the paper's 200,000-trajectory
 # budget and 200 trials. The paper reports no trial count for it (one sentence, "an order of 200.10^3
 # trajectories"); 200 give the share that reaches 3000 to about +-2 % (one standard error at the 93 % of
@@ -57,7 +90,25 @@ FULL = [
                            "20000", "--retest-every", "50", "--stop-at", "3000"]),
     ("mountain_car", ["--benchmark", "mountain_car"]),
     ("acrobot", ["--benchmark", "acrobot"]),
-]
+] + comparison(100, 20)
+
+
+def with_trials(argv, trials):
+    """``argv`` with its ``--trials`` value replaced."""
+    argv = list(argv)
+    argv[argv.index("--trials") + 1] = str(trials)
+    return argv
+
+
+def comparison_rows(named_paths):
+    """The JSON's ``comparison``: per benchmark with a baseline run, every compared run's
+    :func:`~mcsps_ros.reproduction.results.comparison_row` at the swarm's budget, with its run name."""
+    loaded = {name: load_results(path) for name, path in named_paths if os.path.exists(path)}
+    names = {id(res): name for name, res in loaded.items()}
+    rows = []
+    for _, budget, runs in report.compared_runs(list(loaded.values())):
+        rows += [{"run": names[id(res)], **comparison_row(res, budget)} for res in runs]
+    return rows
 
 
 def run(name, argv, out_dir, seed, workers, progress, scheduler=None, resume=False, lockstep=None, maths="vector",
@@ -101,6 +152,10 @@ def main(argv=None):
                    help="experiment --maths of every run (default vector: the SIMD lane kernels, 2-3x faster; "
                         "libm: experiment's own default, the histories of the releases before the lane kernels; "
                         "the two are equally reproducible, and differ: docs/kernels.md)")
+    p.add_argument("--comparison-trials", type=int, metavar="N",
+                   help="trials of each comparison run (the baselines, the mountain car's gradient; default "
+                        f"{COMPARISON_TRIALS} reduced, 100 with --full, the acrobot's 20)")
+    p.add_argument("--no-comparison", action="store_true", help="leave out the comparison's runs")
     p.add_argument("--report-only", action="store_true", help="do not run; redraw from OUT")
     p.add_argument("--quiet", action="store_true")
     run_info.add_json_argument(p)
@@ -114,6 +169,12 @@ def main(argv=None):
 def reproduce(p, args, argv):
     """Run (or, with --report-only, only redraw) and report; returns the exit status."""
     runs = FULL if args.full else REDUCED
+    if args.no_comparison:
+        runs = [(n, a) for n, a in runs if n not in COMPARED]
+    elif args.comparison_trials is not None:
+        if args.comparison_trials < 1:
+            p.error(f"--comparison-trials must be >= 1, got {args.comparison_trials}")
+        runs = [(n, with_trials(a, args.comparison_trials) if n in COMPARED else a) for n, a in runs]
     if args.only:
         unknown = set(args.only) - {name for name, _ in runs}
         if unknown:
@@ -121,6 +182,7 @@ def reproduce(p, args, argv):
         runs = [(n, a) for n, a in runs if n in args.only]
     total = time.perf_counter()
     paths = []
+    names = []
     rows = []  # --json: one per run
     # One pool of workers for every run (they import numba and load the kernels once), unless the trials
     # run on a cluster or in this process.
@@ -128,6 +190,7 @@ def reproduce(p, args, argv):
     try:
         with experiment.worker_pool(args.workers, args.maths) if local else contextlib.nullcontext() as pool:
             for name, run_argv in runs:
+                names.append(name)
                 if args.report_only:
                     paths.append(os.path.join(args.out, name, FILENAME))
                     continue
@@ -157,10 +220,14 @@ def reproduce(p, args, argv):
     with open(written[-1], encoding="utf-8") as f:
         print(f.read())
     if args.json and not args.report_only:
+        compared = comparison_rows(list(zip(names, paths)))
+        comparison_seconds = sum(r["wall_seconds"] for r in rows if r["run"] in COMPARED)
         run_info.write(run_info.document("reproduce", rows, argv, scale="full" if args.full else "reduced",
                                          seed=args.seed, workers=args.workers, maths=args.maths,
                                          scheduler=args.scheduler, all_runs_seconds=round(total_seconds, 1),
-                                         figures_seconds=round(figures_seconds, 1)), args.json)
+                                         figures_seconds=round(figures_seconds, 1),
+                                         comparison_seconds=round(comparison_seconds, 1), comparison=compared),
+                       args.json)
     return 0
 
 

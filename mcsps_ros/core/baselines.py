@@ -71,7 +71,7 @@ DEFAULT_PICK = "recommendation"
 # 4 + floor(3 ln n), 14 for the 30-parameter Gibbs policies, 20 for the acrobot's 257). Chosen on the
 # tuning seed by benchmarks/tune_baselines.py (grid and choice: docs/baselines.md): twice pycma's population
 # ranked last on both benchmarks; sigma 0.1, 0.3 and 0.5 tied (mean rank 2 of 6), the grid's first kept.
-# The pick there too: the recommendation beat the best estimate for CMA-ES and DE on both benchmarks but one.
+# The pick there too: the recommendation beat the best estimate in 3 of the 4 (CMA-ES, DE) x benchmark pairs.
 DEFAULT_SIGMA = 0.1
 DEFAULT_CMA_POPULATION = None
 # Random search draws this many candidates per request (the swarm's size; the draws, so the result, do
