@@ -21,10 +21,11 @@ import pytest
 from mcsps_ros.core import warmup
 from mcsps_ros.core.problems import make_problem
 
-pytestmark = pytest.mark.slow  # a cold compile of the pendulum's kernels: tens of seconds of CPU
+pytestmark = pytest.mark.slow  # a cold compile of the mountain car's kernels: tens of seconds of CPU
 
-TRAIN_ARGS = ["--iterations", "2", "--retest", "20", "--every", "1"]
-COMPILE_LINE = re.compile(r"^train: compiling the pendulum kernels \(libm maths\): this happens once, later runs "
+# The mountain car: its kernels compile in the least time (the line and the cache work alike for every plant).
+TRAIN_ARGS = ["--benchmark", "mountain_car", "--iterations", "2", "--retest", "20", "--every", "1"]
+COMPILE_LINE = re.compile(r"^train: compiling the mountain_car kernels \(libm maths\): this happens once, later runs "
                           r"load them from numba's cache; about \d+ s on a 2-core machine$")
 LIMIT = 1800  # s: only against a hang; a cold compile on a loaded 2-core machine can take minutes
 
