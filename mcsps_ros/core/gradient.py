@@ -26,6 +26,14 @@ unbiased, time-dependent baseline). For the Gibbs policy of paper 3.1,
 Update: theta <- clip(theta + alpha g, bounds), plain gradient ascent with a
 constant learning rate alpha; the initial policy is theta = 0 (uniformly
 random actions) unless given.
+
+Each step computes g in one compiled call, :func:`gpomdp_score` (returns,
+baseline and score of the batch together, in scratch arrays of the run), on recorded arrays the problem reuses from step to step
+(:class:`~mcsps_ros.core.problems.RecordingPool`). :meth:`PolicyGradient.gradient`
+is the plain route they replaced (:func:`gpomdp_weights`, then
+:func:`gibbs_weighted_score`), kept as the reference:
+:class:`ReferencePolicyGradient` runs it, and on a problem with
+``reuse_recording_buffers`` False gives the same history bit for bit (tested).
 """
 
 import time
@@ -130,6 +138,60 @@ def gpomdp_weights(rewards, steps, discount):
     return weights
 
 
+@njit(cache=True)
+def gpomdp_score(params, states, commands, rewards, steps, discount, centres0, centres1, inv_two_sigma_sq, low,
+                 span, returns, total, count, phi, grad):
+    """Add sum_n sum_t (G_t^n - b_t^n) grad log pi(a_t^n | s_t^n) into ``grad``: the GPOMDP score of a batch.
+
+    :func:`gpomdp_weights` and :func:`gibbs_weighted_score` in one call, with their operations in their
+    order, so the same bits: G_t = r_t + gamma G_{t+1} per row; the batch total of G_t over the rows
+    still running at t, summed in row order; each step's weight G - (total - G) / others, formed where
+    the score needs it rather than stored; a zero weight skipped. A batch whose returns are all zero
+    (every pendulum episode balanced) has only zero weights and adds nothing. ``states``, ``commands``,
+    ``rewards`` and ``steps`` as :func:`gibbs_weighted_score` takes them (read only to each row's end);
+    ``returns`` (>= N x T), ``total``, ``count`` (>= T) and ``phi`` (n0 n1 + n1) are scratch arrays.
+    """
+    n = steps.shape[0]
+    t_max = 0
+    nonzero = False
+    for i in range(n):
+        t_max = max(t_max, steps[i])
+        g = 0.0
+        for t in range(steps[i] - 1, -1, -1):
+            g = rewards[i, t] + discount * g
+            returns[i, t] = g
+            nonzero = nonzero or g != 0.0
+    if not nonzero:
+        return
+    for t in range(t_max):
+        count[t] = 0
+    for i in range(n):
+        for t in range(steps[i]):
+            total[t] = returns[i, t] if count[t] == 0 else total[t] + returns[i, t]
+            count[t] += 1
+    n_features = centres0.shape[0] * centres1.shape[0]
+    stride = 1 + n_features
+    for i in range(n):
+        for t in range(steps[i]):
+            others = count[t] - 1
+            b = (total[t] - returns[i, t]) / others if others > 0 else 0.0
+            w = returns[i, t] - b
+            if w == 0.0:
+                continue
+            # gibbs_weighted_score's step, operation for operation.
+            gibbs_rbf_features(states[i, t, 0], states[i, t, 1], centres0, centres1, inv_two_sigma_sq, low, span,
+                               phi)
+            p0, p1, p2 = gibbs_probabilities(params, phi, n_features)
+            a = int(commands[i, t]) + 1
+            for k in range(3):
+                p = p0 if k == 0 else (p1 if k == 1 else p2)
+                d = w * ((1.0 if k == a else 0.0) - p)
+                base = k * stride
+                grad[base] += d
+                for j in range(n_features):
+                    grad[base + 1 + j] += d * phi[j]
+
+
 class PolicyGradient:
     """GPOMDP gradient ascent on a Gibbs RBF problem (pendulum or mountain car).
 
@@ -164,6 +226,12 @@ class PolicyGradient:
                                             retest_key)
         theta = np.zeros(problem.n_parameters) if initial is None else initial
         self.theta = problem.check_parameters(theta)[0].copy()
+        # gpomdp_score's scratch, made once: a batch's returns, and per step the batch total and count.
+        pol = problem.policy
+        self._returns = np.empty((self.batch, problem.max_steps))
+        self._total = np.empty(problem.max_steps)
+        self._count = np.empty(problem.max_steps, dtype=np.int64)
+        self._phi = np.empty(pol.n_features + pol.centres[1].size)
         self.iteration = 0
         self.estimate = float("nan")
         self.history = []
@@ -174,7 +242,11 @@ class PolicyGradient:
         return self.theta.copy(), self.estimate
 
     def gradient(self, rollouts):
-        """The GPOMDP estimate g from a recorded batch (one policy, N trajectories)."""
+        """The GPOMDP estimate g from a recorded batch (one policy, N trajectories): the plain route.
+
+        :func:`gpomdp_weights` on the batch's rewards, then :func:`gibbs_weighted_score`: the reference
+        of :meth:`batch_gradient`, which :meth:`step` uses (the same bits in one compiled call).
+        """
         pol = self.problem.policy
         steps = rollouts.steps[0]
         n, t_max = steps.size, rollouts.commands.shape[2]
@@ -188,6 +260,16 @@ class PolicyGradient:
                              pol.centres[1], pol.inv_two_sigma_sq, pol.state_low, pol.state_span, grad)
         return grad / n
 
+    def batch_gradient(self, rollouts):
+        """:meth:`gradient`'s g, bit for bit, from one :func:`gpomdp_score` call on the run's scratch arrays."""
+        pol = self.problem.policy
+        steps = rollouts.steps[0]
+        grad = np.zeros(self.problem.n_parameters)
+        gpomdp_score(self.theta, rollouts.states[0], rollouts.commands[0], rollouts.rewards[0], steps, self.discount,
+                     pol.centres[0], pol.centres[1], pol.inv_two_sigma_sq, pol.state_low, pol.state_span,
+                     self._returns, self._total, self._count, self._phi, grad)
+        return grad / steps.size
+
     def step(self):
         """One gradient step on a fresh batch; returns the batch's fitness estimate (before the step)."""
         return drive(self.step_requests(), self.problem)
@@ -197,7 +279,7 @@ class PolicyGradient:
         rollouts = yield self.trainer.request(self.theta, record=True)
         self.estimate = float(self.problem.fitness(rollouts)[0])
         lower, upper = self.problem.bounds
-        self.theta = np.clip(self.theta + self.learning_rate * self.gradient(rollouts), lower, upper)
+        self.theta = np.clip(self.theta + self.learning_rate * self.batch_gradient(rollouts), lower, upper)
         self.iteration += 1
         return self.estimate
 
@@ -231,3 +313,14 @@ class PolicyGradient:
                 if callback is not None and callback(record) is False:
                     break
         return self.history
+
+
+class ReferencePolicyGradient(PolicyGradient):
+    """:class:`PolicyGradient` by the plain :meth:`~PolicyGradient.gradient` each step, the route before
+    :func:`gpomdp_score`. The same history, bit for bit; the tests and ``benchmarks/reproduce_profile.py``
+    compare the two. (The route before the recording pool too, if the problem that serves its batches
+    has ``reuse_recording_buffers`` set to False.)"""
+
+    def batch_gradient(self, rollouts):
+        return self.gradient(rollouts)
+

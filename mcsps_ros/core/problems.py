@@ -9,6 +9,8 @@ one episode step by step in plain Python (:meth:`Problem.reference_episode`),
 which is how the tests check the kernels.
 """
 
+import sys
+import threading
 from dataclasses import dataclass
 from typing import Optional
 
@@ -34,6 +36,10 @@ LANE_MIN_EPISODES = LANE_BLOCK
 # ACRO_LANES pad the rest with zero policies: from 6 policies the lanes beat one policy at a time, at 4
 # they lose (docs/kernels.md, "Small batches and lanes that end early", has the figures).
 ACRO_LANE_MIN_POLICIES = 6
+# Recorded Gibbs batches whose per-step arrays take at most this many bytes record into memory reused from
+# call to call (RecordingPool), in at most this many slabs per problem; larger ones get fresh arrays.
+RECORDING_POOL_MAX_BYTES = 256 * 2**20
+RECORDING_POOL_SLABS = 2
 
 
 @dataclass
@@ -43,7 +49,9 @@ class Rollouts:
     ``states[p, m, t]`` for t = 0..steps[p, m] (start first; rows past the
     end are zero); ``commands[p, m, t]`` (the policy's action or torque),
     ``applied[p, m, t]`` (force in N with noise, thrust, or torque in N m)
-    and ``rewards[p, m, t]`` for t < steps[p, m].
+    and ``rewards[p, m, t]`` for t < steps[p, m]. The per-step arrays of the
+    pendulum and the mountain car are read-only (:class:`RecordingPool`:
+    their memory is reused once nothing refers to them); copy one to change it.
     """
 
     totals: np.ndarray
@@ -173,6 +181,105 @@ class Problem:
         return np.ascontiguousarray(e, dtype=np.int64)
 
 
+class RecordingPool:
+    """Memory for the per-step arrays of recorded rollouts, reused from call to call, never while in use.
+
+    Why: a recorded batch's arrays hold episodes x max_steps floats each (a lockstep round of five
+    pendulum gradient trials: 50 episodes, 6 MB in all). Fresh each call, every page of them is a page
+    fault while the kernel records; in the reduced reproduction's gradient run that was about a third of
+    the recorded rollouts' time (docs/performance.md, "The reproduction's cost").
+
+    A slab is one float64 array that holds the four arrays of up to ``capacity`` episodes, each row at a
+    fixed place. :meth:`take` hands out views of a slab only when nothing else refers to it: every array
+    a caller got from it, and every view of one, holds a reference to the slab (numpy's ``base``), so the
+    rollouts a caller still holds are never overwritten. The views are read-only, so no caller can leave
+    anything in the slab but what the kernels wrote. :meth:`settle` restores the zeros past each
+    episode's end (the contract of :class:`Rollouts`): only the entries a row's previous episode wrote
+    beyond the new one's end. The arrays' values are those of fresh zeroed ones, bit for bit (tested).
+    """
+
+    def __init__(self, dim, max_steps, slabs=RECORDING_POOL_SLABS, max_bytes=RECORDING_POOL_MAX_BYTES):
+        self.dim, self.max_steps = int(dim), int(max_steps)
+        self.slabs, self.max_bytes = int(slabs), int(max_bytes)
+        self._slabs = []
+        self._lock = threading.Lock()  # two threads must not take the same free slab
+
+    def __reduce__(self):  # a copy (pickle) starts empty: the slabs are scratch memory
+        return (type(self), (self.dim, self.max_steps, self.slabs, self.max_bytes))
+
+    def _sizes(self, capacity):
+        return capacity * (self.max_steps + 1) * self.dim, capacity * self.max_steps
+
+    def take(self, n_episodes):
+        """``(slab, (states, commands, applied, rewards))`` for ``n_episodes``, or ``None`` if too large for the pool.
+
+        The four arrays are writable views for the kernel; after the call, :meth:`settle` them.
+        """
+        n = int(n_episodes)
+        state_size, step_size = self._sizes(n)
+        if 8 * (state_size + 3 * step_size) > self.max_bytes:
+            return None
+        with self._lock:
+            slab = next((s for s in self._slabs if s.capacity >= n and s.free()), None)
+            if slab is None:
+                if len(self._slabs) >= self.slabs:
+                    # The smallest slab nobody uses goes, else the oldest (freed when its last user lets go).
+                    free = [s for s in self._slabs if s.free()]
+                    self._slabs.remove(min(free, key=lambda s: s.capacity) if free else self._slabs[0])
+                slab = _Slab(state_size + 3 * step_size, n)
+                self._slabs.append(slab)
+            views = self._views(slab, n)  # from here on the slab is in use
+        return slab, views
+
+    def _views(self, slab, n):
+        state_size, step_size = self._sizes(slab.capacity)
+        memory = slab.memory
+        states = memory[:state_size].reshape(slab.capacity, self.max_steps + 1, self.dim)[:n]
+        per_step = [memory[state_size + k * step_size:state_size + (k + 1) * step_size].reshape(
+            slab.capacity, self.max_steps)[:n] for k in range(3)]
+        return (states, *per_step)
+
+    def settle(self, slab, views, steps):
+        """After the kernel filled ``views`` with episodes of ``steps`` (one per row): the zeros past their
+        ends back, and the views made read-only. ``steps=None`` (the kernel failed): the rows' next use
+        zeroes everything past its episodes' ends."""
+        extent = slab.extent[:views[0].shape[0]]
+        if steps is None:
+            extent[:] = self.max_steps
+            return
+        steps = np.asarray(steps, dtype=np.int64).reshape(-1)
+        states, *per_step = views
+        for r in np.flatnonzero(extent > steps):
+            new, old = steps[r], extent[r]
+            states[r, new + 1:old + 1] = 0.0
+            for a in per_step:
+                a[r, new:old] = 0.0
+        extent[:] = steps
+        for a in views:
+            a.flags.writeable = False
+
+
+class _Slab:
+    """One :class:`RecordingPool` slab: ``memory`` (float64), rows for ``capacity`` episodes, and ``extent[r]``,
+    the steps row r's latest episode wrote."""
+
+    __slots__ = ("memory", "capacity", "extent", "_unused")
+
+    def __init__(self, size, capacity):
+        self.memory = np.zeros(size)
+        self.capacity = capacity
+        self.extent = np.zeros(capacity, dtype=np.int64)
+        self._unused = self._references()
+
+    def _references(self):
+        # Always called the same way, so the count of a slab no view refers to is the same every time.
+        return sys.getrefcount(self.memory)
+
+    def free(self):
+        """Whether nothing but this slab refers to its memory (every view of it holds a reference)."""
+        return self._references() == self._unused
+
+
 def _row_means(a):
     # a.mean(axis=1) as numpy computes it (the row sums divided by the count), without np.mean's
     # per-call overhead, paid once per particle of an asynchronous sweep.
@@ -188,10 +295,19 @@ def _check_maths(maths):
 class _GibbsProblem(Problem):
     plant_id = -1
     maths = "libm"
+    # Whether recorded batches record into a RecordingPool of this problem (the same values as fresh
+    # arrays, read-only); False: fresh writable arrays every call, the route before the pool.
+    reuse_recording_buffers = True
 
     @property
     def vector(self):
         return self.maths == "vector"
+
+    def _recording_pool(self):
+        pool = self.__dict__.get("_pool")
+        if pool is None:
+            pool = self._pool = RecordingPool(len(self.plant.state_names), self.max_steps)
+        return pool
 
     def rollout(self, params, episodes, key, record=False, starts=None, cutoffs=None):
         params = self.check_parameters(params)
@@ -207,7 +323,21 @@ class _GibbsProblem(Problem):
                 raise ValueError(f"starts must be a finite ({n}, 2) array, got shape {starts.shape}")
         totals = np.zeros(episodes.shape)
         steps = np.zeros(episodes.shape, dtype=np.int64)
-        states, commands, applied, rewards = self._buffers(n, record)
+        taken = self._recording_pool().take(n) if record and self.reuse_recording_buffers else None
+        states, commands, applied, rewards = self._buffers(n, record) if taken is None else taken[1]
+        try:
+            self._run(params, episodes, starts, keys, record, totals, steps, states, commands, applied, rewards)
+        except BaseException:
+            if taken is not None:
+                self._pool.settle(*taken, None)
+            raise
+        if taken is not None:
+            self._pool.settle(*taken, steps)
+        return _result(totals, steps, record, states, commands, applied, rewards)
+
+    def _run(self, params, episodes, starts, keys, record, totals, steps, states, commands, applied, rewards):
+        # The kernel of the batch's size: lanes from LANE_MIN_EPISODES episodes on (same bits either way).
+        n = episodes.size
         pol = self.policy
         if n >= LANE_MIN_EPISODES and pol.centres[0].size == 3 and pol.centres[1].size == 3:
             chunks = max(1, min(numba.get_num_threads(), n // LANE_MIN_EPISODES))
@@ -219,7 +349,6 @@ class _GibbsProblem(Problem):
             gibbs_batch(self.plant_id, params, episodes, starts, pol.centres[0], pol.centres[1],
                         pol.inv_two_sigma_sq, pol.state_low, pol.state_span, keys, self.max_steps, record,
                         totals, steps, states, commands, applied, rewards, self.vector)
-        return _result(totals, steps, record, states, commands, applied, rewards)
 
     def command(self, params, state, key, episode, step):
         """The action in {-1, 0, 1}; its toss is ``uniform01(key, episode, step, PURPOSE_ACTION)``."""
