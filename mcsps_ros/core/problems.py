@@ -248,12 +248,13 @@ class RecordingPool:
             extent[:] = self.max_steps
             return
         steps = np.asarray(steps, dtype=np.int64).reshape(-1)
-        states, *per_step = views
-        for r in np.flatnonzero(extent > steps):
-            new, old = steps[r], extent[r]
+        states, commands, applied, rewards = views
+        dirty = np.flatnonzero(extent > steps)
+        for r, new, old in zip(dirty.tolist(), steps[dirty].tolist(), extent[dirty].tolist()):
             states[r, new + 1:old + 1] = 0.0
-            for a in per_step:
-                a[r, new:old] = 0.0
+            commands[r, new:old] = 0.0
+            applied[r, new:old] = 0.0
+            rewards[r, new:old] = 0.0
         extent[:] = steps
         for a in views:
             a.flags.writeable = False
