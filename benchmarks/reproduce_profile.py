@@ -23,7 +23,7 @@ pool) and ``reference`` (:class:`~mcsps_ros.core.gradient.ReferencePolicyGradien
 arrays: the route before), alternately with ``--repeat``, and the two histories are compared.
 
 Compare (``--compare BEFORE AFTER``): ``git archive`` extracts both commits into a work folder (``--workdir``,
-default a new temporary one; given, its trees and their numba caches are reused). With ``--paths``, both
+default a new temporary one, removed at the end; given, its trees and their numba caches are kept and reused). With ``--paths``, both
 trees are one commit (``--base``, default AFTER) with those paths as BEFORE and as AFTER have them, so
 that only that change is measured, on the code of today. Then
 ``reproduce.py --quiet`` (``--only`` passed on) runs in each tree in turn, ``--rounds`` times after an
@@ -35,6 +35,7 @@ import argparse
 import contextlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -237,7 +238,7 @@ def reproduce_in(tree, out, only):
 
 def compare(args):
     before, after = (git("rev-parse", "--short", c, text=True).strip() for c in args.compare)
-    workdir = args.workdir or tempfile.mkdtemp(prefix="reproduce_compare_")
+    workdir = args.workdir
     paths = tuple(args.paths or ())
     if paths:
         base = git("rev-parse", "--short", args.base or after, text=True).strip()
@@ -292,7 +293,17 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.repeat < 1 or args.rounds < 1:
         p.error("--repeat and --rounds must be >= 1")
-    doc = compare(args) if args.compare else phases(args)
+    if args.compare:
+        own = args.workdir is None
+        if own:
+            args.workdir = tempfile.mkdtemp(prefix="reproduce_compare_")
+        try:
+            doc = compare(args)
+        finally:
+            if own:
+                shutil.rmtree(args.workdir, ignore_errors=True)
+    else:
+        doc = phases(args)
     if args.json:
         run_info.write(doc, args.json)
     return 0
