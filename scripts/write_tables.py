@@ -52,6 +52,8 @@ ROW_FIELDS = {
     "external_loop": ("setup", "copies", "episodes", "steps", "episodes_per_s", "steps_per_s", "same_returns"),
     "tune_baselines": ("stage", "setting", "method", "label", "benchmark", "trials", "final_mean", "final_median",
                        "final_min", "final_max"),
+    "reproduce_profile": ("run", "variant", "trials", "cpu_seconds", "phases"),
+    "reproduce_compare": ("round", "side", "code", "all_runs_seconds", "runs", "same_results"),
 }
 HEADLINE_FIELDS = ("benchmark", "method", "trials", "final_metric_mean", "final_metric_std", "final_metric_median",
                    "final_metric_best", "final_metric_worst", "trajectories_final_mean", "iterations")
@@ -356,6 +358,40 @@ def readme_first_run_table(doc):
     return table(["`.venv/bin/optimizer`", "iteration 0 logged after, s", "exits after, s"], rows)
 
 
+PHASES = (("training", "training"), ("training_recorded", "of it recorded"), ("retest", "re-tests"),
+          ("selection", "final selection"), ("gradient", "gradient"), ("other", "other"))
+
+
+def reproduce_phases_table(doc):
+    """CPU seconds by phase of each run's first lockstep group; a gradient run on its current and reference route."""
+    both = {r["run"] for r in doc["rows"] if r["variant"] == "reference"}
+    rows = []
+    for r in doc["rows"]:
+        route = ("current" if r["variant"] == "current" else "reference (before)") if r["run"] in both else ""
+        rows.append([f"`{r['run']}`", route, len(r["trials"]), number(r["cpu_seconds"])]
+                    + [number(r["phases"].get(name)) for name, _ in PHASES])
+    return table(["run", "route", "trials", "CPU, s"] + [title + ", s" for _, title in PHASES], rows)
+
+
+def reproduce_compare_table(doc):
+    """reproduce.py's wall times before and after a change, round by round, and the mean of each side."""
+    runs = doc.get("only") or ["pendulum_gradient", "mountain_car_gradient"]
+
+    def cells(values):
+        return [number(values["runs"].get(name)) for name in runs] + [number(values["all_runs_seconds"])]
+
+    rows = [[r["round"], r["side"]] + cells(r) + [{True: "yes", False: "no"}.get(r["same_results"], "-")]
+            for r in doc["rows"]]
+    for side in ("before", "after"):
+        mine = [r for r in doc["rows"] if r["side"] == side]
+        if mine:
+            mean = {"runs": {name: sum(r["runs"].get(name, 0.0) for r in mine) / len(mine) for name in runs},
+                    "all_runs_seconds": sum(r["all_runs_seconds"] for r in mine) / len(mine)}
+            rows.append(["mean", side] + cells(mean) + [""])
+    header = ["round", "code"] + [f"`{name}`, s" for name in runs] + ["all runs, s", "same results as before"]
+    return f"Before: {doc.get('before', '-')}; after: {doc.get('after', '-')}.\n\n" + table(header, rows)
+
+
 # The command that writes each data file (on a quiet machine).
 COMMANDS = {
     "rollout": "python benchmarks/rollout.py --json docs/data/rollout.json",
@@ -368,6 +404,12 @@ COMMANDS = {
     "compile_time": "python benchmarks/compile_time.py --optimizer --json docs/data/compile_time.json",
     "external_loop": "python benchmarks/external_loop.py --json docs/data/external_loop.json",
     "tune_baselines": "python benchmarks/tune_baselines.py --json docs/data/tune_baselines.json",
+    "reproduce_profile": "python benchmarks/reproduce_profile.py --json docs/data/reproduce_profile.json",
+    "reproduce_compare": "python benchmarks/reproduce_profile.py --compare BEFORE AFTER --json "
+                         "docs/data/reproduce_compare.json",
+    "reproduce_compare_gradient": "python benchmarks/reproduce_profile.py --compare BEFORE AFTER --only "
+                                  "pendulum_gradient mountain_car_gradient --json "
+                                  "docs/data/reproduce_compare_gradient.json",
 }
 
 # NAME: (data file, its benchmark, how to draw it)
@@ -387,6 +429,9 @@ TABLES = {
     "compile_time": ("compile_time", "compile_time", compile_time_table),
     "readme_first_run": ("compile_time", "compile_time", readme_first_run_table),
     "external_loop": ("external_loop", "external_loop", external_loop_table),
+    "reproduce_phases": ("reproduce_profile", "reproduce_profile", reproduce_phases_table),
+    "reproduce_compare": ("reproduce_compare", "reproduce_compare", reproduce_compare_table),
+    "reproduce_compare_gradient": ("reproduce_compare_gradient", "reproduce_compare", reproduce_compare_table),
 }
 
 
