@@ -227,13 +227,19 @@ def results_of(out):
 
 
 def reproduce_in(tree, out, only):
-    """Run the tree's ``benchmarks/reproduce.py --quiet --json -`` into ``out``; its JSON document and wall time."""
+    """Run the tree's ``benchmarks/reproduce.py --quiet --json`` into ``out``; its JSON document and wall time."""
     env = dict(os.environ, PYTHONPATH=tree)
-    argv = [sys.executable, os.path.join(tree, "benchmarks", "reproduce.py"), "--quiet", "--json", "-",
+    doc = os.path.join(out, "reproduce.json")
+    argv = [sys.executable, os.path.join(tree, "benchmarks", "reproduce.py"), "--quiet", "--json", doc,
             "--out", out] + (["--only", *only] if only else [])
     start = time.perf_counter()
-    done = subprocess.run(argv, cwd=tree, env=env, check=True, capture_output=True, text=True)
-    return json.loads(done.stdout), time.perf_counter() - start
+    done = subprocess.run(argv, cwd=tree, env=env, capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"reproduce_profile: reproduce.py in {tree} exited {done.returncode}: "
+                         f"{done.stderr.strip().splitlines()[-1:]}")
+    with open(doc, encoding="utf-8") as f:
+        return json.load(f), seconds
 
 
 def compare(args):
