@@ -40,7 +40,6 @@ import time
 
 import numpy as np
 from numba import njit
-from scipy.signal import lfilter
 
 from .policies import gibbs_probabilities, gibbs_rbf_features
 from .problems import _GibbsProblem
@@ -91,7 +90,11 @@ def rewards_to_go(rewards, steps, discount):
     With :func:`leave_one_out_baseline`, the readable reference of :func:`gpomdp_weights` (which the
     gradient uses; the tests check that both give the same bits).
     """
-    # lfilter runs the recursion G_t = r_t + gamma G_{t+1} along the reversed time axis.
+    # lfilter runs the recursion G_t = r_t + gamma G_{t+1} along the reversed time axis. Imported here:
+    # scipy.signal costs every process that imports this module about a second of CPU, and only this
+    # reference (the tests') uses it.
+    from scipy.signal import lfilter
+
     r = np.where(np.arange(rewards.shape[1])[None, :] < steps[:, None], rewards, 0.0)
     return lfilter([1.0], [1.0, -discount], r[:, ::-1], axis=1)[:, ::-1]
 
