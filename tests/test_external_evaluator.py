@@ -308,14 +308,15 @@ def test_a_non_finite_reward_scores_the_episode_as_failed(toys):
 
 def test_a_silent_copy_is_dropped_and_its_episode_runs_on_another(toys):
     # The first copy answers 2 resets, then no more: its third episode runs again on the second copy.
-    toy = toys(copies=2, sim={"answer_resets": 2}, episode_timeout=0.5)
+    # The timeout also bounds every answer of the healthy copy: ample for a loaded machine.
+    toy = toys(copies=2, sim={"answer_resets": 2}, episode_timeout=3.0)
     episodes = np.arange(6).reshape(6, 1)
     params = PARAMS[[0, 1, 3, 0, 1, 3]]
     totals, _ = toy.rollouts(params, episodes, 21)
     for p in range(6):
         assert totals[p, 0] == toy_return(*params[p], episode_seed(21, p))
     (copy, why), = toy.rollouts.dropped
-    assert copy.name == toy.namespaces[0] and "never ended within 0.5 s of the reset's answer" in why
+    assert copy.name == toy.namespaces[0] and "never ended within 3.0 s of the reset's answer" in why
     # With no copy left, the evaluator gives up with one line naming each copy and why.
     toy.simulator(1).closed = True
     toy.ros.drop(toy.simulator(1))
@@ -339,9 +340,11 @@ def test_a_silent_copy_is_dropped_and_its_episode_runs_on_another(toys):
     ({"external.seed_parameter": "toy_sim:sed"}, r"the seed parameter's node .*/c0/toy_sim has no parameter 'sed'"),
 ])
 def test_what_the_graph_lacks_is_one_line(toys, task, says):
+    # A missing node is only known once the wait is over (1 s); what a present node lacks is said as soon as
+    # it is found, so that wait may be long (a loaded machine discovers slowly).
     toy = toys(ready=False, task=task)
     with pytest.raises(ExternalEvaluationError, match=says) as exc:
-        toy.rollouts.wait_ready(1.0)
+        toy.rollouts.wait_ready(1.0 if "nobody" in str(task) else 60.0)
     assert "\n" not in str(exc.value)
 
 
