@@ -25,8 +25,8 @@ policy gradient on the mountain car (the pendulum's gradient run above serves th
 draws ``comparison_<benchmark>.png`` and the JSON gets a ``comparison`` list: every method's re-test
 metric at the swarm's budget (and, on the pendulum, the trials at 3000 steps within it and their
 trajectories to it). The reduced run gives each of these :data:`COMPARISON_TRIALS` trials (nevergrad's
-own work, about a millisecond per candidate, is most of their cost); ``--comparison-trials N`` changes
-it, ``--no-comparison`` leaves them out.
+own work per candidate is most of their cost) and leaves NGOpt out on the acrobot; ``--comparison-trials N``
+sets every comparison run's trials, ``--no-comparison`` leaves them out.
 """
 
 import argparse
@@ -55,27 +55,35 @@ REDUCED = [
 ]
 # The comparison's runs: the baselines on every benchmark with the swarm's budget, the gradient on the mountain car
 # (the pendulum_gradient run above is the pendulum's). Reduced: few trials, the acrobot at the reduced run's 500
-# iterations; paper scale: 100 trials (20 on the acrobot, whose 100,025 trajectories per trial take minutes).
+# iterations and without NGOpt (which picks COBYLA for that budget: minutes per trial); paper scale: 100 trials,
+# 20 on the acrobot (100,025 trajectories per trial: minutes each), 5 of NGOpt there (a metamodel for that budget:
+# the slowest of all), 20 of the mountain car's gradient.
 BASELINES = [("cmaes", "cmaes"), ("ngopt", "nevergrad:NGOpt"), ("pso", "nevergrad:PSO"), ("random", "random")]
 COMPARISON_TRIALS = 2
-# The mountain car's gradient: the swarm's 75,750 trajectories in steps of N = 10, re-tested (on 1000) every 75.
-CAR_GRADIENT = ["--benchmark", "mountain_car", "--method", "gradient", "--iterations", "7575", "--retest-every", "75"]
+# The mountain car's gradient: the swarm's 75,750 trajectories in steps of N = 10, re-tested (on 1000 trajectories
+# of up to 1500 steps, which cost more than its training) every 250 steps.
+CAR_GRADIENT = ["--benchmark", "mountain_car", "--method", "gradient", "--iterations", "7575", "--retest-every", "250"]
 
 
-def comparison(trials, acrobot_trials, acrobot_iterations=()):
-    """The comparison's ``(run name, experiment arguments)``."""
+def comparison(trials, acrobot_trials, acrobot_ngopt_trials=None, gradient_trials=None, acrobot_iterations=()):
+    """The comparison's ``(run name, experiment arguments)``; NGOpt on the acrobot only with ``acrobot_ngopt_trials``."""
     runs = []
     for bench, count, extra in (("pendulum", trials, []), ("mountain_car", trials, []),
                                 ("acrobot", acrobot_trials, list(acrobot_iterations))):
         for name, method in BASELINES:
-            runs.append((f"{bench}_{name}", ["--benchmark", bench, "--method", method, "--trials", str(count)] + extra))
-    runs.append(("mountain_car_gradient", CAR_GRADIENT + ["--trials", str(trials)]))
+            n = count
+            if bench == "acrobot" and name == "ngopt":
+                if acrobot_ngopt_trials is None:
+                    continue
+                n = acrobot_ngopt_trials
+            runs.append((f"{bench}_{name}", ["--benchmark", bench, "--method", method, "--trials", str(n)] + extra))
+    runs.append(("mountain_car_gradient", CAR_GRADIENT + ["--trials", str(gradient_trials or trials)]))
     return runs
 
 
-COMPARED = {name for name, _ in comparison(1, 1)}  # run names of the comparison
+COMPARED = {name for name, _ in comparison(1, 1, 1)}  # run names of the comparison
 
-REDUCED += comparison(COMPARISON_TRIALS, COMPARISON_TRIALS, ["--iterations", "500"])
+REDUCED += comparison(COMPARISON_TRIALS, COMPARISON_TRIALS, acrobot_iterations=["--iterations", "500"])
 
 # Paper scale (swarm.md, "Protocol of the paper's figures"); the gradient gets the paper's 200,000-trajectory
 # budget and 200 trials. The paper reports no trial count for it (one sentence, "an order of 200.10^3
@@ -90,7 +98,7 @@ FULL = [
                            "20000", "--retest-every", "50", "--stop-at", "3000"]),
     ("mountain_car", ["--benchmark", "mountain_car"]),
     ("acrobot", ["--benchmark", "acrobot"]),
-] + comparison(100, 20)
+] + comparison(100, 20, acrobot_ngopt_trials=5, gradient_trials=20)
 
 
 def with_trials(argv, trials):
