@@ -342,8 +342,9 @@ def methods_figure(benchmark, budget, runs, path, keep=None):
     ax.set_ylabel(f"{METRIC_LABEL[benchmark]} (median, 25-75 %)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
+    retest = runs[0].config["retest"]
     ax.set_title(f"{benchmark.replace('_', ' ').capitalize()}: MCSPS against the baselines, re-tested on "
-                 f"{runs[0].config['retest']} trajectories", fontsize=10)
+                 f"{retest} trajector{'y' if retest == 1 else 'ies'}", fontsize=10)
     return _save(fig, path, keep)
 
 
