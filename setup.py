@@ -78,7 +78,8 @@ setup(
         "baselines": ["cma>=3.3", "nevergrad>=1.0"],   # experiment --method cmaes / nevergrad:NAME
         "test": ["pytest>=8", "pytest-xdist>=3.6", "psutil>=5", "hypothesis>=6", "rosbags>=0.9", "matplotlib>=3.7",
                  "mcap>=1.1", "mcap-ros2-support>=0.5", "foxglove-sdk>=0.30", "websockets>=12",
-                 "dask[distributed]>=2024.1", "gymnasium>=1.0", "cma>=3.3", "nevergrad>=1.0", "scipy>=1.10"],
+                 "dask[distributed]>=2024.1", "gymnasium>=1.0", "cma>=3.3", "nevergrad>=1.0", "scipy>=1.10",
+                 "wheel"],   # tests/test_plugins.py builds examples/cartpole without build isolation
     },
     zip_safe=True,
     cmdclass=CMDCLASS,

@@ -21,9 +21,9 @@ import signal
 import sys
 
 from . import stopping
-from .core import warmup
+from .core import plugins, warmup
 from .core.gym_problem import DEFAULT_CENTRES, FAMILIES, GYM_PROTOCOL, GymProblem
-from .core.problems import PROBLEMS, PROTOCOL, make_problem
+from .core.problems import PROBLEMS, make_problem
 from .core.search import MonteCarloSwarmPolicySearch
 from .core.swarm import PERSONAL_BEST_MODES, UPDATES
 from .recording import checkpoint
@@ -48,7 +48,9 @@ def build_parser():
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     problem = p.add_mutually_exclusive_group()
     # No default here (pendulum, set after parsing): argparse then sees any --benchmark next to --gym.
-    problem.add_argument("--benchmark", choices=sorted(PROBLEMS), help="default pendulum")
+    problem.add_argument("--benchmark", type=plugins.benchmark_name, metavar="NAME",
+                         help=f"{', '.join(sorted(PROBLEMS))} or an installed plug-in plant (docs/own_plant.md); "
+                              f"default pendulum")
     problem.add_argument("--gym", metavar="ENV_ID",
                          help="search a policy on this Gymnasium environment instead of a benchmark (a Box "
                               "observation, Discrete or Box actions; needs the gym extra; docs/gym.md)")
@@ -63,7 +65,7 @@ def build_parser():
     p.add_argument("--retest", type=at_least(1),
                    help="fresh trajectories for re-testing the best (paper: 500 / 1000 / 1)")
     p.add_argument("--seed", type=at_least(0), default=0)
-    p.add_argument("--swarm-size", type=at_least(1), default=25)
+    p.add_argument("--swarm-size", type=at_least(1), help="particles (default 25, or the plug-in's)")
     p.add_argument("--topology", default="von_neumann", choices=("von_neumann", "ring", "global"))
     p.add_argument("--update", default="asynchronous", choices=UPDATES)
     p.add_argument("--personal-best", default="reestimate", choices=PERSONAL_BEST_MODES)
@@ -101,7 +103,8 @@ def main(argv=None):
     gym = gym_options(parser, args)
     if args.benchmark is None:
         args.benchmark = "pendulum"
-    iterations, m, retest = PROTOCOL[args.benchmark] if gym is None else GYM_PROTOCOL
+    iterations, m, retest, size = plugins.protocol(args.benchmark) if gym is None else (*GYM_PROTOCOL, 25)
+    args.swarm_size = size if args.swarm_size is None else args.swarm_size
     iterations = iterations if args.iterations is None else args.iterations
     m = m if args.trajectories is None else args.trajectories
     retest = retest if args.retest is None else args.retest

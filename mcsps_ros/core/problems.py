@@ -9,6 +9,7 @@ one episode step by step in plain Python (:meth:`Problem.reference_episode`),
 which is how the tests check the kernels.
 """
 
+import functools
 import sys
 import threading
 from dataclasses import dataclass
@@ -541,11 +542,18 @@ PROTOCOL = {"pendulum": (200, 1, 500), "mountain_car": (50, 30, 1000), "acrobot"
 
 
 def make_problem(name, **options):
-    """The benchmark ``name`` with ``options`` passed to its class; ``ValueError`` if either is unknown."""
-    try:
-        cls = PROBLEMS[name]
-    except KeyError:
-        raise ValueError(f"unknown benchmark {name!r}; choose one of {sorted(PROBLEMS)}") from None
+    """The benchmark ``name`` with ``options`` passed to its class; ``ValueError`` if either is unknown.
+
+    A name that is not built in is looked up among the plug-ins (:mod:`mcsps_ros.core.plugins`: the
+    registered ones, then the installed entry points) and built as a ``PluginProblem``.
+    """
+    cls = PROBLEMS.get(name)
+    if cls is None:
+        from . import plugins  # imports this module: here, not at the top
+
+        if plugins.find_plant(name) is None:
+            raise ValueError(plugins.unknown_benchmark(name))
+        cls = functools.partial(plugins.PluginProblem, name)
     try:
         return cls(**options)
     except TypeError as exc:

@@ -34,6 +34,7 @@ from .problems import ACRO_LANE_MIN_POLICIES, LANE_MIN_EPISODES, make_problem
 # on one core, so an otherwise idle machine takes about as many seconds of wall time).
 COLD_SECONDS = {"pendulum": 25, "mountain_car": 15, "acrobot": 20}
 NODE_COLD_SECONDS = 5  # a simulator's or a controller's scalar kernels
+PLUGIN_COLD_SECONDS = 20  # a plug-in plant's kernels (the cart-pole example's: about 15 s of CPU)
 ROLES = ("search", "simulator", "controller")
 METHODS = ("swarm", "gradient")
 
@@ -148,7 +149,7 @@ def compile_kernels(benchmark, maths="libm", role="search", trajectories=1, rete
     problem = make_problem(benchmark, maths=maths)
     calls = kernel_calls(problem, role=role, trajectories=trajectories, retest_trajectories=retest_trajectories,
                          record_episodes=record_episodes, method=method, gradient_batch=gradient_batch)
-    seconds = COLD_SECONDS[benchmark] if role == "search" else NODE_COLD_SECONDS
+    seconds = COLD_SECONDS.get(benchmark, PLUGIN_COLD_SECONDS) if role == "search" else NODE_COLD_SECONDS
 
     def announce():
         log(f"compiling the {benchmark} kernels ({maths} maths): this happens once, later runs load them from "

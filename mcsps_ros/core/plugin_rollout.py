@@ -1,0 +1,370 @@
+"""Compiled episodes of a plug-in plant (:mod:`mcsps_ros.core.plugins`): kernels built from its own functions.
+
+A plug-in gives two ``@numba.njit`` functions, ``start(key, episode, state)``
+and ``step(state, action, key, episode, t, out) -> (reward, terminated)``.
+:func:`plugin_kernels` closes over them and over the policy family (a
+compile-time constant, so numba keeps only that family's branch) and returns
+the plug-in's kernels:
+
+* ``batch``: episodes ``episodes[p, m]`` in parallel (``prange``), one at a
+  time per thread (:func:`_make_episode`), recorded or not;
+* ``lanes_batch``: ``chunks`` ranges of episodes in parallel, each range
+  ``lanes`` episodes side by side (a lane whose episode ends takes the next
+  one), unrecorded;
+* ``command``: the policy's command in one state (the controller, the tests).
+
+Every lane runs the same scalar functions as the one-episode kernel, in the
+same order (state scaling, features, logits, softmax weights and toss, or the
+tanh squash, then the plant's step), so both kernels give each episode the
+same bits (tested). The policy's toss is ``uniform01(key, episode, t,
+PURPOSE_ACTION)`` (hoisted as :func:`~mcsps_ros.core.rng.stream_base`), the
+package's Gibbs toss; the plant's own draws are its business, from the same
+counters.
+
+Policy maths (all on the state scaled by ``x_k = (s_k - low_k) / span_k``,
+``span = high - low``, the plug-in's ``state_low``/``state_high`` box):
+
+* RBF features: ``phi_j = prod_k exp(-(x_k - c_{j_k})^2 / (2 sigma^2))`` over
+  the grid of ``K`` centres per dimension on [0, 1] (first dimension outer),
+  the product taken in dimension order: for two dimensions, the features of
+  :func:`mcsps_ros.core.policies.gibbs_rbf_features`, bit for bit.
+* Linear features: ``phi_k = 2 x_k - 1`` (the box mapped to [-1, 1]).
+* Gibbs (discrete actions ``a_0..a_{n-1}``): logits ``l_i = c_i + sum_j
+  w_ij phi_j`` (parameters ``[c_0, w_0., c_1, w_1., ...]``), weights
+  ``exp(l_i - max l)`` (exactly 1 at the top) and the toss ``u`` picks the
+  first ``i`` with ``u sum(e) <= e_0 + ... + e_i``: for three actions, the
+  package's :func:`~mcsps_ros.core.policies.gibbs_choice`.
+* Tanh (a continuous command in ``[lo, hi]``): ``mid + half tanh(c + w . phi)``.
+
+Caching: the three outer kernels are cached on disk by numba under a key of
+the plug-in's functions and the family (:class:`_PluginCache`; numba's own key
+for a closure changes from process to process), so a later process loads them
+instead of compiling them again, and an edited plug-in file compiles anew.
+"""
+
+import functools
+import hashlib
+import inspect
+import math
+import os
+
+import numpy as np
+from numba import njit, prange
+from numba.core.caching import FunctionCache
+
+from .policies import rbf_factor, rbf_scale
+from .rng import PURPOSE_ACTION, stream_base, stream_uniform
+
+# Policy families, the closure constant of the kernels.
+GIBBS_RBF = 0
+GIBBS_LINEAR = 1
+TANH_RBF = 2
+TANH_LINEAR = 3
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def scale_state(state, low, span, x):
+    """``x[k] = (state[k] - low[k]) / span[k]`` (:func:`~mcsps_ros.core.policies.rbf_scale`)."""
+    for k in range(state.shape[0]):
+        x[k] = rbf_scale(state[k], low[k], span[k])
+
+
+@njit(cache=True, error_model="numpy")
+def rbf_grid_features(x, centres, inv_two_sigma_sq, phi, factors):
+    """Fill ``phi[0..K^d - 1]`` with the Gaussian RBF features of the scaled state ``x`` (d values).
+
+    ``centres``: the K centres of every dimension; ``factors``: d K floats of scratch. The grid's first
+    dimension is outer; each feature is ``((f_0 f_1) f_2) ...``, the per-dimension factors multiplied in
+    dimension order (for d = 2 the products of :func:`~mcsps_ros.core.policies.gibbs_rbf_features`).
+    """
+    d = x.shape[0]
+    n_c = centres.shape[0]
+    for k in range(d):
+        for c in range(n_c):
+            factors[k * n_c + c] = rbf_factor(x[k], centres[c], inv_two_sigma_sq, False)
+    for c in range(n_c):
+        phi[c] = factors[c]
+    n = n_c
+    for k in range(1, d):
+        # Expand in place from the back: entry a of the n so far becomes entries a K .. a K + K - 1.
+        for a in range(n - 1, -1, -1):
+            prev = phi[a]
+            for c in range(n_c - 1, -1, -1):
+                phi[a * n_c + c] = prev * factors[k * n_c + c]
+        n *= n_c
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def linear_features(x, phi):
+    """``phi[k] = 2 x[k] - 1``: the scaled state on [-1, 1]."""
+    for k in range(x.shape[0]):
+        phi[k] = 2.0 * x[k] - 1.0
+
+
+@njit(cache=True, error_model="numpy")
+def gibbs_pick(params, phi, n_features, n_actions, e, u):
+    """The index of the action that toss ``u`` in [0, 1) picks from the softmax over the logits.
+
+    ``e``: ``n_actions`` floats of scratch (the unnormalised weights).
+    """
+    stride = 1 + n_features
+    top = -math.inf
+    for i in range(n_actions):
+        logit = params[i * stride]
+        for j in range(n_features):
+            logit += params[i * stride + 1 + j] * phi[j]
+        e[i] = logit
+        top = max(top, logit)
+    total = 0.0
+    for i in range(n_actions):
+        e[i] = 1.0 if e[i] == top else math.exp(e[i] - top)
+        total += e[i]
+    t = u * total
+    acc = 0.0
+    for i in range(n_actions - 1):
+        acc += e[i]
+        if t <= acc:
+            return i
+    return n_actions - 1
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def tanh_command(params, phi, n_features, lo, hi):
+    """``mid + half tanh(c + w . phi)``: a command in [lo, hi]."""
+    z = params[0]
+    for j in range(n_features):
+        z += params[1 + j] * phi[j]
+    return 0.5 * (lo + hi) + 0.5 * (hi - lo) * math.tanh(z)
+
+
+class _PluginCache(FunctionCache):
+    """numba's disk cache of a kernel closure, keyed by ``salt`` instead of its pickled closure variables.
+
+    numba keys a closure by the pickle of its cells, and a dispatcher pickles with an identifier drawn at
+    random in each process (and with the dispatchers its code refers to): a closure over the plug-in's
+    functions would never be found again. ``salt`` says what the cells hold: the plug-in's functions (module,
+    name and the contents of their source file, so that an edit compiles anew) and the policy family.
+    """
+
+    def __init__(self, py_func, salt):
+        super().__init__(py_func)
+        self._salt = salt
+
+    def _index_key(self, sig, codegen):
+        digest = hashlib.sha256
+        return (sig, codegen.magic_tuple(), (digest(self._py_func.__code__.co_code).hexdigest(),
+                                             digest(self._salt.encode()).hexdigest()))
+
+
+def _cached(dispatcher, salt):
+    """``dispatcher`` (made with ``cache=False``) with a :class:`_PluginCache` of ``salt``."""
+    dispatcher._cache = _PluginCache(dispatcher.py_func, salt)
+    return dispatcher
+
+
+def _identity(function):
+    """What a plug-in's compiled function is, for :class:`_PluginCache`: its name and its source file's
+    contents (not its path: a copy installed elsewhere loads the same kernels)."""
+    py_func = function.py_func
+    try:
+        with open(inspect.getfile(py_func), "rb") as f:
+            source = hashlib.sha256(f.read()).hexdigest()
+    except (OSError, TypeError):
+        source = f"no-source-{os.getpid()}-{id(function)}"  # no file: a key of this process only
+    return f"{py_func.__module__}.{py_func.__qualname__}@{source}"
+
+
+@functools.cache
+def _make_policy(family):
+    rbf = family in (GIBBS_RBF, TANH_RBF)
+    gibbs = family in (GIBBS_RBF, GIBBS_LINEAR)
+
+    @njit(error_model="numpy")
+    def policy(params, state, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, x, phi, factors, e):
+        """The command in ``state`` for toss ``u``: an action's value, or the tanh command."""
+        scale_state(state, low, span, x)
+        if rbf:
+            rbf_grid_features(x, centres, inv_two_sigma_sq, phi, factors)
+        else:
+            linear_features(x, phi)
+        if gibbs:
+            return actions[gibbs_pick(params, phi, phi.shape[0], actions.shape[0], e, u)]
+        return tanh_command(params, phi, phi.shape[0], lo, hi)
+
+    return policy
+
+
+@functools.cache
+def plugin_kernels(start, step, family):
+    """The kernels of a plug-in's ``start`` and ``step`` with policy ``family``: a :class:`Kernels`.
+
+    Made once per process per (start, step, family); numba compiles each on its first call (or loads it
+    from its disk cache).
+    """
+    salt = f"start {_identity(start)}|step {_identity(step)}|family {family}"
+    policy = _make_policy(family)
+
+    @njit(error_model="numpy")
+    def episode(params, key, ep, start_state, given, max_steps, record, states, commands, applied, rewards, low,
+                span, centres, inv_two_sigma_sq, actions, lo, hi, s, nxt, x, phi, factors, e):
+        """One episode; returns ``(total reward, steps)``. ``s``, ``nxt``: state scratch (d floats each)."""
+        if given:
+            for k in range(s.shape[0]):
+                s[k] = start_state[k]
+        else:
+            start(key, ep, s)
+        if record:
+            for k in range(s.shape[0]):
+                states[0, k] = s[k]
+        base_a = stream_base(key, ep, PURPOSE_ACTION)
+        total = 0.0
+        steps = 0
+        while steps < max_steps:
+            u = stream_uniform(base_a, steps)
+            a = policy(params, s, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, x, phi, factors, e)
+            r, done = step(s, a, key, ep, np.int64(steps), nxt)
+            total += r
+            for k in range(s.shape[0]):
+                s[k] = nxt[k]
+            if record:
+                for k in range(s.shape[0]):
+                    states[steps + 1, k] = s[k]
+                commands[steps] = a
+                applied[steps] = a
+                rewards[steps] = r
+            steps += 1
+            if done:
+                break
+        return total, steps
+
+    @njit(parallel=True, error_model="numpy")
+    def batch(params, episodes, starts, given, keys, max_steps, record, totals, steps, states, commands, applied, rewards,
+              low, span, centres, inv_two_sigma_sq, actions, lo, hi, n_features):
+        """Episodes ``episodes[p, m]`` of ``params[p]`` under ``keys[p]``, one per thread at a time.
+
+        Start states from ``start``, or with ``given`` row p M + m of ``starts``; recorded into
+        row p M + m of the per-step arrays with ``record`` (else they are 1-row placeholders).
+        """
+        n_pol, n_traj = episodes.shape
+        d = low.shape[0]
+        for i in prange(n_pol * n_traj):
+            idx = np.int64(i)
+            p = idx // n_traj
+            m = idx - p * n_traj
+            r = idx if record else 0
+            g = idx if given else 0
+            s = np.empty(d)
+            nxt = np.empty(d)
+            x = np.empty(d)
+            phi = np.empty(n_features)
+            factors = np.empty(d * centres.shape[0])
+            e = np.empty(max(actions.shape[0], 1))
+            totals[p, m], steps[p, m] = episode(
+                params[p], keys[p], episodes[p, m], starts[g], given, max_steps, record, states[r], commands[r],
+                applied[r], rewards[r], low, span, centres, inv_two_sigma_sq, actions, lo, hi, s, nxt, x, phi,
+                factors, e)
+
+    @njit(error_model="numpy", inline="always")
+    def start_lane(i, idx, episodes, starts, given, n_traj, keys, s, flat, base_a, step_of, total):
+        p = idx // n_traj
+        ep = episodes[p, idx - p * n_traj]
+        if given:
+            for k in range(s.shape[1]):
+                s[i, k] = starts[idx, k]
+        else:
+            start(keys[p], ep, s[i])
+        flat[i] = idx
+        base_a[i] = stream_base(keys[p], ep, PURPOSE_ACTION)
+        step_of[i] = 0
+        total[i] = 0.0
+
+    @njit(error_model="numpy")
+    def lanes(params, episodes, starts, given, keys, max_steps, first, last, width, totals, steps, low, span, centres,
+              inv_two_sigma_sq, actions, lo, hi, n_features):
+        """Flat episodes ``first..last-1``, ``width`` at a time side by side (see the module docstring)."""
+        n_traj = episodes.shape[1]
+        d = low.shape[0]
+        w = min(width, last - first)
+        s = np.zeros((w, d))
+        nxt = np.zeros((w, d))
+        total = np.zeros(w)
+        step_of = np.zeros(w, dtype=np.int64)
+        done = np.zeros(w, dtype=np.bool_)
+        flat = np.zeros(w, dtype=np.int64)
+        base_a = np.zeros(w, dtype=np.uint64)
+        x = np.empty(d)
+        phi = np.empty(n_features)
+        factors = np.empty(d * centres.shape[0])
+        e = np.empty(max(actions.shape[0], 1))
+        nxt_ep = first
+        for i in range(w):
+            start_lane(i, nxt_ep, episodes, starts, given, n_traj, keys, s, flat, base_a, step_of, total)
+            nxt_ep += 1
+        active = w
+        while active > 0:
+            for i in range(active):
+                idx = flat[i]
+                p = idx // n_traj
+                ep = episodes[p, idx - p * n_traj]
+                u = stream_uniform(base_a[i], step_of[i])
+                a = policy(params[p], s[i], u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, x, phi,
+                           factors, e)
+                r, dn = step(s[i], a, keys[p], ep, step_of[i], nxt[i])
+                total[i] += r
+                done[i] = dn
+                step_of[i] += 1
+            s, nxt = nxt, s  # every live lane stepped: the next states become the states
+            i = np.int64(0)
+            while i < active:
+                if not (done[i] or step_of[i] == max_steps):
+                    i += 1
+                    continue
+                idx = flat[i]
+                p = idx // n_traj
+                totals[p, idx - p * n_traj] = total[i]
+                steps[p, idx - p * n_traj] = step_of[i]
+                if nxt_ep < last:
+                    start_lane(i, nxt_ep, episodes, starts, given, n_traj, keys, s, flat, base_a, step_of,
+                                total)
+                    nxt_ep += 1
+                    i += 1
+                    continue
+                active -= 1
+                if i < active:  # slot i takes the last live lane, which this pass has still to check
+                    for k in range(d):
+                        s[i, k] = s[active, k]
+                    total[i] = total[active]
+                    step_of[i] = step_of[active]
+                    done[i] = done[active]
+                    flat[i] = flat[active]
+                    base_a[i] = base_a[active]
+
+    @njit(parallel=True, error_model="numpy")
+    def lanes_batch(params, episodes, starts, given, keys, max_steps, width, chunks, totals, steps, low, span, centres,
+                    inv_two_sigma_sq, actions, lo, hi, n_features):
+        """:func:`batch` unrecorded, in ``chunks`` ranges of lanes run in parallel."""
+        n = episodes.size
+        for c in prange(chunks):
+            first = np.int64(c) * n // chunks
+            last = (np.int64(c) + 1) * n // chunks
+            if last > first:
+                lanes(params, episodes, starts, given, keys, max_steps, first, last, width, totals, steps, low, span,
+                      centres, inv_two_sigma_sq, actions, lo, hi, n_features)
+
+    @njit(error_model="numpy")
+    def command(params, state, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, n_features):
+        """The policy's command in ``state`` for toss ``u``."""
+        d = low.shape[0]
+        return policy(params, state, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, np.empty(d),
+                      np.empty(n_features), np.empty(d * centres.shape[0]), np.empty(max(actions.shape[0], 1)))
+
+    return Kernels(*(_cached(k, salt) for k in (batch, lanes_batch, command)), policy)
+
+
+class Kernels:
+    """A plug-in's compiled kernels (see :func:`plugin_kernels`); ``policy`` is the per-step policy function."""
+
+    __slots__ = ("batch", "lanes_batch", "command", "policy")
+
+    def __init__(self, batch, lanes_batch, command, policy):
+        self.batch, self.lanes_batch, self.command, self.policy = batch, lanes_batch, command, policy
