@@ -55,13 +55,14 @@ def run_file(tmp, name, argv, trials=2):
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    """Results files of every method on both benchmarks, and of the swarm, two trials each."""
+    """Results files of every method on both benchmarks and of the swarm: two trials each on the pendulum, the
+    baselines one on the mountain car."""
     tmp = tmp_path_factory.mktemp("baselines")
     out = {}
     for bench, argv in (("pendulum", PENDULUM), ("mountain_car", CAR)):
         out[bench, "swarm"] = run_file(tmp, f"{bench}_swarm", argv)
         for method in METHODS:
-            out[bench, method] = run_file(tmp, f"{bench}_{method.replace(":", "_")}", argv + ["--method", method],
+            out[bench, method] = run_file(tmp, f"{bench}_{method.replace(':', '_')}", argv + ["--method", method],
                                           trials=2 if bench == "pendulum" else 1)
     return out
 
@@ -72,7 +73,7 @@ def test_every_method_runs_to_the_swarms_budget_and_reads_back(files, bench, met
     swarm, res = load_results(files[bench, "swarm"]), load_results(files[bench, method])
     assert res.method == method and res.config["baseline"] == {"population": None, "sigma": baselines.DEFAULT_SIGMA,
                                                               "pick": baselines.DEFAULT_PICK}
-    assert res.footer["trials_finished"] == 2 and not res.footer["interrupted"]
+    assert res.footer["trials_finished"] == (2 if bench == "pendulum" else 1) and not res.footer["interrupted"]
     for t, s in zip(res.trials, swarm.trials):
         # One row per swarm iteration, at the swarm's own trajectory count of that iteration.
         assert t["iteration"] == s["iteration"] and t["trajectories"] == s["trajectories"]
