@@ -338,6 +338,9 @@ def methods_figure(benchmark, budget, runs, path, keep=None):
         _median_band(ax, x, res.matrix("metric"), label=f"{res.label}, {len(res.trials)} trials", color=f"C{k}")
     ax.axvline(budget, color="grey", lw=0.8, ls=":", label=f"the swarm's budget, {budget:,} trajectories")
     ax.set_xscale("log")
+    # From the first row that used trajectories (the gradient's row 0, its initial policy, used none).
+    first = min(float(t[t > 0].min()) for t in (_nominal_trajectories(r) for r in runs) if (t > 0).any())
+    ax.set_xlim(left=first / 1.2)
     ax.set_xlabel("training trajectories")
     ax.set_ylabel(f"{METRIC_LABEL[benchmark]} (median, 25-75 %)")
     ax.grid(alpha=0.3)
