@@ -36,13 +36,16 @@ freezes on the first lucky candidate, as the swarm does when it never
 re-estimates its personal bests.
 
 Randomness: the trial seed's ``SeedSequence`` spawns, as for the swarm, the
-method's stream (first child), the training key and the re-test key. pycma is
-given its own ``seed`` option from that stream and nevergrad the
-parametrization's ``random_state``; both libraries also draw from NumPy's
-global generator (pycma samples with ``np.random.randn``), so each method
-keeps a global-generator state of its own, swapped in around every call into
-the library (under a lock), so that the trials of a lockstep group or of a
-threaded process never share one: same seed, same history, in any company.
+method's stream (first child), the training key and the re-test key. pycma's
+``seed`` option s comes from that stream; pycma would seed NumPy's global
+generator with it and sample from that, so it is given ``randn`` of a
+``RandomState(s)`` of its own instead: the same numbers, shared with nobody.
+nevergrad draws from the parametrization's ``random_state`` (seeded from the
+stream) and, in a few optimisers, from NumPy's global generator, so a
+nevergrad method keeps a global-generator state of its own, swapped in around
+every call into the library (under a lock). So the trials of a lockstep group
+or of a threaded process never share a generator: same seed, same history, in
+any company, and the caller's global generator is left as it was.
 
 The libraries are imported when a method is built: without them
 (``pip install 'mcsps_ros[baselines]'``) :class:`MissingExtra` says which extra
@@ -69,9 +72,7 @@ PICKS = ("recommendation", "estimate")
 DEFAULT_PICK = "recommendation"
 # CMA-ES: the initial step size as a fraction of the box's width, and the population (None: pycma's
 # 4 + floor(3 ln n), 14 for the 30-parameter Gibbs policies, 20 for the acrobot's 257). Chosen on the
-# tuning seed by benchmarks/tune_baselines.py (grid and choice: docs/baselines.md): twice pycma's population
-# ranked last on both benchmarks; sigma 0.1, 0.3 and 0.5 tied (mean rank 2 of 6), the grid's first kept.
-# The pick there too: the recommendation beat the best estimate in 3 of the 4 (CMA-ES, DE) x benchmark pairs.
+# tuning seed by benchmarks/tune_baselines.py, as the pick (grid, figures and choice: docs/baselines.md).
 DEFAULT_SIGMA = 0.1
 DEFAULT_CMA_POPULATION = None
 # Random search draws this many candidates per request (the swarm's size; the draws, so the result, do
@@ -143,10 +144,10 @@ def single_thread_blas():
     """Run BLAS on one thread in this process from now on (threadpoolctl, when installed; the baselines
     extra brings it, through nevergrad's dependencies).
 
-    Why: pycma's eigendecompositions are of D x D matrices (D = 30 or 257); threaded OpenBLAS took about
-    37 ms per 30 x 30 ``eigh`` on a busy 2-core machine, against 0.4 ms on one thread, which made a CMA-ES
-    trial 10 times slower. Trials already run one per core (numba on one thread), so this takes nothing
-    from them.
+    Why: pycma's eigendecompositions are of small D x D matrices (D = 30 or 257), for which OpenBLAS's
+    threads, competing with the other trials' processes on a busy machine, cost far more than they save
+    (docs/baselines.md, "Cost"). Trials already run one per core (numba on one thread), so this takes
+    nothing from them.
     """
     global _BLAS_LIMITED
     if _BLAS_LIMITED:
