@@ -24,10 +24,19 @@ Policies: the pendulum uses a policy from a short seeded search, so
 episodes last 3000 steps instead of falling in ~10; the mountain car
 and acrobot use random parameters (episodes run 1500 and 2000 steps).
 
+Plug-in plants (``--plants cartpole``, ``docs/own_plant.md``): the kernels
+built from the plug-in's functions, ``scalar`` (one episode at a time) and
+``lanes`` (libm maths; plug-ins have no vector maths), with a policy from a
+short seeded search as for the pendulum (cart-pole episodes: 500 steps),
+and no target (``vs pendulum``: the ratio to the pendulum's libm lanes at the
+same batch and cores, when both are measured in the run). ``cartpole`` is
+taken from ``examples/cartpole`` when it is not installed.
+
     python benchmarks/rollout.py            # table
     python benchmarks/rollout.py --json docs/data/rollout.json   # the run as one JSON document
     python benchmarks/rollout.py --clock cpu --cores 1   # steps per CPU-second (a loaded machine)
     python benchmarks/rollout.py --record --plants pendulum --batches 640   # recorded, as the gradient runs them
+    python benchmarks/rollout.py --plants pendulum cartpole --batches 256 --cores 1 --kernels lanes
 
 ``--record`` measures recorded rollouts (every step's state, action, force
 and reward kept, as the policy gradient and the bags use them; the acrobot
@@ -71,9 +80,32 @@ from mcsps_ros.core.search import MonteCarloSwarmPolicySearch  # noqa: E402
 
 TARGET = {"pendulum": 30e6, "mountain_car": 30e6, "acrobot": 12e6}
 KERNELS = {name: ("scalar", "lanes", "lanes-vector") for name in ("pendulum", "mountain_car", "acrobot")}
+PLUGIN_KERNELS = ("scalar", "lanes")  # a plug-in plant's (libm maths only)
+
+
+def plugin_ready(name):
+    """Whether ``name`` is a plug-in, registering the repository's ``examples/cartpole`` if it is asked for
+    and not installed."""
+    if name in KERNELS:
+        return False
+    from mcsps_ros.core import plugins
+
+    if name == "cartpole" and plugins.find_plant(name) is None:
+        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "examples", "cartpole"))
+        import mcsps_cartpole
+
+        plugins.register_plant(mcsps_cartpole.PLANT)
+    if plugins.find_plant(name) is None:
+        raise SystemExit(f"rollout.py: {plugins.unknown_benchmark(name)}")
+    return True
 
 
 def benchmark_policy(problem, seed=0):
+    if problem.name not in KERNELS:
+        # A plug-in: search until the best's re-test reaches 99 % of an episode's cap.
+        search = MonteCarloSwarmPolicySearch(problem, seed=seed, retest_trajectories=100)
+        search.run(50, callback=lambda record: record.best_metric < 0.99 * problem.max_steps)
+        return search.best()[0]
     if problem.name == "pendulum":
         # Search until the best balances on 100 fresh trajectories (seed 0: 88 iterations, 0.3 s).
         search = MonteCarloSwarmPolicySearch(problem, seed=seed, retest_trajectories=100)
@@ -117,6 +149,11 @@ def scalar_rollout(problem, record=False):
 
 
 def make_rollout(name, kernel, record=False):
+    if name not in KERNELS:  # a plug-in plant: its own kernels (recorded rollouts run in its scalar kernel)
+        problem = make_problem(name)
+        if kernel == "scalar" and not record:
+            return problem, lambda p, e, k: problem.run_scalar(p, e, k)[1]
+        return problem, lambda p, e, k: problem.rollout(p, e, k, record=record).steps
     if kernel == "scalar":
         problem = make_problem(name)
         return problem, scalar_rollout(problem, record)
@@ -168,9 +205,11 @@ def main(argv=None):
           + (", recorded" if args.record else ""), file=out)
     print(f"{'plant':13s} {'kernel':13s} {'batch':>6s} {'cores':>5s} {'steps/s':>12s} {'vs scalar':>9s} "
           f"{'vs target':>9s} {'peak MB':>8s}", file=out)
+    pendulum_lanes = {}  # (batch, cores) -> steps/s of the pendulum's libm lanes in this run
     for name in args.plants:
+        plugin = plugin_ready(name)
         params = benchmark_policy(make_problem(name))
-        kernels = [k for k in KERNELS[name] if k in args.kernels]
+        kernels = [k for k in KERNELS.get(name, PLUGIN_KERNELS) if k in args.kernels]
         runs = {k: make_rollout(name, k, args.record)[1] for k in kernels}
         for batch in args.batches:
             for cores in cores_list:
@@ -189,11 +228,21 @@ def main(argv=None):
                         row["record"] = True
                     if scalar is not None:
                         row["vs_scalar"] = round(rate / scalar, 3)
-                    row["vs_target"] = round(rate / TARGET[name], 3)
+                    if name == "pendulum" and kernel == "lanes":
+                        pendulum_lanes[batch, cores] = rate
+                    if plugin:
+                        row["plugin"] = True
+                        if kernel == "lanes" and (batch, cores) in pendulum_lanes:
+                            row["vs_pendulum_lanes"] = round(rate / pendulum_lanes[batch, cores], 3)
+                        target = (f"{row['vs_pendulum_lanes']:7.2f}xP" if "vs_pendulum_lanes" in row
+                                  else f"{'-':>9s}")
+                    else:
+                        row["vs_target"] = round(rate / TARGET[name], 3)
+                        target = f"{rate / TARGET[name]:8.2f}x"
                     rows.append(row)
                     ratio = f"{rate / scalar:8.2f}x" if scalar else f"{'-':>9s}"
                     print(f"{name:13s} {kernel:13s} {batch:6d} {cores:5d} {rate:12,.0f} {ratio} "
-                          f"{rate / TARGET[name]:8.2f}x {row['peak_rss_mb']:8.1f}", file=out, flush=True)
+                          f"{target} {row['peak_rss_mb']:8.1f}", file=out, flush=True)
     if args.json:
         run_info.write(run_info.document("rollout", rows, argv, numba=numba.__version__,
                                          targets_steps_per_s=TARGET, clock=args.clock,

@@ -174,12 +174,27 @@ def _identity(function):
     return f"{py_func.__module__}.{py_func.__qualname__}@{source}"
 
 
+def _named(tag, **options):
+    """``numba.njit(**options)`` of a function renamed ``<name>_<tag>``.
+
+    numba names a compiled function's machine code after its qualified name and a counter of the compiling
+    process; two plug-ins' kernels compiled in two processes and loaded from the cache into a third could then
+    define the same symbol, and the second would call the first's code. The tag (of the plug-in's functions and
+    family) keeps every plug-in's names apart.
+    """
+    def jit(function):
+        function.__qualname__ = f"{function.__qualname__}_{tag}"
+        return njit(**options)(function)
+
+    return jit
+
+
 @functools.cache
 def _make_policy(family):
     rbf = family in (GIBBS_RBF, TANH_RBF)
     gibbs = family in (GIBBS_RBF, GIBBS_LINEAR)
 
-    @njit(error_model="numpy")
+    @_named(f"family{family}", error_model="numpy")
     def policy(params, state, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, x, phi, factors, e):
         """The command in ``state`` for toss ``u``: an action's value, or the tanh command."""
         scale_state(state, low, span, x)
@@ -202,9 +217,10 @@ def plugin_kernels(start, step, family):
     from its disk cache).
     """
     salt = f"start {_identity(start)}|step {_identity(step)}|family {family}"
+    tag = hashlib.sha256(salt.encode()).hexdigest()[:16]
     policy = _make_policy(family)
 
-    @njit(error_model="numpy")
+    @_named(tag, error_model="numpy")
     def episode(params, key, ep, start_state, given, max_steps, record, states, commands, applied, rewards, low,
                 span, centres, inv_two_sigma_sq, actions, lo, hi, s, nxt, x, phi, factors, e):
         """One episode; returns ``(total reward, steps)``. ``s``, ``nxt``: state scratch (d floats each)."""
@@ -237,7 +253,7 @@ def plugin_kernels(start, step, family):
                 break
         return total, steps
 
-    @njit(parallel=True, error_model="numpy")
+    @_named(tag, parallel=True, error_model="numpy")
     def batch(params, episodes, starts, given, keys, max_steps, record, totals, steps, states, commands, applied, rewards,
               low, span, centres, inv_two_sigma_sq, actions, lo, hi, n_features):
         """Episodes ``episodes[p, m]`` of ``params[p]`` under ``keys[p]``, one per thread at a time.
@@ -264,8 +280,9 @@ def plugin_kernels(start, step, family):
                 applied[r], rewards[r], low, span, centres, inv_two_sigma_sq, actions, lo, hi, s, nxt, x, phi,
                 factors, e)
 
-    @njit(error_model="numpy", inline="always")
-    def start_lane(i, idx, episodes, starts, given, n_traj, keys, s, flat, base_a, step_of, total):
+    @_named(tag, error_model="numpy", inline="always")
+    def start_lane(i, idx, episodes, starts, given, n_traj, keys, s, flat, row, ep_of, key_of, base_a, step_of,
+                   total):
         p = idx // n_traj
         ep = episodes[p, idx - p * n_traj]
         if given:
@@ -274,42 +291,126 @@ def plugin_kernels(start, step, family):
         else:
             start(keys[p], ep, s[i])
         flat[i] = idx
+        row[i] = p
+        ep_of[i] = ep
+        key_of[i] = keys[p]
         base_a[i] = stream_base(keys[p], ep, PURPOSE_ACTION)
         step_of[i] = 0
         total[i] = 0.0
 
-    @njit(error_model="numpy")
+    rbf = family in (GIBBS_RBF, TANH_RBF)
+    gibbs = family in (GIBBS_RBF, GIBBS_LINEAR)
+
+    @_named(tag, error_model="numpy")
+    def lane_commands(active, s, u, lane_params, low, span, centres, inv_two_sigma_sq, actions, lo, hi, xs, phi,
+                      fac, logit, top, weight_sum, command):
+        """``command[i]`` of the live lanes 0..active-1: :func:`policy` lane by lane, written as loops over
+        the lanes (lane-major arrays, so that LLVM vectorises what has no maths call) in the same order of
+        operations, hence the same bits."""
+        d = low.shape[0]
+        n_c = centres.shape[0]
+        n_f = phi.shape[0]
+        for k in range(d):
+            for i in range(active):
+                xs[k, i] = rbf_scale(s[i, k], low[k], span[k])
+        if rbf:
+            for k in range(d):
+                for c in range(n_c):
+                    for i in range(active):
+                        fac[k * n_c + c, i] = rbf_factor(xs[k, i], centres[c], inv_two_sigma_sq, False)
+            for c in range(n_c):
+                for i in range(active):
+                    phi[c, i] = fac[c, i]
+            n = n_c
+            for k in range(1, d):
+                for a in range(n - 1, -1, -1):
+                    for c in range(n_c - 1, -1, -1):
+                        for i in range(active):
+                            phi[a * n_c + c, i] = phi[a, i] * fac[k * n_c + c, i]
+                n *= n_c
+        else:
+            for k in range(d):
+                for i in range(active):
+                    phi[k, i] = 2.0 * xs[k, i] - 1.0
+        stride = 1 + n_f
+        if gibbs:
+            n_a = actions.shape[0]
+            for i in range(active):
+                top[i] = -math.inf
+                weight_sum[i] = 0.0
+            for a in range(n_a):
+                for i in range(active):
+                    logit[a, i] = lane_params[a * stride, i]
+                for j in range(n_f):
+                    for i in range(active):
+                        logit[a, i] += lane_params[a * stride + 1 + j, i] * phi[j, i]
+                for i in range(active):
+                    top[i] = max(top[i], logit[a, i])
+            for a in range(n_a):
+                for i in range(active):
+                    logit[a, i] = 1.0 if logit[a, i] == top[i] else math.exp(logit[a, i] - top[i])
+                    weight_sum[i] += logit[a, i]
+            for i in range(active):  # the toss: the first action whose cumulative weight reaches u sum(e)
+                t = u[i] * weight_sum[i]
+                acc = 0.0
+                pick = n_a - 1
+                for a in range(n_a - 1):
+                    acc += logit[a, i]
+                    if t <= acc:
+                        pick = a
+                        break
+                command[i] = actions[pick]
+        else:
+            for i in range(active):
+                top[i] = lane_params[0, i]
+            for j in range(n_f):
+                for i in range(active):
+                    top[i] += lane_params[1 + j, i] * phi[j, i]
+            for i in range(active):
+                command[i] = 0.5 * (lo + hi) + 0.5 * (hi - lo) * math.tanh(top[i])
+
+    @_named(tag, error_model="numpy")
     def lanes(params, episodes, starts, given, keys, max_steps, first, last, width, totals, steps, low, span, centres,
               inv_two_sigma_sq, actions, lo, hi, n_features):
         """Flat episodes ``first..last-1``, ``width`` at a time side by side (see the module docstring)."""
         n_traj = episodes.shape[1]
         d = low.shape[0]
+        n_par = params.shape[1]
         w = min(width, last - first)
         s = np.zeros((w, d))
         nxt = np.zeros((w, d))
         total = np.zeros(w)
         step_of = np.zeros(w, dtype=np.int64)
         done = np.zeros(w, dtype=np.bool_)
-        flat = np.zeros(w, dtype=np.int64)
+        flat = np.zeros(w, dtype=np.int64)    # the lane's episode: its flat index p M + m,
+        row = np.zeros(w, dtype=np.int64)     # its policy's row p,
+        ep_of = np.zeros(w, dtype=np.int64)   # its global index
+        key_of = np.zeros(w, dtype=np.uint64)  # and its row's key
         base_a = np.zeros(w, dtype=np.uint64)
-        x = np.empty(d)
-        phi = np.empty(n_features)
-        factors = np.empty(d * centres.shape[0])
-        e = np.empty(max(actions.shape[0], 1))
+        lane_params = np.zeros((n_par, w))  # lane-major copy of each lane's policy
+        xs = np.zeros((d, w))
+        phi = np.zeros((n_features, w))
+        fac = np.zeros((d * centres.shape[0], w))
+        logit = np.zeros((max(actions.shape[0], 1), w))
+        top = np.zeros(w)
+        weight_sum = np.zeros(w)
+        u = np.zeros(w)
+        command = np.zeros(w)
         nxt_ep = first
         for i in range(w):
-            start_lane(i, nxt_ep, episodes, starts, given, n_traj, keys, s, flat, base_a, step_of, total)
+            start_lane(i, nxt_ep, episodes, starts, given, n_traj, keys, s, flat, row, ep_of, key_of, base_a,
+                       step_of, total)
+            for k in range(n_par):
+                lane_params[k, i] = params[row[i], k]
             nxt_ep += 1
         active = w
         while active > 0:
             for i in range(active):
-                idx = flat[i]
-                p = idx // n_traj
-                ep = episodes[p, idx - p * n_traj]
-                u = stream_uniform(base_a[i], step_of[i])
-                a = policy(params[p], s[i], u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, x, phi,
-                           factors, e)
-                r, dn = step(s[i], a, keys[p], ep, step_of[i], nxt[i])
+                u[i] = stream_uniform(base_a[i], step_of[i])
+            lane_commands(active, s, u, lane_params, low, span, centres, inv_two_sigma_sq, actions, lo, hi, xs, phi,
+                          fac, logit, top, weight_sum, command)
+            for i in range(active):
+                r, dn = step(s[i], command[i], key_of[i], ep_of[i], step_of[i], nxt[i])
                 total[i] += r
                 done[i] = dn
                 step_of[i] += 1
@@ -324,8 +425,10 @@ def plugin_kernels(start, step, family):
                 totals[p, idx - p * n_traj] = total[i]
                 steps[p, idx - p * n_traj] = step_of[i]
                 if nxt_ep < last:
-                    start_lane(i, nxt_ep, episodes, starts, given, n_traj, keys, s, flat, base_a, step_of,
-                                total)
+                    start_lane(i, nxt_ep, episodes, starts, given, n_traj, keys, s, flat, row, ep_of, key_of,
+                               base_a, step_of, total)
+                    for k in range(n_par):
+                        lane_params[k, i] = params[row[i], k]
                     nxt_ep += 1
                     i += 1
                     continue
@@ -333,13 +436,18 @@ def plugin_kernels(start, step, family):
                 if i < active:  # slot i takes the last live lane, which this pass has still to check
                     for k in range(d):
                         s[i, k] = s[active, k]
+                    for k in range(n_par):
+                        lane_params[k, i] = lane_params[k, active]
                     total[i] = total[active]
                     step_of[i] = step_of[active]
                     done[i] = done[active]
                     flat[i] = flat[active]
+                    row[i] = row[active]
+                    ep_of[i] = ep_of[active]
+                    key_of[i] = key_of[active]
                     base_a[i] = base_a[active]
 
-    @njit(parallel=True, error_model="numpy")
+    @_named(tag, parallel=True, error_model="numpy")
     def lanes_batch(params, episodes, starts, given, keys, max_steps, width, chunks, totals, steps, low, span, centres,
                     inv_two_sigma_sq, actions, lo, hi, n_features):
         """:func:`batch` unrecorded, in ``chunks`` ranges of lanes run in parallel."""
@@ -351,7 +459,7 @@ def plugin_kernels(start, step, family):
                 lanes(params, episodes, starts, given, keys, max_steps, first, last, width, totals, steps, low, span,
                       centres, inv_two_sigma_sq, actions, lo, hi, n_features)
 
-    @njit(error_model="numpy")
+    @_named(tag, error_model="numpy")
     def command(params, state, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, n_features):
         """The policy's command in ``state`` for toss ``u``."""
         d = low.shape[0]

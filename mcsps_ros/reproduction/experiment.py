@@ -29,6 +29,11 @@ environment (:mod:`mcsps_ros.core.gym_problem`, ``docs/gym.md``): 10 trials
 of 50 iterations, M = 1, re-tests on 100 episodes unless told otherwise; the
 results file's benchmark is ``gym``, its ``problem`` the environment and policy.
 
+``--benchmark NAME`` of a plug-in plant (:mod:`mcsps_ros.core.plugins`,
+``docs/own_plant.md``): 10 trials, the iterations, M, re-test and swarm size
+of the plug-in's protocol; workers find it through its entry point (an
+installed package), and its kernels compile in this process first.
+
 Seeds: trial k uses the k-th child of ``SeedSequence(seed)``, so a trial's
 result does not depend on how many trials run, in which order, or where.
 
@@ -86,7 +91,8 @@ from ..core.cpu import wide_vector_environ
 from ..core.gradient import DEFAULT_BATCH, DEFAULT_DISCOUNT, DEFAULT_LEARNING_RATE, DEFAULT_RETEST_EVERY, PolicyGradient
 from ..core.gym_problem import DEFAULT_BOUND, DEFAULT_CENTRES, FAMILIES, GYM_PROTOCOL, GymError, GymProblem
 from ..core.lockstep import run_lockstep
-from ..core.problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, PROTOCOL, make_problem
+from ..core import plugins
+from ..core.problems import MATHS, PENDULUM_FITNESS_MODES, PROBLEMS, make_problem
 from ..core.search import MonteCarloSwarmPolicySearch, default_ahead as search_default_ahead
 from ..core.swarm import PERSONAL_BEST_MODES, UPDATES
 from .results import FILENAME, ResultsWriter, format_headline, headline, load_results, read_for_resume, torn_note
@@ -94,6 +100,7 @@ from .results import FILENAME, ResultsWriter, format_headline, headline, load_re
 TRIALS = {"pendulum": 1000, "mountain_car": 1000, "acrobot": 300}
 GYM = "gym"  # the benchmark name of a --gym run's configuration
 GYM_TRIALS = 10
+PLUGIN_TRIALS = 10  # a plug-in plant's default trials
 GRADIENT_ITERATIONS = 20000
 METHODS = ("swarm", "gradient")
 LOCKSTEP_MAX = 64  # default cap on the trials of one lockstep group (see default_lockstep)
@@ -122,7 +129,9 @@ def build_parser():
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     problem = p.add_mutually_exclusive_group()
     # No default here (make_config sets pendulum): argparse then sees any --benchmark next to --gym.
-    problem.add_argument("--benchmark", help=f"one of {sorted(PROBLEMS)} (default pendulum)")
+    problem.add_argument("--benchmark", type=plugins.benchmark_name, metavar="NAME",
+                         help=f"one of {sorted(PROBLEMS)} or an installed plug-in plant (docs/own_plant.md; "
+                              f"default pendulum)")
     problem.add_argument("--gym", metavar="ENV_ID",
                          help="run the swarm on this Gymnasium environment instead of a benchmark (a Box "
                               "observation, Discrete or Box actions; needs the gym extra; docs/gym.md)")
@@ -173,7 +182,7 @@ def build_parser():
                         "in the history; default off)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     s = p.add_argument_group("swarm")
-    s.add_argument("--swarm-size", type=int, default=25)
+    s.add_argument("--swarm-size", type=int, help="particles (default 25, or the plug-in's)")
     s.add_argument("--topology", default="von_neumann", choices=("von_neumann", "ring", "global"))
     s.add_argument("--update", default="asynchronous", choices=UPDATES)
     s.add_argument("--personal-best", default="reestimate", choices=PERSONAL_BEST_MODES)
@@ -222,16 +231,20 @@ def make_config(args):
     if args.benchmark is None:
         args.benchmark = "pendulum"
     gym = gym_config(args)
-    if gym is None and args.benchmark not in PROBLEMS:
-        raise ValueError(f"unknown benchmark {args.benchmark!r}; choose one of {sorted(PROBLEMS)}")
-    iterations, m, retest = PROTOCOL[args.benchmark] if gym is None else GYM_PROTOCOL
+    if gym is None and not plugins.is_benchmark(args.benchmark):
+        raise ValueError(plugins.unknown_benchmark(args.benchmark))
+    plugin = gym is None and args.benchmark not in PROBLEMS
+    iterations, m, retest, size = plugins.protocol(args.benchmark) if gym is None else (*GYM_PROTOCOL, 25)
+    if args.swarm_size is None:
+        args.swarm_size = size
     if args.method == "gradient":
-        if args.benchmark == "acrobot":
+        if args.benchmark == "acrobot" or plugin:
             raise ValueError("the gradient method needs a Gibbs policy: use pendulum or mountain_car")
         iterations, m = GRADIENT_ITERATIONS, DEFAULT_BATCH
     config = {
         "benchmark": args.benchmark if gym is None else GYM, "method": args.method,
-        "trials": (TRIALS[args.benchmark] if gym is None else GYM_TRIALS) if args.trials is None else args.trials,
+        "trials": (TRIALS.get(args.benchmark, PLUGIN_TRIALS) if gym is None else GYM_TRIALS) if args.trials is None
+        else args.trials,
         "iterations": iterations if args.iterations is None else args.iterations,
         "trajectories": m if args.trajectories is None else args.trajectories,
         "retest": retest if args.retest is None else args.retest,
@@ -244,6 +257,8 @@ def make_config(args):
         "gradient": {"learning_rate": args.learning_rate, "discount": args.discount,
                      "retest_every": args.retest_every},
     }
+    if plugin:  # what the headline calls the metric (the results file is read without the plug-in)
+        config["metric"] = plugins.find_plant(args.benchmark).metric
     if baselines.is_baseline(args.method):
         config["baseline"] = {"population": args.population, "sigma": args.sigma, "pick": args.pick}
     elif args.population is not None:

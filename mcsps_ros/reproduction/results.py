@@ -46,6 +46,7 @@ last session).
 import json
 import math
 import os
+import re
 import time
 from dataclasses import dataclass, field
 
@@ -251,6 +252,8 @@ class ResultsFileError(ValueError):
 BENCHMARKS = ("acrobot", "mountain_car", "pendulum")
 # ``experiment --gym``'s runs: the problem options name the Gymnasium environment (metric: mean return).
 GYM = "gym"
+# A plug-in plant's name (mcsps_ros.core.plugins): its config also names its metric ("steps" or "return").
+PLUGIN_NAME = re.compile(r"[a-z][a-z0-9_]*\Z")
 METHODS = ("swarm", "gradient")
 # The baselines (mcsps_ros.core.baselines), named here so that reading a file needs neither library.
 BASELINES = ("cmaes", "random")
@@ -353,7 +356,8 @@ class _Line:
 def _check_header(line):
     line.choice("format", (FORMAT,))
     config = line.object("config")
-    config.choice("benchmark", BENCHMARKS + (GYM,))
+    if not (isinstance(config.get("benchmark"), str) and PLUGIN_NAME.match(config.get("benchmark"))):
+        config.choice("benchmark", BENCHMARKS + (GYM,))  # a plug-in's name otherwise (not imported here)
     method = config.get("method")
     if not (method in METHODS + BASELINES or (isinstance(method, str) and method.startswith(NEVERGRAD)
                                               and len(method) > len(NEVERGRAD))):
@@ -564,6 +568,8 @@ def headline(results):
            "wall_seconds": results.footer["wall_seconds"] if results.footer else float("nan"),
            "trial_seconds_mean": float(np.mean([t["wall_seconds"] for t in results.trials]))
            if results.trials else float("nan")}
+    if cfg.get("metric") in ("steps", "return"):  # a plug-in plant's
+        out["metric"] = cfg["metric"]
     if not results.trials:
         return out
     metric = results.matrix("metric")
@@ -653,7 +659,7 @@ def format_headline(h):
     if h["trials"] == 0:
         return head
     name = {"pendulum": "balancing steps", "mountain_car": "steps to goal", "acrobot": "steps in goal box"}
-    body = (f"  final {name.get(h['benchmark'], 'return')} (iteration {h['iterations']}): mean {h['final_metric_mean']:.1f} "
+    body = (f"  final {name.get(h['benchmark'], h.get('metric', 'return'))} (iteration {h['iterations']}): mean {h['final_metric_mean']:.1f} "
             f"+- {h['final_metric_std']:.1f}, median {h['final_metric_median']:.1f}, best "
             f"{h['final_metric_best']:.1f}, worst {h['final_metric_worst']:.1f}; training trajectories per trial "
             f"{h['trajectories_final_mean']:.0f}")
