@@ -29,7 +29,8 @@ from typing import Any, Optional
 import yaml
 
 from .core.external import RESET_TYPES
-from .core.problems import PROBLEMS, PROTOCOL
+from .core import plugins
+from .core.problems import PROBLEMS
 from .core.swarm import PERSONAL_BEST_MODES, UPDATES
 
 TOPOLOGIES = ("von_neumann", "ring", "global")
@@ -67,6 +68,8 @@ class Param:
     high: Optional[float] = None
     choices: Optional[tuple] = None
     dynamic: bool = False
+    # A value outside ``choices`` that this accepts is good too (the benchmark: an installed plug-in plant's name).
+    accept: Optional[Any] = None
 
     def default_for(self, benchmark):
         return self.default(benchmark) if callable(self.default) else self.default
@@ -102,7 +105,10 @@ class Param:
                 if not math.isfinite(v):
                     return f"must be finite (entry {i} is {v!r})"
         if self.choices is not None and value not in self.choices:
-            return f"must be one of {', '.join(self.choices)}"
+            if self.accept is not None and self.accept(value):
+                return None
+            more = " or an installed plug-in plant" if self.accept is not None else ""
+            return f"must be one of {', '.join(self.choices)}{more}"
         if self.low is not None and value < self.low:
             return f"must be >= {self.low}"
         if self.high is not None and value > self.high:
@@ -111,11 +117,20 @@ class Param:
 
 
 def _protocol(index):
-    return lambda benchmark: PROTOCOL[benchmark][index]
+    # (iterations, M, re-test, swarm size): the paper's per benchmark, or a plug-in plant's own.
+    return lambda benchmark: plugins.protocol(benchmark)[index]
+
+
+def _is_plugin(name):
+    try:
+        return plugins.find_plant(name) is not None
+    except plugins.PluginError:  # an entry point that fails to import: not a benchmark the node can run
+        return False
 
 
 SHARED = {
-    "benchmark": Param("str", "pendulum", "benchmark: pendulum, mountain_car or acrobot", choices=tuple(sorted(PROBLEMS))),
+    "benchmark": Param("str", "pendulum", "benchmark: pendulum, mountain_car, acrobot or an installed plug-in plant "
+                       "(docs/own_plant.md)", choices=tuple(sorted(PROBLEMS)), accept=_is_plugin),
     "cpu": Param("int", -1, "pin the whole process (DDS threads included) to this CPU; -1: leave it to the OS. "
                  "A lockstep simulator, its controller and a ros-evaluator optimizer on one CPU run about 1.4x "
                  "faster: they work in turns, and on virtual machines waking a thread on an idle CPU is slow",
@@ -131,7 +146,7 @@ SCHEMA = {
                               low=1, high=10 ** 6),
         "retest_trajectories": Param("int", _protocol(2), "fresh trajectories for re-testing the best, reporting "
                                      "only (paper: 500 / 1000 / 1)", low=1, high=10 ** 7),
-        "swarm.size": Param("int", 25, "particles S (paper: 25 on a 5 x 5 grid)", low=1, high=10 ** 5),
+        "swarm.size": Param("int", _protocol(3), "particles S (paper: 25 on a 5 x 5 grid)", low=1, high=10 ** 5),
         "swarm.topology": Param("str", "von_neumann", "informants: von_neumann (paper), ring or global",
                                 choices=TOPOLOGIES),
         "swarm.update": Param("str", "asynchronous", "asynchronous (paper) or synchronous sweeps", choices=UPDATES),

@@ -307,3 +307,35 @@ def test_train_balances_the_installed_cartpole(installed_cartpole):
     assert final.startswith("final selection: ") and ", steps " in final
     steps = float(final.split(", steps ")[1].split()[0])
     assert steps >= 475.0  # of 500: balanced on fresh trajectories of the re-test stream
+
+
+def test_experiment_runs_trials_of_a_plug_in(cartpole, tmp_path, capsys):
+    from mcsps_ros.reproduction import experiment
+    from mcsps_ros.reproduction.results import format_headline, headline, load_results
+
+    out = tmp_path / "exp"
+    assert experiment.main(["--benchmark", "cartpole", "--trials", "2", "--iterations", "2", "--retest", "8",
+                            "--workers", "1", "--quiet", "--out", str(out)]) == 0
+    results = load_results(out / "results.jsonl")
+    assert results.benchmark == "cartpole" and len(results.trials) == 2
+    assert results.config["swarm"]["size"] == 25 and results.config["metric"] == "steps"
+    assert "final steps (iteration 2)" in format_headline(headline(results))
+    assert "cartpole / swarm" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        experiment.main(["--benchmark", "cartpole", "--method", "gradient", "--out", str(tmp_path / "g")])
+    assert "the gradient method needs a Gibbs policy" in capsys.readouterr().err
+
+
+def test_node_parameters_take_a_plug_in(cartpole):
+    from mcsps_ros import config
+
+    benchmark = config.SHARED["benchmark"]
+    assert benchmark.problem("cartpole") is None
+    assert benchmark.problem("nosuch") == ("must be one of acrobot, mountain_car, pendulum or an installed plug-in "
+                                           "plant")
+    assert config.defaults("optimizer", "cartpole")["iterations"] == 15
+    assert config.defaults("optimizer", "cartpole")["swarm.size"] == 25
+    plant = cartpole.plant  # the built-in plants' interface, as the simulator node steps it
+    state = plant.initial_state(3, 4)
+    nxt, reward, done, applied = plant.step(state, 10.0, 3, 4, 0)
+    assert reward == 1.0 and not done and applied == 10.0 and nxt.shape == (4,)

@@ -115,18 +115,34 @@ class Plant:
         """The protocol defaults: :data:`DEFAULT_PROTOCOL` updated with the plug-in's ``protocol``."""
         return {**DEFAULT_PROTOCOL, **self.protocol}
 
+
+class PluginPlant:
+    """A plug-in's plant with the interface of the built-in plants' classes (:mod:`mcsps_ros.core.plants`).
+
+    ``spec`` is the :class:`Plant`; ``name``, ``state_names``, ``state_units``, ``dt``, ``max_steps``,
+    ``noisy`` and ``actions`` (the discrete values, or the continuous range) are its.
+    """
+
+    def __init__(self, spec):
+        self.spec = spec
+        self.name, self.dt, self.max_steps, self.noisy = spec.name, float(spec.dt), spec.max_steps, spec.noisy
+        self.state_names, self.state_units = tuple(spec.state_names), tuple(spec.state_units)
+        self.actions = tuple(spec.actions) if spec.actions is not None else tuple(spec.continuous)
+
     def initial_state(self, key, episode):
         """The start state of ``episode`` under rollout ``key`` (a new float64 array)."""
         state = np.zeros(len(self.state_names))
-        self.start(np.uint64(key), np.int64(episode), state)
+        self.spec.start(np.uint64(key), np.int64(episode), state)
         return state
 
-    def step_state(self, state, action, key, episode, t):
-        """``(next_state, reward, terminated)`` after ``action`` at step ``t`` of ``episode``."""
+    def step(self, state, action, key, episode, step):
+        """``(next_state, reward, terminated, applied)`` after ``action`` at ``step`` of ``episode``
+        (``applied``: the action's value as the plug-in got it; its own noise is inside its step)."""
         out = np.zeros(len(self.state_names))
-        reward, done = self.step(np.ascontiguousarray(state, dtype=np.float64), float(action), np.uint64(key),
-                                 np.int64(episode), np.int64(t), out)
-        return out, float(reward), bool(done)
+        action = float(action)
+        reward, done = self.spec.step(np.ascontiguousarray(state, dtype=np.float64), action, np.uint64(key),
+                                      np.int64(episode), np.int64(step), out)
+        return out, float(reward), bool(done), action
 
 
 def _fail(name, text):
@@ -394,7 +410,8 @@ class PluginProblem(Problem):
             _fail(benchmark, f"plug-ins run libm maths only, not {maths!r}")
         self.benchmark = self.name = benchmark
         self.maths = maths
-        super().__init__(plant, PluginPolicy.of(plant))
+        super().__init__(PluginPlant(plant), PluginPolicy.of(plant))
+        self.spec = plant
         self.metric_name = plant.metric
         self.kernels = plugin_rollout.plugin_kernels(plant.start, plant.step, self.policy.kernel_family)
         self.dim = len(plant.state_names)
@@ -406,9 +423,9 @@ class PluginProblem(Problem):
         # Probe episode 0 of key 0 with the zero policy through the plant's own compiled functions (the types
         # the kernels use), so that a step that does not compile, returns the wrong thing or gives NaN is one
         # line naming the plug-in instead of a failure deep in a kernel.
-        plant, name = self.plant, self.name
+        plant, name = self.spec, self.name
         try:
-            state = plant.initial_state(0, 0)
+            state = self.plant.initial_state(0, 0)
         except Exception as exc:
             _fail(name, f"start(key, episode, state) failed: {_one_line(exc)}")
         if not np.all(np.isfinite(state)):
@@ -482,7 +499,7 @@ class PluginProblem(Problem):
                                           *pol.kernel_args, pol.n_features))
 
     def trajectory_metric(self, rollouts):
-        if self.plant.metric == "return":
+        if self.spec.metric == "return":
             return rollouts.totals
         return rollouts.steps.astype(np.float64)
 
@@ -496,7 +513,7 @@ class PluginProblem(Problem):
         Returns ``(states (T+1, d), commands (T,), rewards (T,))``.
         """
         params = self.check_parameters(params)[0]
-        pol, plant = self.policy, self.plant
+        pol, plant = self.policy, self.spec
         d = self.dim
         x, phi = np.empty(d), np.empty(pol.n_features)
         factors, e = np.empty(d * pol.centres.size), np.empty(max(pol.actions.size, 1))
