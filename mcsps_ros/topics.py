@@ -31,8 +31,29 @@ JOINTS = {
 }
 
 
+def joints(benchmark):
+    """The joint names of ``benchmark``'s JointState: :data:`JOINTS`'s, or for a plug-in plant
+    (:mod:`mcsps_ros.core.plugins`) one joint per state component, named as the plug-in names it, whose
+    position carries the component (no velocities). ``KeyError`` for a name that is neither."""
+    if benchmark in JOINTS:
+        return JOINTS[benchmark]
+    from .core import plugins  # the plug-ins are looked up only for a name that is not built in
+
+    plant = plugins.find_plant(benchmark)
+    if plant is None:
+        raise KeyError(benchmark)
+    return tuple(plant.state_names)
+
+
+def velocity_count(benchmark):
+    """How many velocities ``benchmark``'s JointState carries: one per joint for the built-ins, none for a plug-in."""
+    return len(JOINTS[benchmark]) if benchmark in JOINTS else 0
+
+
 def state_to_joints(benchmark, state):
     """Split a plant state into (positions, velocities) for a JointState."""
+    if benchmark not in JOINTS:  # a plug-in plant: every component a position
+        return [float(v) for v in state], []
     n = len(JOINTS[benchmark])
     return [float(v) for v in state[:n]], [float(v) for v in state[n:2 * n]]
 
@@ -45,6 +66,12 @@ def joints_to_state(positions, velocities):
 # The joint a command acts on (its only name entry): the pendulum's cart pushes the pole, the car's engine
 # drives the car, the acrobot's motor sits at the elbow.
 COMMAND_JOINT = {"pendulum": "pole", "mountain_car": "car", "acrobot": "elbow"}
+PLUGIN_COMMAND_JOINT = "command"  # a plug-in plant's command joint
+
+
+def command_joint(benchmark):
+    """The name of ``benchmark``'s command joint (:data:`COMMAND_JOINT`, or :data:`PLUGIN_COMMAND_JOINT`)."""
+    return COMMAND_JOINT.get(benchmark, PLUGIN_COMMAND_JOINT)
 
 # Anyone -> simulator: start a seeded episode (std_msgs/msg/UInt64MultiArray, data = [key, episode] or
 # [key, episode, request]; the simulator echoes ``request`` in that episode's events).

@@ -339,3 +339,30 @@ def test_node_parameters_take_a_plug_in(cartpole):
     state = plant.initial_state(3, 4)
     nxt, reward, done, applied = plant.step(state, 10.0, 3, 4, 0)
     assert reward == 1.0 and not done and applied == 10.0 and nxt.shape == (4,)
+
+
+@pytest.mark.ros
+def test_nodes_train_a_plug_in_through_the_ros_evaluator(cartpole, installed_cartpole, tmp_path, monkeypatch):
+    # The simulator/controller pair and the optimizer find the installed plug-in by its entry point; the ros
+    # evaluator's run is the in-process batch run, bit for bit (its checkpoint holds the whole state).
+    from ros_helpers import assert_checkpoint_matches, output, start_node, stop, unique_namespace
+
+    monkeypatch.setenv("PYTHONPATH", str(installed_cartpole))
+    ns, logs, state = unique_namespace(), str(tmp_path), tmp_path / "state.json"
+    common = ["-p", "benchmark:=cartpole"]
+    pair = [start_node("simulator", ns, *common, "-p", "mode:=lockstep", log_dir=logs),
+            start_node("controller", ns, *common, log_dir=logs)]
+    opt = start_node("optimizer", ns, *common, "-p", "evaluator:=ros", "-p", "seed:=3", "-p", "iterations:=2",
+                     "-p", "swarm.size:=4", "-p", "retest_trajectories:=3", "-p", f"checkpoint_path:={state}",
+                     log_dir=logs)
+    try:
+        status = opt.wait(timeout=300)  # a hang guard only
+    finally:
+        stop(opt)
+        stop(*pair)
+    _, err = output(opt)
+    assert status == 0, err
+    assert "MCSPS on cartpole: 4 particles, 2 iterations" in err and "ros evaluator" in err
+    search = MonteCarloSwarmPolicySearch(cartpole, seed=3, trajectories=1, retest_trajectories=3, size=4)
+    search.run(2)
+    assert_checkpoint_matches(state, search)

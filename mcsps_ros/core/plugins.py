@@ -120,14 +120,17 @@ class PluginPlant:
     """A plug-in's plant with the interface of the built-in plants' classes (:mod:`mcsps_ros.core.plants`).
 
     ``spec`` is the :class:`Plant`; ``name``, ``state_names``, ``state_units``, ``dt``, ``max_steps``,
-    ``noisy`` and ``actions`` (the discrete values, or the continuous range) are its.
+    ``noisy``, ``actions`` (the discrete values, or None) and ``command_range`` (the continuous command's
+    range, or None) are its.
     """
 
     def __init__(self, spec):
         self.spec = spec
         self.name, self.dt, self.max_steps, self.noisy = spec.name, float(spec.dt), spec.max_steps, spec.noisy
         self.state_names, self.state_units = tuple(spec.state_names), tuple(spec.state_units)
-        self.actions = tuple(spec.actions) if spec.actions is not None else tuple(spec.continuous)
+        # Discrete action values, or (continuous command) None and the command's (low, high).
+        self.actions = tuple(float(a) for a in spec.actions) if spec.actions is not None else None
+        self.command_range = None if spec.continuous is None else tuple(float(v) for v in spec.continuous)
 
     def initial_state(self, key, episode):
         """The start state of ``episode`` under rollout ``key`` (a new float64 array)."""

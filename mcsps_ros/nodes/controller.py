@@ -60,7 +60,7 @@ class ControllerNode(Node):
             warmup.compile_kernels(self.benchmark, role="controller", log=self.get_logger().info)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.command_pub = self.create_publisher(JointState, topics.COMMAND, STREAM_QOS)
-        self.command_encoder = cdr.JointStateEncoder([topics.COMMAND_JOINT[self.benchmark]])
+        self.command_encoder = cdr.JointStateEncoder([topics.command_joint(self.benchmark)])
         self.drops = inbound.DropLog(self.get_logger())
         self.create_subscription(JointState, topics.STATE, inbound.guarded(self.drops, topics.STATE, self._on_state),
                                  STREAM_QOS, raw=True)

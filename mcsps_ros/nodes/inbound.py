@@ -73,11 +73,12 @@ def state(data, benchmark):
         stamp, frame_id, names, positions, velocities, _ = cdr.read_joint_state(data)
     except ValueError as exc:
         raise Rejected(str(exc)) from None
-    _names(names, topics.JOINTS[benchmark], "a state")
-    n = len(topics.JOINTS[benchmark])
-    if len(positions) != n or len(velocities) != n:
-        raise Rejected(f"a {benchmark} state has {n} position(s) and {n} velocit{'y' if n == 1 else 'ies'}, got "
-                       f"{len(positions)} and {len(velocities)}")
+    joint_names = topics.joints(benchmark)
+    _names(names, joint_names, "a state")
+    n, n_v = len(joint_names), topics.velocity_count(benchmark)
+    if len(positions) != n or len(velocities) != n_v:
+        raise Rejected(f"a {benchmark} state has {n} position(s) and {n_v} velocit{'y' if n_v == 1 else 'ies'}, "
+                       f"got {len(positions)} and {len(velocities)}")
     _finite(positions + velocities, "the state")
     return State(stamp, frame_id, _tag(frame_id), topics.joints_to_state(positions, velocities))
 
@@ -92,7 +93,11 @@ def command_problem(plant, value):
     if not math.isfinite(value):
         return f"command {value!r} is not finite"
     actions = getattr(plant, "actions", None)
-    if actions is not None:
+    command_range = getattr(plant, "command_range", None)  # a plug-in plant's continuous command
+    if command_range is not None:
+        if not command_range[0] <= value <= command_range[1]:
+            return f"command {value!r} is outside [{command_range[0]:g}, {command_range[1]:g}]"
+    elif actions is not None:
         if value not in actions:
             return f"command {value!r} is not an action of {{{', '.join(str(a) for a in actions)}}}"
     elif abs(value) > plant.max_torque:
@@ -106,7 +111,7 @@ def command(data, plant):
         stamp, frame_id, names, _, _, efforts = cdr.read_joint_state(data)
     except ValueError as exc:
         raise Rejected(str(exc)) from None
-    _names(names, (topics.COMMAND_JOINT[plant.name],), "a command")
+    _names(names, (topics.command_joint(plant.name),), "a command")
     if len(efforts) != 1:
         raise Rejected(f"a command has exactly one effort (the action or torque), got {len(efforts)}")
     why = command_problem(plant, efforts[0])

@@ -58,7 +58,7 @@ class SimulatorNode(Node):
         self.lockstep = self.mode == "lockstep"
         self.loop = p["loop"]
         self.dt_ns = int(round(self.plant.dt * 1e9))
-        self.state_encoder = cdr.JointStateEncoder(topics.JOINTS[self.benchmark])
+        self.state_encoder = cdr.JointStateEncoder(topics.joints(self.benchmark))
         # Compile (or load) the plant kernels now, not on the first command of an episode.
         with stopping.prompt_exit("compiling the kernels", status=0):  # a serving node stops with 0
             warmup.compile_kernels(self.benchmark, role="simulator", log=self.get_logger().info)
