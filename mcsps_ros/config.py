@@ -68,7 +68,8 @@ class Param:
     high: Optional[float] = None
     choices: Optional[tuple] = None
     dynamic: bool = False
-    # A value outside ``choices`` that this accepts is good too (the benchmark: an installed plug-in plant's name).
+    # A value outside ``choices`` for which this returns True is good too, one for which it returns a string
+    # is bad for that reason (the benchmark: an installed plug-in plant's name, or why its entry point fails).
     accept: Optional[Any] = None
 
     def default_for(self, benchmark):
@@ -105,8 +106,11 @@ class Param:
                 if not math.isfinite(v):
                     return f"must be finite (entry {i} is {v!r})"
         if self.choices is not None and value not in self.choices:
-            if self.accept is not None and self.accept(value):
+            accepted = self.accept(value) if self.accept is not None else False
+            if accepted is True:
                 return None
+            if isinstance(accepted, str):  # why the value is not good after all
+                return accepted
             more = " or an installed plug-in plant" if self.accept is not None else ""
             return f"must be one of {', '.join(self.choices)}{more}"
         if self.low is not None and value < self.low:
@@ -124,8 +128,8 @@ def _protocol(index):
 def _is_plugin(name):
     try:
         return plugins.find_plant(name) is not None
-    except plugins.PluginError:  # an entry point that fails to import: not a benchmark the node can run
-        return False
+    except plugins.PluginError as exc:  # an entry point that fails to import, or a spec that is wrong
+        return str(exc)
 
 
 SHARED = {

@@ -366,3 +366,20 @@ def test_nodes_train_a_plug_in_through_the_ros_evaluator(cartpole, installed_car
     search = MonteCarloSwarmPolicySearch(cartpole, seed=3, trajectories=1, retest_trajectories=3, size=4)
     search.run(2)
     assert_checkpoint_matches(state, search)
+
+
+@pytest.mark.ros
+def test_a_node_names_a_broken_plug_in_in_one_line(tmp_path):
+    # A package whose entry point fails to import: the node's parameter check says so, exit 2, no traceback.
+    site = tmp_path / "site"
+    (site / "broken_plant-0.1.dist-info").mkdir(parents=True)
+    (site / "broken_plant-0.1.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-plant\n"
+                                                                  "Version: 0.1\n")
+    (site / "broken_plant-0.1.dist-info" / "entry_points.txt").write_text(
+        "[mcsps_ros.plants]\nbroken = no_such_module_for_mcsps:PLANT\n")
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    result = subprocess.run([sys.executable, "-m", "mcsps_ros.nodes.simulator", "--ros-args", "-p",
+                             "benchmark:=broken"], capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert ("parameter 'benchmark' = 'broken' plug-in 'broken': its entry point 'no_such_module_for_mcsps:PLANT' "
+            "failed to import: ModuleNotFoundError") in result.stderr.strip().splitlines()[-1]

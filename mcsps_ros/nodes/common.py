@@ -22,6 +22,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 
 from .. import config, topics
+from ..core import plugins
 from . import signals
 
 # Per-step streams (state, command, reward, applied, episode, reset): reliable, and
@@ -245,7 +246,7 @@ def _run_node(prog, make_node, argv, body, own_arguments):
             spin_forever(executor)
         else:
             status = body(node, executor)
-    except config.ConfigError as exc:
+    except (config.ConfigError, plugins.PluginError) as exc:  # a plug-in plant's fault: one line naming it
         print(f"{prog}: {exc}", file=sys.stderr)
         status = 2
     except _rclpy.RCLError as exc:
