@@ -212,13 +212,16 @@ ONE_D = dict(state_names=("x",), state_units=("m",), state_low=(-1.0,), state_hi
 def test_register_at_run_time_then_unregister():
     with pytest.raises(ValueError, match=r"unknown benchmark 'drift'; built-in: acrobot, mountain_car, pendulum"):
         make_problem("drift")
-    register_plant(Plant(name="drift", metric="return", protocol={"iterations": 3}, **ONE_D))
+    # The mountain-car plug-in's functions under another name, metric and protocol: its kernels are the ones
+    # the test above compiled (kernels are keyed by the plug-in's functions and policy family only).
+    register_plant(dataclasses.replace(CAR, name="drift", metric="return", protocol={"iterations": 3}))
     try:
         assert "drift" in plugins.plugin_names() and plugins.protocol("drift") == (3, 1, 100, 25)
         problem = make_problem("drift")
-        assert problem.metric_name == "return" and problem.n_parameters == 2 * (1 + 1)
-        rollouts = problem.rollout(np.zeros((1, 4)), [[0, 1]], 0)
+        assert problem.metric_name == "return" and problem.n_parameters == 30
+        rollouts = problem.rollout(np.zeros((1, 30)), np.arange(8).reshape(1, 8), 0)
         np.testing.assert_array_equal(problem.metric(rollouts), problem.fitness(rollouts))
+        assert problem.fitness(rollouts)[0] == rollouts.totals.mean() < 0
         with pytest.raises(PluginError, match="'drift': a plug-in of this name is already registered"):
             register_plant(Plant(name="drift", **ONE_D))
     finally:
