@@ -205,7 +205,8 @@ STEP = {"mountain_car": "epoch"}  # what one iteration is called in the paper (d
 def headline_text(h):
     """A run's headline in words: the final metric and, for the pendulum, how many reached 3000."""
     n = h["trials"]
-    text = (f"{METRIC[h['benchmark']]} at {STEP.get(h['benchmark'], 'iteration')} {h['iterations']}: "
+    step = "gradient step" if h["method"] == "gradient" else STEP.get(h["benchmark"], "iteration")
+    text = (f"{METRIC[h['benchmark']]} at {step} {h['iterations']}: "
             f"{number(h['final_metric_mean'])} "
             f"+- {number(h['final_metric_std'])} (median {number(h['final_metric_median'])}, best "
             f"{number(h['final_metric_best'])}, worst {number(h['final_metric_worst'])})")
