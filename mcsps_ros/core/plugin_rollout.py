@@ -254,8 +254,8 @@ def plugin_kernels(start, step, family):
         return total, steps
 
     @_named(tag, parallel=True, error_model="numpy")
-    def batch(params, episodes, starts, given, keys, max_steps, record, totals, steps, states, commands, applied, rewards,
-              low, span, centres, inv_two_sigma_sq, actions, lo, hi, n_features):
+    def batch(params, episodes, starts, given, keys, max_steps, record, totals, steps, states, commands, applied,
+              rewards, low, span, centres, inv_two_sigma_sq, actions, lo, hi, n_features):
         """Episodes ``episodes[p, m]`` of ``params[p]`` under ``keys[p]``, one per thread at a time.
 
         Start states from ``start``, or with ``given`` row p M + m of ``starts``; recorded into

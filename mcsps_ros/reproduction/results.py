@@ -659,7 +659,8 @@ def format_headline(h):
     if h["trials"] == 0:
         return head
     name = {"pendulum": "balancing steps", "mountain_car": "steps to goal", "acrobot": "steps in goal box"}
-    body = (f"  final {name.get(h['benchmark'], h.get('metric', 'return'))} (iteration {h['iterations']}): mean {h['final_metric_mean']:.1f} "
+    metric = name.get(h["benchmark"], h.get("metric", "return"))  # a plug-in's: "steps" or "return"
+    body = (f"  final {metric} (iteration {h['iterations']}): mean {h['final_metric_mean']:.1f} "
             f"+- {h['final_metric_std']:.1f}, median {h['final_metric_median']:.1f}, best "
             f"{h['final_metric_best']:.1f}, worst {h['final_metric_worst']:.1f}; training trajectories per trial "
             f"{h['trajectories_final_mean']:.0f}")
