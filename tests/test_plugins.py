@@ -83,6 +83,30 @@ def test_mountain_car_as_a_plug_in_gives_the_built_in_bits():
         unregister_plant("car_plugin")
 
 
+def test_a_continuous_command_gives_the_same_bits_in_every_kernel():
+    # TanhRBF (the tanh branch and the RBF features of both kernels): lanes, one episode at a time, recorded,
+    # and the plain-Python replay agree bit for bit; the command stays in its range.
+    register_plant(dataclasses.replace(CAR, name="car_continuous", actions=None, continuous=(-1.0, 1.0),
+                                       policy=plugins.TanhRBF(centres_per_dim=3, sigma=0.3)), replace=True)
+    try:
+        problem = make_problem("car_continuous")
+        assert problem.n_parameters == 1 + 9
+        params = np.random.default_rng(6).uniform(-3.0, 3.0, (2, 10))
+        episodes = np.arange(16).reshape(2, 8)
+        lanes = problem.rollout(params, episodes, 5)
+        totals, steps = problem.run_scalar(params, episodes, 5)
+        assert np.array_equal(lanes.totals, totals) and np.array_equal(lanes.steps, steps)
+        recorded = problem.rollout(params[:1], episodes[:1, :1], 5, record=True)
+        n = int(recorded.steps[0, 0])
+        assert recorded.totals[0, 0] == totals[0, 0] and n == steps[0, 0]
+        commands = recorded.commands[0, 0, :n]
+        assert np.all(np.abs(commands) <= 1.0) and len(set(commands.tolist())) > 10
+        ref_states, ref_commands, _ = problem.reference_episode(params[:1], 5, 0)
+        assert np.array_equal(ref_commands, commands) and np.array_equal(ref_states, recorded.states[0, 0, :n + 1])
+    finally:
+        unregister_plant("car_continuous")
+
+
 # -- kernels ---------------------------------------------------------------------------------------------
 def test_lanes_and_one_episode_kernel_give_the_same_bits(cartpole):
     params = np.random.default_rng(1).uniform(-20.0, 20.0, (3, cartpole.n_parameters))
