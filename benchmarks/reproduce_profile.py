@@ -22,19 +22,21 @@ A gradient run is profiled twice, ``current`` (:class:`~mcsps_ros.core.gradient.
 pool) and ``reference`` (:class:`~mcsps_ros.core.gradient.ReferencePolicyGradient`, fresh recording
 arrays: the route before), alternately with ``--repeat``, and the two histories are compared.
 
-Compare (``--compare BEFORE AFTER``): ``git archive`` extracts both commits into a work folder (``--workdir``,
-default a new temporary one, removed at the end; given, its trees and their numba caches are kept and reused). With ``--paths``, both
-trees are one commit (``--base``, default AFTER) with those paths as BEFORE and as AFTER have them, so
-that only that change is measured, on the code of today. Then
-``reproduce.py --quiet`` (``--only`` passed on) runs in each tree in turn, ``--rounds`` times after an
-untimed first run per tree that compiles the kernels, and the results files of each round are compared
-with BEFORE's, wall times aside. ``--json`` writes either mode's document (``benchmarks/run_info.py``).
+Compare (``--compare BEFORE AFTER``): ``git archive`` extracts both commits into a work folder
+(``--workdir``, default a new temporary one, removed at the end; given, its trees and their numba caches
+are kept and reused). With ``--paths``, both trees are one commit (``--base``, default AFTER) with those
+paths as BEFORE and as AFTER have them, so that only that change is measured, on the code of today.
+Small ``experiment`` runs first compile each tree's kernels (untimed); then ``reproduce.py --quiet``
+(``--only`` passed on) runs in each tree in turn, ``--rounds`` times (before, after; after, before; ...),
+and the results files of every run are compared with the first BEFORE run's, wall times aside.
+``--json`` writes either mode's document (``benchmarks/run_info.py``).
 """
 
 import argparse
 import contextlib
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -227,19 +229,26 @@ def results_of(out):
 
 
 def reproduce_in(tree, out, only):
-    """Run the tree's ``benchmarks/reproduce.py --quiet --json`` into ``out``; its JSON document and wall time."""
+    """Run the tree's ``benchmarks/reproduce.py --quiet --json`` into ``out``; its JSON document, its wall time
+    and the CPU time of it and its worker processes (s)."""
     env = dict(os.environ, PYTHONPATH=tree)
     doc = os.path.join(out, "reproduce.json")
     argv = [sys.executable, os.path.join(tree, "benchmarks", "reproduce.py"), "--quiet", "--json", doc,
             "--out", out] + (["--only", *only] if only else [])
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _children_cpu()
     done = subprocess.run(argv, cwd=tree, env=env, capture_output=True, text=True)
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, _children_cpu() - cpu
     if done.returncode != 0:
         raise SystemExit(f"reproduce_profile: reproduce.py in {tree} exited {done.returncode}: "
                          f"{done.stderr.strip().splitlines()[-1:]}")
     with open(doc, encoding="utf-8") as f:
-        return json.load(f), seconds
+        return json.load(f), seconds, cpu
+
+
+def _children_cpu():
+    # User and system time of every finished descendant: reproduce.py, and its pool's workers, which it joins.
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def compare(args):
@@ -258,27 +267,46 @@ def compare(args):
         trees = {"before": os.path.join(workdir, before), "after": os.path.join(workdir, after)}
         extract(before, trees["before"])
         extract(after, trees["after"])
-    rows = []
-    reference = None
-    for k in range(args.rounds + 1):  # round 0 compiles each tree's kernels (numba's cache): untimed
-        order = ("before", "after") if k % 2 == 0 else ("after", "before")
-        for side in order:
+    for side in ("before", "after"):
+        warm_up(trees[side], os.path.join(workdir, f"warm_up_{side}"))
+    rows, found = [], []
+    for k in range(1, args.rounds + 1):
+        for side in ("before", "after") if k % 2 else ("after", "before"):
             out = os.path.join(workdir, f"out_{side}_{k}")
-            doc, seconds = reproduce_in(trees[side], out, args.only)
-            found = results_of(out)
-            if side == "before" and reference is None:
-                reference = found
+            load = os.getloadavg()[0]
+            doc, seconds, cpu = reproduce_in(trees[side], out, args.only)
             walls = ", ".join(f"{r['run']} {r['wall_seconds']:.1f}" for r in doc["rows"])
-            print(f"round {k} {side:6s}: all runs {doc['all_runs_seconds']:.1f} s, process {seconds:.1f} s ({walls})",
-                  file=sys.stderr, flush=True)
-            if k == 0:
-                continue
+            print(f"round {k} {side:6s}: all runs {doc['all_runs_seconds']:.1f} s, process {seconds:.1f} s, CPU "
+                  f"{cpu:.1f} s, load {load:.1f} ({walls})", file=sys.stderr, flush=True)
+            found.append(results_of(out))
             rows.append({"round": k, "side": side, "code": labels[side],
                          "all_runs_seconds": doc["all_runs_seconds"], "process_seconds": round(seconds, 1),
-                         "runs": {r["run"]: r["wall_seconds"] for r in doc["rows"]},
-                         "same_results": None if reference is None else found == reference})
+                         "cpu_seconds": round(cpu, 1), "load_before": round(load, 1),
+                         "runs": {r["run"]: r["wall_seconds"] for r in doc["rows"]}})
+    reference = found[[r["side"] for r in rows].index("before")]
+    for row, results in zip(rows, found):
+        row["same_results"] = results == reference  # every trial record, wall times aside
     return run_info.document("reproduce_compare", rows, before=labels["before"], after=labels["after"],
                              only=args.only or None, rounds=args.rounds)
+
+
+# Small runs that compile (into a tree's numba cache, with the workers' vector setting) the kernels of every
+# kind reproduce.py's runs use, so that no timed run compiles: lanes and one episode at a time, recorded or not.
+WARM_UP = (["--benchmark", "pendulum", "--final-selection"], ["--benchmark", "pendulum", "--method", "gradient"],
+           ["--benchmark", "mountain_car"], ["--benchmark", "mountain_car", "--method", "gradient"],
+           ["--benchmark", "acrobot"])
+
+
+def warm_up(tree, out):
+    env = dict(os.environ, PYTHONPATH=tree)
+    for k, argv in enumerate(WARM_UP):
+        done = subprocess.run([sys.executable, "-m", "mcsps_ros.reproduction.experiment", *argv, "--trials", "4",
+                               "--iterations", "3", "--retest", "20", "--maths", "vector", "--workers", "2",
+                               "--quiet", "--out", os.path.join(out, str(k))], cwd=tree, env=env, capture_output=True,
+                              text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"reproduce_profile: the warm-up {' '.join(argv)} in {tree} exited {done.returncode}: "
+                             f"{done.stderr.strip().splitlines()[-1:]}")
 
 
 def main(argv=None):
@@ -301,6 +329,7 @@ def main(argv=None):
         p.error("--repeat and --rounds must be >= 1")
     if args.compare:
         own = args.workdir is None
+        args.workdir = None if own else os.path.abspath(args.workdir)
         if own:
             args.workdir = tempfile.mkdtemp(prefix="reproduce_compare_")
         try:
