@@ -300,10 +300,10 @@ WARM_UP = (["--benchmark", "pendulum", "--final-selection"], ["--benchmark", "pe
 def warm_up(tree, out):
     env = dict(os.environ, PYTHONPATH=tree)
     for k, argv in enumerate(WARM_UP):
-        done = subprocess.run([sys.executable, "-m", "mcsps_ros.reproduction.experiment", *argv, "--trials", "4",
-                               "--iterations", "3", "--retest", "20", "--maths", "vector", "--workers", "2",
-                               "--quiet", "--out", os.path.join(out, str(k))], cwd=tree, env=env, capture_output=True,
-                              text=True)
+        small = ["--trials", "4", "--iterations", "3", "--retest", "20", "--maths", "vector", "--workers", "2"]
+        done = subprocess.run([sys.executable, "-m", "mcsps_ros.reproduction.experiment", *argv, *small, "--quiet",
+                               "--overwrite", "--out", os.path.join(out, str(k))], cwd=tree, env=env,
+                              capture_output=True, text=True)
         if done.returncode != 0:
             raise SystemExit(f"reproduce_profile: the warm-up {' '.join(argv)} in {tree} exited {done.returncode}: "
                              f"{done.stderr.strip().splitlines()[-1:]}")
