@@ -376,3 +376,16 @@ def test_experiment_gym_trials_workers_and_resume(tmp_path, capsys):
     strip = ("seconds", "wall_seconds")
     assert [{k: v for k, v in t.items() if k not in strip} for t in resumed.trials] == [
         {k: v for k, v in t.items() if k not in strip} for t in res.trials]
+
+
+# -- the budgets docs/gym.md states ----------------------------------------------------------------------
+
+def test_cartpole_reaches_475_on_fresh_episodes_of_the_retest_stream(cartpole):
+    """16 particles, 8 iterations, M = 1 (272 training episodes), re-tests on 10 episodes; the final selection
+    (the tied personal bests raced on 10 re-test episodes a round) confirmed on 100 further fresh episodes.
+    Offline, seeds 0 to 23 all gave at least 494.9 with this budget (docs/gym.md)."""
+    search = MonteCarloSwarmPolicySearch(cartpole, seed=0, trajectories=1, retest_trajectories=10, size=16)
+    history = search.run(8)
+    assert history[-1].trajectories_used == 16 + 8 * 32
+    selection = search.final_selection(trajectories=10, confirm_trajectories=100)
+    assert selection.metric >= 475, selection
