@@ -379,17 +379,22 @@ def reproduce_compare_table(doc):
     runs = doc.get("only") or ["pendulum_gradient", "mountain_car_gradient"]
 
     def cells(values):
-        return [number(values["runs"].get(name)) for name in runs] + [number(values["all_runs_seconds"])]
+        return ([number(values["runs"].get(name)) for name in runs]
+                + [number(values["all_runs_seconds"]), number(values.get("cpu_seconds"))])
 
-    rows = [[r["round"], r["side"]] + cells(r) + [{True: "yes", False: "no"}.get(r["same_results"], "-")]
-            for r in doc["rows"]]
+    rows = [[r["round"], r["side"], number(r.get("load_before"))] + cells(r)
+            + [{True: "yes", False: "no"}.get(r["same_results"], "-")] for r in doc["rows"]]
     for side in ("before", "after"):
         mine = [r for r in doc["rows"] if r["side"] == side]
         if mine:
-            mean = {"runs": {name: sum(r["runs"].get(name, 0.0) for r in mine) / len(mine) for name in runs},
-                    "all_runs_seconds": sum(r["all_runs_seconds"] for r in mine) / len(mine)}
-            rows.append(["mean", side] + cells(mean) + [""])
-    header = ["round", "code"] + [f"`{name}`, s" for name in runs] + ["all runs, s", "same results as before"]
+            def mean(values):
+                return None if None in values else sum(values) / len(values)
+            rows.append(["mean", side, ""] + cells({
+                "runs": {name: mean([r["runs"].get(name) for r in mine]) for name in runs},
+                "all_runs_seconds": mean([r["all_runs_seconds"] for r in mine]),
+                "cpu_seconds": mean([r.get("cpu_seconds") for r in mine])}) + [""])
+    header = (["round", "code", "load before"] + [f"`{name}`, s" for name in runs]
+              + ["all runs, s", "CPU (all processes), s", "same results as before"])
     return f"Before: {doc.get('before', '-')}; after: {doc.get('after', '-')}.\n\n" + table(header, rows)
 
 
