@@ -224,7 +224,8 @@ class GymProblem(Problem):
         return x
 
     def actions(self, weights, obs):
-        """The actions of sub-environment i's policy ``weights[i]`` (n, outputs, F) in ``obs[i]``, as the env takes them.
+        """The action of each sub-environment i: policy ``weights[i]`` (n, outputs, F) in ``obs[i]``, as the env
+        takes it.
 
         ``z = W[:, :-1] phi + W[:, -1]``: the last weight of each row multiplies the constant feature 1.
         """
