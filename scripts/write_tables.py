@@ -364,14 +364,18 @@ PHASES = (("training", "training"), ("training_recorded", "of it recorded"), ("r
 
 
 def reproduce_phases_table(doc):
-    """CPU seconds by phase of each run's first lockstep group; a gradient run on its current and reference route."""
+    """CPU seconds by phase of each run's first lockstep group, one row per run and route: each repeat's
+    total, the phases' means over the repeats; a gradient run on its current and its reference route."""
     both = {r["run"] for r in doc["rows"] if r["variant"] == "reference"}
-    rows = []
+    groups = {}
     for r in doc["rows"]:
-        route = ("current" if r["variant"] == "current" else "reference (before)") if r["run"] in both else ""
-        rows.append([f"`{r['run']}`", route, len(r["trials"]), number(r["cpu_seconds"])]
-                    + [number(r["phases"].get(name)) for name, _ in PHASES])
-    return table(["run", "route", "trials", "CPU, s"] + [title + ", s" for _, title in PHASES], rows)
+        groups.setdefault((r["run"], r["variant"]), []).append(r)
+    rows = []
+    for (run, variant), repeats in groups.items():
+        route = ("current" if variant == "current" else "reference (before)") if run in both else ""
+        rows.append([f"`{run}`", route, len(repeats[0]["trials"]), ", ".join(number(r["cpu_seconds"]) for r in repeats)]
+                    + [number(sum(r["phases"].get(name, 0.0) for r in repeats) / len(repeats)) for name, _ in PHASES])
+    return table(["run", "route", "trials", "CPU, s (each repeat)"] + [title + ", s" for _, title in PHASES], rows)
 
 
 def reproduce_compare_table(doc):
