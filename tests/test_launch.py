@@ -53,7 +53,8 @@ def documented_commands(launch_file):
 def built_commands(launch_file, params_dir=None, **arguments):
     description = standin.load(LAUNCH / launch_file)
     context = standin.Context(description, arguments, SHARES)
-    return [standin.command(node, context, params_dir) for node in standin.nodes(description)], description
+    return [standin.command(node, context, params_dir) for node in standin.nodes(description, context)], \
+        description
 
 
 @pytest.mark.parametrize("launch_file", FILES)

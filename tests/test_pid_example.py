@@ -9,6 +9,7 @@ that tuning is worth it: gains found by scipy cost at least 30 % less than the c
 import ast
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -329,3 +330,117 @@ def test_a_gain_outside_its_range_on_the_command_line_stops_the_controller_with_
     assert done.returncode == 2, done
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("pid_controller: ") and "kp" in lines[0], done.stderr
+
+
+# --- the launch file -------------------------------------------------------------------------------------------
+
+sys.path.insert(0, str(Path(__file__).parent / "launch_standin"))
+import standin  # noqa: E402  (launch and launch_ros as Jazzy has them where the file uses them: tests/launch_standin)
+
+LAUNCH_FILE = EXAMPLE / "launch" / "pid_tuning.launch.py"
+SHARES = {"pid_tuning": str(EXAMPLE), "mcsps_ros": str(Path(__file__).resolve().parents[1])}
+
+
+def launch(params_dir=None, **arguments):
+    """The commands the launch file starts with ``arguments`` (as ``name:=value``), and the launch's context."""
+    description = standin.load(LAUNCH_FILE)
+    context = standin.Context(description, arguments, SHARES)
+    return [standin.command(node, context, params_dir) for node in standin.nodes(description, context)], context
+
+
+def test_the_launch_file_starts_the_pair_and_with_tune_the_optimizer_whose_end_ends_the_launch():
+    from launch.actions import EmitEvent
+    from launch.events import Shutdown
+
+    commands, context = launch()
+    assert commands == [["motor_simulator", "--ros-args", "-r", "__ns:=/"],
+                        ["pid_controller", "--ros-args", "-r", "__ns:=/"]]
+    assert context.event_handlers == []   # without the optimizer nothing ends the launch but Ctrl-C
+    commands, context = launch(tune="true", namespace="/bench")
+    assert commands == [["motor_simulator", "--ros-args", "-r", "__ns:=/bench"],
+                        ["pid_controller", "--ros-args", "-r", "__ns:=/bench"],
+                        ["optimizer", "--ros-args", "-r", "__ns:=/mcsps", "--params-file",
+                         str(EXAMPLE / "config" / "task.yaml")]]
+    [handler] = context.event_handlers    # the optimizer's exit ends the launch
+    assert [s.text for s in handler.target_action.executable] == ["optimizer"]
+    [emit] = handler.on_exit
+    assert isinstance(emit, EmitEvent) and isinstance(emit.event, Shutdown)
+    # The argument's choices are checked before its condition is (IfCondition alone would take 'True', '1').
+    for tune in ("yes", "True", "1"):
+        with pytest.raises(RuntimeError, match=f'Argument "tune" provided value "{tune}" is not valid'):
+            launch(tune=tune)
+    # The task file's block is the launched optimizer's full name.
+    assert list(yaml.safe_load((EXAMPLE / "config" / "task.yaml").read_text())) == ["/mcsps/optimizer"]
+
+
+def test_launch_conditions_are_evaluated_as_jazzy_evaluates_them():
+    from launch.conditions import IfCondition, InvalidConditionExpressionError, UnlessCondition
+    from launch.substitutions import LaunchConfiguration
+
+    class Context:
+        launch_configurations = {}
+
+    context = Context()
+    for text, holds in (("true", True), (" TRUE ", True), ("1", True), ("false", False), ("False", False),
+                        ("0", False)):
+        context.launch_configurations = {"tune": text}
+        assert IfCondition(LaunchConfiguration("tune")).evaluate(context) is holds
+        assert UnlessCondition(LaunchConfiguration("tune")).evaluate(context) is (not holds)
+    for text in ("yes", "", "2"):
+        context.launch_configurations = {"tune": text}
+        with pytest.raises(InvalidConditionExpressionError,
+                           match=re.escape(f"expected one of [true, 1, false, 0] but got '{text}'")):
+            IfCondition(LaunchConfiguration("tune")).evaluate(context)
+    with pytest.raises(TypeError, match="Failed to normalize given item"):
+        IfCondition(["a", ["b"]])
+
+
+def console_scripts():
+    """setup.py's console scripts, ``name -> module``, as ``ros2 run pid_tuning NAME`` finds them."""
+    entries = [node.value for node in ast.walk(ast.parse((EXAMPLE / "setup.py").read_text()))
+               if isinstance(node, ast.Constant) and isinstance(node.value, str) and " = pid_tuning." in node.value]
+    return {name.strip(): target.split(":")[0].strip() for name, target in (e.split("=") for e in entries)}
+
+
+@pytest.mark.ros
+def test_the_launched_tuning_runs_to_its_end_and_sets_the_gains(tmp_path):
+    """The launch file's three commands started as launch_ros starts them (the executables as ``ros2 run``
+    finds them), in a namespace of the test's, with the shipped task file's names moved into it and a short
+    run: the optimizer ends with status 0, prints the tuned gains as a params-file block for the launched
+    controller and sets them there; the launch's shutdown (SIGINT) then stops the pair with status 0."""
+    namespace = unique_namespace()
+    task = yaml.safe_load((EXAMPLE / "config" / "task.yaml").read_text())
+    settings = task["/mcsps/optimizer"]["ros__parameters"]
+    external = settings["external"]
+    for key in ("target_node", "reset_service", "seed_parameter", "return_topic", "done_topic"):
+        assert external[key].startswith("/"), (key, external[key])   # absolute names, in the root namespace
+        external[key] = namespace + external[key]
+    settings.update(iterations=2, retest_trajectories=2)
+    task_path = tmp_path / "task.yaml"
+    task_path.write_text(yaml.safe_dump(task))
+    commands, _ = launch(params_dir=str(tmp_path), tune="true", namespace=namespace, task_file=str(task_path))
+    modules = {**{name: f"pid_tuning.{module.split('.')[-1]}" for name, module in console_scripts().items()},
+               "optimizer": "mcsps_ros.nodes.optimizer"}
+    env = os.environ.copy()
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(EXAMPLE), env.get("PYTHONPATH")]))
+    procs = {}
+    for argv in commands:
+        with open(tmp_path / f"{argv[0]}.out", "w") as out, open(tmp_path / f"{argv[0]}.err", "w") as err:
+            procs[argv[0]] = proc = subprocess.Popen([sys.executable, "-m", modules[argv[0]], *argv[1:]], env=env,
+                                                     stdout=out, stderr=err, start_new_session=True,
+                                                     preexec_fn=die_with_parent())
+        proc.log_dir, proc.log_stem, proc.node_name = str(tmp_path), argv[0], argv[0]
+    optimizer = procs.pop("optimizer")
+    try:
+        status = optimizer.wait(timeout=600.0)   # bounds a hang only
+    finally:
+        codes = stop(optimizer, *procs.values(), sig=signal.SIGINT)   # the launch's shutdown: SIGINT to each
+    out, err = output(optimizer)
+    assert status == 0, err
+    values = yaml.safe_load(out)[f"{namespace}/pid_controller"]["ros__parameters"]
+    assert sorted(values) == ["kd", "ki", "kp"] and f"set the best values on {namespace}/pid_controller" in err
+    lower, upper = external["lower"], external["upper"]
+    assert all(lo <= values[g] <= hi for g, lo, hi in zip(("kp", "ki", "kd"), lower, upper))
+    assert codes[1:] == [0, 0], {name: output(p) for name, p in procs.items()}
+    for proc in procs.values():
+        assert "Traceback" not in output(proc)[1]

@@ -43,8 +43,9 @@ def show_args(description):
 class Context:
     """A launch of ``description`` with the command-line ``arguments`` (``name:=value``, as str) and the package
     share folders ``shares``: the arguments become launch configurations, then the entities are visited in
-    order as launch visits them (each DeclareLaunchArgument sets its default if no value was given and checks
-    its choices; each Node sees the configurations set before it). As in the real launch an undeclared
+    order as launch visits them (an action whose condition does not hold is skipped; each DeclareLaunchArgument
+    sets its default if no value was given and checks its choices; each Node sees the configurations set before
+    it; each RegisterEventHandler adds its handler to ``event_handlers``). As in the real launch an undeclared
     argument is accepted (and unused); a declared one without a default must be given."""
 
     def __init__(self, description, arguments, shares):
@@ -60,12 +61,20 @@ class Context:
             a = missing[0]
             raise RuntimeError("Included launch description missing required argument '{}' (description: '{}'), "
                                "given: [{}]".format(a.name, a.description, ", ".join(self.launch_configurations)))
+        from launch.actions import RegisterEventHandler
+
         self._seen_by = {}
+        self.event_handlers = []               # the handlers registered (their actions' conditions held)
         for entity in description.entities:
+            # As Action.visit: an action with a condition runs only if it holds, evaluated when reached.
+            if getattr(entity, "condition", None) is not None and not entity.condition.evaluate(self):
+                continue
             if isinstance(entity, DeclareLaunchArgument):
                 entity.execute(self)
             elif isinstance(entity, Node):
                 self._seen_by[id(entity)] = dict(self.launch_configurations)
+            elif isinstance(entity, RegisterEventHandler):
+                self.event_handlers.append(entity.event_handler)
 
     def resolve(self, subs, node=None):
         """The text of a normalised list of substitutions (as launch's perform_substitutions), with the
@@ -86,10 +95,11 @@ class Context:
         return self.launch_configurations
 
 
-def nodes(description):
+def nodes(description, context=None):
+    """The description's nodes; with ``context``, those the launch started (their conditions held)."""
     from launch_ros.actions import Node
 
-    return [e for e in description.entities if isinstance(e, Node)]
+    return [e for e in description.entities if isinstance(e, Node) and (context is None or id(e) in context._seen_by)]
 
 
 def _yaml_value(name, text):

@@ -6,10 +6,24 @@ class LaunchDescriptionEntity:
     """What a launch description may hold (actions, event handlers' entities)."""
 
 
+class Condition:
+    """As launch.Condition: ``evaluate(context)`` calls the predicate; without one it is False."""
+
+    def __init__(self, *, predicate=None):
+        self._predicate = predicate
+
+    def evaluate(self, context):
+        return self._predicate(context) if self._predicate is not None else False
+
+
 class Action(LaunchDescriptionEntity):
-    def __init__(self, **kwargs):
-        if kwargs:  # the real Action takes only ``condition``, which the launch files do not use
+    """As launch.Action: keyword-only ``condition`` (a Condition or None), evaluated when the launch visits the
+    action, which runs only if it holds (``standin.Context``)."""
+
+    def __init__(self, *, condition=None, **kwargs):
+        if kwargs:  # the real Action takes only ``condition``
             raise TypeError(f"unexpected keyword arguments {sorted(kwargs)}")
+        self.condition = condition
 
 
 class Substitution:

@@ -43,11 +43,11 @@ class Node(Action):
     ../standin.py as the real action builds it when executed)."""
 
     def __init__(self, *, executable, package=None, name=None, namespace=None, exec_name=None, parameters=None,
-                 remappings=None, ros_arguments=None, arguments=None, **kwargs):
+                 remappings=None, ros_arguments=None, arguments=None, condition=None, **kwargs):
         unknown = set(kwargs) - PROCESS_KEYWORDS
         if unknown:
             raise TypeError(f"unexpected keyword arguments {sorted(unknown)}")
-        super().__init__()
+        super().__init__(condition=condition)   # as ExecuteProcess passes it on to Action
         self.executable = normalize_to_list_of_substitutions(executable)
         self.package = None if package is None else normalize_to_list_of_substitutions(package)
         self.name = None if name is None else normalize_to_list_of_substitutions(name)
