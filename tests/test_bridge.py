@@ -32,7 +32,7 @@ from mcsps_ros import topics
 from mcsps_ros.nodes.bridge import FORWARDED, INSTALL_HINT
 from mcsps_ros.nodes.common import CLOCK_QOS, PROGRESS_QOS, STREAM_QOS, UPDATE_QOS
 from mcsps_ros.recording.bag import CHANNELS, DEFINITIONS
-from ros_helpers import Probe, output, start_node, stop, unique_namespace
+from ros_helpers import Probe, die_with_parent, output, start_node, stop, unique_namespace
 
 pytestmark = pytest.mark.ros  # starts ROS node processes or servers
 
@@ -332,12 +332,57 @@ def check_loop_through_the_bridge(ros, tmp_path, ns, bridge, port):
     assert "Traceback" not in err, err
 
 
+# A ros-evaluator training of the pendulum pair that outlasts discovery: M = 5 episodes per estimate keep it
+# going for seconds once it has found the pair.
+ROS_TRAINING = ("-p", "evaluator:=ros", "-p", "swarm.size:=4", "-p", "trajectories:=5", "-p", "retest_trajectories:=5")
+
+
 def test_training_progress_reaches_the_client_and_stays_latched(ros, tmp_path):
     with pair_and_bridge(tmp_path, "pendulum") as (ns, bridge, port):
-        check_training_through_the_bridge(ros, tmp_path, ns, bridge, port)
+        best = check_training_through_the_bridge(ros, tmp_path, ns, bridge, port, ROS_TRAINING, swarm_size=4)
+    assert best.layout.dim[0].label == topics.POLICY_PARAMETER and len(best.data) == 30
 
 
-def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
+def test_an_external_tuning_reaches_the_client_with_the_tuned_names(ros, tmp_path):
+    """The optimizer tuning examples/pid_tuning's gains (``evaluator:=external``): the same topics reach a
+    Foxglove client through the bridge as for a training of the package's own policies, and the best holds
+    the three gains under their names."""
+    ns, logs = unique_namespace(), str(tmp_path)
+    example = ROOT / "examples" / "pid_tuning"
+    env = os.environ.copy()
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(example), env.get("PYTHONPATH")]))
+    pair = []
+    for module in ("simulator_node", "controller_node"):
+        with open(os.path.join(logs, f"{module}.out"), "w") as out, open(os.path.join(logs, f"{module}.err"), "w") as err:
+            proc = subprocess.Popen([sys.executable, "-m", f"pid_tuning.{module}", "--ros-args", "-r", f"__ns:={ns}"],
+                                    env=env, stdout=out, stderr=err, start_new_session=True,
+                                    preexec_fn=die_with_parent())
+        proc.log_dir, proc.log_stem, proc.node_name = logs, module, module
+        pair.append(proc)
+    task = Path(tmp_path, "task.yaml")   # the example's task with names relative to the optimizer's namespace
+    task.write_text("/**/optimizer:\n  ros__parameters:\n    evaluator: external\n    external:\n"
+                    "      target_node: pid_controller\n      parameters: [kp, ki, kd]\n"
+                    "      lower: [0.0, 0.0, 0.0]\n      upper: [2.5, 20.0, 0.01]\n      reset_service: reset\n"
+                    "      seed_parameter: 'motor_simulator:seed'\n      return_topic: episode_return\n"
+                    "      done_topic: done\n    swarm:\n      size: 9\n    display_controller: ''\n")
+    bridge = None
+    try:
+        bridge, port = start_bridge(ns, logs)
+        best = check_training_through_the_bridge(ros, tmp_path, ns, bridge, port, ("--params-file", str(task)),
+                                                 swarm_size=9)
+    finally:
+        stop(*([bridge] if bridge is not None else []))
+        codes = stop(*pair)
+    assert codes == [0, 0], [output(p) for p in pair]
+    assert best.layout.dim[0].label == "kp,ki,kd" and len(best.data) == 3
+    assert all(lo <= v <= hi for v, lo, hi in zip(best.data, (0.0, 0.0, 0.0), (2.5, 20.0, 0.01))), best.data
+
+
+def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port, optimizer_args, swarm_size):
+    """Start an optimizer in ``ns`` with ``optimizer_args`` (a run that outlasts discovery), stop it after
+    iteration 3 and check that its progress, swarm fitnesses (``swarm_size`` each) and best reached a client of
+    the bridge as they reached a probe, and reach a client that connects after the run (latched). Returns
+    the last best policy message; stops the bridge (status 0, no traceback)."""
     probe = Probe(ros, ns, {topics.PROGRESS: Float64MultiArray, topics.BEST_POLICY: Float64MultiArray},
                   qos=PROGRESS_QOS)
     fitness_probe = Probe(ros, ns, {topics.SWARM_FITNESS: Float64MultiArray}, qos=UPDATE_QOS)
@@ -355,13 +400,11 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
 
         assert probe.wait(all_subscribed, 30.0), bridge_err.read_text()
         # Latched data goes with its publisher's process, and a batch run of this size can end before the
-        # bridge has matched the optimizer. Through the ros evaluator the run waits for the pair (discovery),
-        # and M = 5 episodes per estimate keep it going for seconds after that.
+        # bridge has matched the optimizer: the runs here wait for their simulators (discovery) and run on.
         # The run outlasts discovery on a loaded machine too: it is stopped once iteration 3 has reached both the
         # probe and, through the bridge, the client (a loaded bridge can match the optimizer later than the probe;
         # a loaded run once ended with the client holding iteration 3 only).
-        opt = start_node("optimizer", ns, "-p", "evaluator:=ros", "-p", "iterations:=100000", "-p", "swarm.size:=4",
-                         "-p", "trajectories:=5", "-p", "retest_trajectories:=5", "-p", "bag_path:=none",
+        opt = start_node("optimizer", ns, *optimizer_args, "-p", "iterations:=100000", "-p", "bag_path:=none",
                          log_dir=str(tmp_path))
         progress = probe.messages[topics.PROGRESS]
 
@@ -395,7 +438,7 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
             return common >= 1 and through[-common:] == fitness[-common:]
 
         assert fitness_probe.wait(fitness_agrees, 30.0), (bridged(topics.SWARM_FITNESS), fitness)
-        assert all(len(m.data) == 4 for m in bridged(topics.SWARM_FITNESS))
+        assert all(len(m.data) == swarm_size for m in bridged(topics.SWARM_FITNESS))
 
         # A client that connects after the run still gets the last progress and best policy: the optimizer
         # has gone, the bridge replays what it kept.
@@ -415,6 +458,7 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port):
     err = Path(tmp_path, "bridge.err").read_text()
     assert codes == [0], err
     assert "Traceback" not in err, err
+    return bridged(topics.BEST_POLICY)[-1]
 
 
 def test_bridge_without_foxglove_sdk_says_how_to_install_it(tmp_path):
