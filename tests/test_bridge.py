@@ -364,7 +364,8 @@ def test_an_external_tuning_reaches_the_client_with_the_tuned_names(ros, tmp_pat
                     "      target_node: pid_controller\n      parameters: [kp, ki, kd]\n"
                     "      lower: [0.0, 0.0, 0.0]\n      upper: [2.5, 20.0, 0.01]\n      reset_service: reset\n"
                     "      seed_parameter: 'motor_simulator:seed'\n      return_topic: episode_return\n"
-                    "      done_topic: done\n    swarm:\n      size: 9\n    display_controller: ''\n")
+                    "      done_topic: done\n    swarm:\n      size: 9\n    trajectories: 1\n"
+                    "    retest_trajectories: 2\n    display_controller: ''\n")   # the protocol's 500 re-tests: minutes
     bridge = None
     try:
         bridge, port = start_bridge(ns, logs)
