@@ -76,8 +76,10 @@ def test_a_users_cpu_setting_stands(monkeypatch):
 
 
 def test_vector_experiment_workers_give_the_in_process_results(tmp_path):
-    # Pool workers of a vector run get the wide setting (where it applies); this process does not.
-    argv = ["--benchmark", "mountain_car", "--trials", "2", "--iterations", "2", "--trajectories", "3", "--retest",
+    # Pool workers of a vector run get the wide setting (where it applies); this process does not. The
+    # pendulum: its wide kernels are among those tests/warm_kernels.py compiles before the workers start (the
+    # car's would be compiled here, by both pool workers at once: a minute of both cores).
+    argv = ["--benchmark", "pendulum", "--trials", "2", "--iterations", "2", "--trajectories", "3", "--retest",
             "40", "--maths", "vector", "--seed", "12", "--quiet"]
     assert experiment.main(argv + ["--workers", "2", "--lockstep", "1", "--out", str(tmp_path / "pool")]) == 0
     assert experiment.main(argv + ["--workers", "1", "--out", str(tmp_path / "here")]) == 0
