@@ -283,7 +283,8 @@ MALFORMED = {
     "json_keys not JSON": (good_messages(), with_metadata(json_keys="[dt"), "metadata 'json_keys' is not JSON"),
     "json_keys not a list": (good_messages(), with_metadata(json_keys='{"dt": 1}'), "'json_keys' must be a list"),
     "dt negative": (good_messages(), with_metadata(dt="-0.1"), "metadata 'dt' must be a positive number"),
-    "benchmark unknown": (good_messages(), with_metadata(benchmark="cartpole"), "metadata 'benchmark' must be one of"),
+    "benchmark unknown": (good_messages(), with_metadata(benchmark="cartpole", state_names=None, state_units=None),
+                          "metadata 'benchmark' must be one of"),   # a plug-in's file carries its state names
     "namespace missing": (good_messages(), with_metadata(namespace=None), "metadata 'namespace' must be a string"),
     "state_names not strings": (good_messages(), with_metadata(state_names="[1, 2]"),
                                 "metadata 'state_names' must be a list of strings"),

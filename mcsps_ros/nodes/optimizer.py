@@ -399,8 +399,8 @@ class OptimizerNode(Node):
     def bag_path(self):
         """Where the final best policy's MCAP goes (``None``: not recorded)."""
         path = self.p["bag_path"]
-        if path.lower() == "none" or self.p["benchmark"] not in topics.JOINTS:
-            return None  # recordings of plug-in plants are not supported yet (docs/own_plant.md)
+        if path.lower() == "none":
+            return None
         return path or os.path.join("bags", f"{self.p['benchmark']}_best_{self.p['seed']}.mcap")
 
     def write_bag(self):

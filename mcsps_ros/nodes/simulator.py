@@ -188,7 +188,8 @@ class SimulatorNode(Node):
             return None
         self.get_logger().info(f"recording every step to {path}")
         # Writes run in callbacks, which a signal never cuts (.signals): close() after the spin loop is enough.
-        return McapRecorder(path, self.benchmark, namespace=self.get_namespace(),
+        # The plant itself (a plug-in's too): its name, dt, state names and units go into the file's metadata.
+        return McapRecorder(path, self.plant, namespace=self.get_namespace(),
                             metadata={"recorded_by": self.get_fully_qualified_name()}, dt=self.plant.dt)
 
     def close(self):

@@ -17,8 +17,17 @@ Topics under the namespace (default ``/mcsps``), see :mod:`mcsps_ros.topics`:
 ``state`` (JointState), ``command``, ``applied``, ``reward`` (Float64),
 ``episode`` (String, JSON), ``best_policy`` (Float64MultiArray, latched), and
 the global ``/clock``. The ``mcsps`` metadata record holds the benchmark,
-namespace, time step, package version and the caller's metadata (seed, key,
-configuration); JSON-encoded values are listed under ``json_keys``.
+namespace, time step, the state's names and units, package version and the
+caller's metadata (seed, key, configuration); JSON-encoded values are listed
+under ``json_keys``.
+
+Plants: the built-in benchmarks' JointState has one joint per
+position/velocity pair (:data:`mcsps_ros.topics.JOINTS`); a plug-in plant's
+(:mod:`mcsps_ros.core.plugins`) has one joint per state component, named as
+the plug-in names it, its position the component, no velocities. The reader
+takes that layout from the file's metadata alone (``state_names``) and never
+looks a plug-in up, so a plug-in's recording reads, replays and renders where
+the plug-in is not installed, and a file never makes the reader import code.
 
 Stopping: a file is written under a temporary name of its own beside it,
 ``.<name>.<random>.part`` (:class:`mcsps_ros.files.AtomicFile`: two recorders
@@ -35,6 +44,7 @@ as before (a bare ``KeyboardInterrupt`` could land inside a write).
 """
 
 import json
+import re
 import signal
 import threading
 from dataclasses import dataclass, field
@@ -45,9 +55,8 @@ import numpy as np
 from .. import __version__
 from ..core.plants import PLANTS
 from ..files import AtomicFile, leftovers
-from ..topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, COMMAND_JOINT, DEFAULT_NAMESPACE, EPISODE, JOINTS,
-                     POLICY_PARAMETER, REWARD, STATE,
-                     joints_to_state, state_tag, state_to_joints)
+from ..topics import (APPLIED, BEST_POLICY, CLOCK, COMMAND, DEFAULT_NAMESPACE, EPISODE, JOINTS, POLICY_PARAMETER,
+                     REWARD, STATE, command_joint, joints_to_state, state_tag, state_to_joints)
 
 FORMAT = "mcsps_ros/recording/2"   # 2: commands are tagged JointStates (effort[0]), states carry their tags
 FORMATS_READ = ("mcsps_ros/recording/1", FORMAT)
@@ -153,6 +162,56 @@ def _plain(value):
     raise TypeError(f"metadata value {value!r} is not JSON-serialisable")
 
 
+# A plug-in's name as mcsps_ros.core.plugins accepts it (lower-case letters, digits, _): what the reader takes as
+# a plug-in's benchmark name in a file's metadata, so the name in a message or a figure title is one plain word.
+_PLUGIN_NAME = re.compile(r"[a-z][a-z0-9_]{0,99}\Z")
+
+
+def recorded_plant(benchmark):
+    """The plant a recorder records: ``benchmark`` itself if it is a plant object (anything with the
+    interface of the built-in plant classes: ``name``, ``dt`` in s, ``state_names``, ``state_units``, such
+    as ``problem.plant`` or a plug-in's :class:`~mcsps_ros.core.plugins.PluginPlant`), else the built-in
+    plant of that name or the plug-in of that name (registered, or installed: its entry point is loaded).
+    ``ValueError`` naming the fault for an unknown name or a plant object without those attributes."""
+    if isinstance(benchmark, str):
+        if benchmark in PLANTS:
+            return PLANTS[benchmark]
+        from ..core import plugins  # looked up only for a name that is not built in
+
+        spec = plugins.find_plant(benchmark)  # PluginError (a ValueError) for a plug-in that fails to load
+        if spec is None:
+            raise ValueError(plugins.unknown_benchmark(benchmark))
+        return plugins.PluginPlant(spec)
+    plant = benchmark
+    try:
+        name, dt = plant.name, float(plant.dt)
+        names, units = [str(v) for v in plant.state_names], [str(v) for v in plant.state_units]
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise ValueError(f"a recorder needs a benchmark name or a plant with name, dt, state_names and "
+                         f"state_units; {type(plant).__name__} does not do ({exc})") from None
+    if not isinstance(name, str) or not (name in JOINTS or _PLUGIN_NAME.match(name)):
+        raise ValueError(f"plant name {name!r} is neither a built-in benchmark's nor a plug-in's "
+                         f"(lower-case letters, digits and _)")
+    if not names or len(units) != len(names):
+        raise ValueError(f"plant {name!r}: {len(names)} state names and {len(units)} units; one unit per name, "
+                         f"at least one")
+    if name in JOINTS and len(names) != 2 * len(JOINTS[name]):
+        raise ValueError(f"plant {name!r} has {len(names)} state components; the {name} recording layout holds "
+                         f"{2 * len(JOINTS[name])}")
+    if not 0 < dt < float("inf"):
+        raise ValueError(f"plant {name!r}: dt must be a positive number of seconds, got {plant.dt!r}")
+    return plant
+
+
+def state_layout(metadata):
+    """``(positions, velocities)`` per recorded JointState for a recording's (decoded) ``metadata``: a
+    built-in benchmark's joints each carry one of each; a plug-in's state is one position per state name."""
+    benchmark = metadata["benchmark"]
+    if benchmark in JOINTS:
+        return len(JOINTS[benchmark]), len(JOINTS[benchmark])
+    return len(metadata["state_names"]), 0
+
+
 def dt_ns(dt):
     """A time step in seconds as whole nanoseconds (step times are then exact integers)."""
     return int(round(float(dt) * 1e9))
@@ -162,7 +221,10 @@ class McapRecorder:
     """Writes one recording; use as a context manager.
 
     ``path``: the ``.mcap`` file (parent folders are created); ``benchmark``:
-    one of :data:`mcsps_ros.topics.JOINTS` (sets the JointState layout);
+    a built-in benchmark's or a plug-in's name, or a plant object (see
+    :func:`recorded_plant`: ``problem.plant`` records a plug-in without a
+    registry lookup); it sets the JointState layout and the metadata's
+    ``dt``, ``state_names`` and ``state_units``;
     ``metadata``: extra entries for the ``mcsps`` record (strings as they are,
     anything else JSON-encoded). ``compression``: ``"zstd"``, ``"lz4"`` or
     ``"none"`` for the chunks. ``stop``: a callable asked before every
@@ -175,8 +237,7 @@ class McapRecorder:
         from mcap.writer import CompressionType, Writer
         from mcap_ros2._dynamic import serialize_dynamic
 
-        if benchmark not in JOINTS:
-            raise ValueError(f"unknown benchmark {benchmark!r}; choose one of {sorted(JOINTS)}")
+        plant = recorded_plant(benchmark)
         try:
             compression = CompressionType[compression.upper()]
         except KeyError:
@@ -185,10 +246,13 @@ class McapRecorder:
         if clash:
             raise ValueError(f"metadata keys {clash} are reserved for the recorder")
         self.path = Path(path)
-        self.benchmark = benchmark
+        self.plant = plant
+        self.benchmark = plant.name
         self.namespace = normalise_namespace(namespace)
-        self.joint_names = list(JOINTS[benchmark])
-        self.command_joint = COMMAND_JOINT[benchmark]
+        # A built-in's joints hold position/velocity pairs; a plug-in's one state component each (positions only).
+        self.joint_names = list(JOINTS[plant.name]) if plant.name in JOINTS else [str(v) for v in plant.state_names]
+        self.state_size = len(plant.state_names)
+        self.command_joint = command_joint(plant.name)
         self.closed = False
         self.stopped_by_signal = False
         self.counts = {name: 0 for name in CHANNELS}  # messages written per relative topic
@@ -219,10 +283,11 @@ class McapRecorder:
             raise
 
     def _metadata_record(self, extra, dt):
-        plant = PLANTS[self.benchmark]
+        plant = self.plant
         values = {"format": FORMAT, "benchmark": self.benchmark, "namespace": self.namespace,
                   "package_version": __version__, "dt": plant.dt if dt is None else float(dt),
-                  "state_names": list(plant.state_names), "state_units": list(plant.state_units), **extra}
+                  "state_names": [str(v) for v in plant.state_names],
+                  "state_units": [str(v) for v in plant.state_units], **extra}
         record = {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=_plain)
                   for k, v in values.items()}
         record["json_keys"] = json.dumps(sorted(k for k, v in values.items() if not isinstance(v, str)))
@@ -268,6 +333,9 @@ class McapRecorder:
         stamp = _stamp(t_ns)
         items = []
         if state is not None:
+            if len(state) != self.state_size:
+                raise ValueError(f"{self.path}: a {self.benchmark} state has {self.state_size} components, got "
+                                 f"{len(state)}")
             positions, velocities = state_to_joints(self.benchmark, state)
             items += [(CLOCK, t_ns, {"clock": stamp}),
                       (STATE, t_ns, {"header": {"stamp": stamp, "frame_id": tag}, "name": self.joint_names,
@@ -429,7 +497,8 @@ def record_best_policy(problem, params, path, key, episodes=3, metadata=None, na
         raise RecordingInterrupted(path)  # before the temporary file exists
     recorded = result.states.shape[1]
     info = {"key": int(key), "episodes": recorded, **(metadata or {})}
-    rec = McapRecorder(path, problem.name, namespace=namespace, metadata=info, dt=problem.plant.dt, stop=stop)
+    # The problem's own plant: a plug-in's is recorded as it is, without a registry lookup.
+    rec = McapRecorder(path, problem.plant, namespace=namespace, metadata=info, dt=problem.plant.dt, stop=stop)
     m = 0
     try:
         rec.write_policy(0, params)
@@ -542,19 +611,28 @@ def _decode_metadata(path, record):
             except json.JSONDecodeError as exc:
                 raise RecordingError(f"{path}: metadata {k!r} is not JSON ({exc})") from None
         metadata[k] = v
+    for k in ("state_names", "state_units"):
+        v = metadata.get(k, [])
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise RecordingError(f"{path}: metadata {k!r} must be a list of strings, got {v!r}")
     benchmark = metadata.get("benchmark")
     if benchmark not in JOINTS:
-        raise RecordingError(f"{path}: metadata 'benchmark' must be one of {', '.join(sorted(JOINTS))}, got "
-                             f"{benchmark!r}")
+        # A plug-in's recording: its layout is the metadata's, one position per state name (the plug-in itself
+        # is never looked up, so a file cannot make the reader import an entry point).
+        names = metadata.get("state_names") or []
+        if not (isinstance(benchmark, str) and _PLUGIN_NAME.match(benchmark) and names):
+            raise RecordingError(f"{path}: metadata 'benchmark' must be one of {', '.join(sorted(JOINTS))} or a "
+                                 f"plug-in plant's name with its 'state_names', got {benchmark!r}"
+                                 + ("" if names else " and no state names"))
+        units = metadata.get("state_units", [])
+        if units and len(units) != len(names):
+            raise RecordingError(f"{path}: metadata 'state_units' has {len(units)} entries, 'state_names' has "
+                                 f"{len(names)}")
     if not isinstance(metadata.get("namespace"), str):
         raise RecordingError(f"{path}: metadata 'namespace' must be a string, got {metadata.get('namespace')!r}")
     dt = metadata.get("dt")
     if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < float("inf"):
         raise RecordingError(f"{path}: metadata 'dt' must be a positive number of seconds, got {dt!r}")
-    for k in ("state_names", "state_units"):
-        v = metadata.get(k, [])
-        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
-            raise RecordingError(f"{path}: metadata {k!r} must be a list of strings, got {v!r}")
     return metadata
 
 
@@ -648,7 +726,7 @@ def read_recording(path):
         schema = Schema(id=len(decoders) + 1, name=type_name, encoding="ros2msg", data=DEFINITIONS[type_name].encode())
         decoders[type_name] = factory.decoder_for("cdr", schema)
     relative = {topic_name(metadata["namespace"], name): name for name in CHANNELS}
-    n_joints = len(JOINTS[metadata["benchmark"]])
+    n_positions, n_velocities = state_layout(metadata)
 
     episodes, policies, current, params = [], [], None, None
     for m in messages:
@@ -663,10 +741,11 @@ def read_recording(path):
         name = relative.get(m.topic)
         if name is None or m.type_name != CHANNELS[name][0] and (name, m.type_name) != LEGACY_COMMAND:
             continue  # someone else's topic: not part of the recording
-        if name == STATE and (len(msg.position) != n_joints or len(msg.velocity) != n_joints):
+        if name == STATE and (len(msg.position) != n_positions or len(msg.velocity) != n_velocities):
+            has = (f"{n_positions} of each" if n_positions == n_velocities
+                   else f"{n_positions} positions and no velocities")
             raise RecordingError(f"{path}: state on {_at(m)} has {len(msg.position)} positions and "
-                                 f"{len(msg.velocity)} velocities; a {metadata['benchmark']} state has "
-                                 f"{n_joints} of each")
+                                 f"{len(msg.velocity)} velocities; a {metadata['benchmark']} state has {has}")
         if name == BEST_POLICY:
             params = np.array(msg.data, dtype=np.float64)
             policies.append(params)
@@ -676,7 +755,7 @@ def read_recording(path):
                 if current is not None:
                     episodes.append(_finish(path, current, None))
                 current = {"event": event, "params": params, "states": [], "times": [], COMMAND: [],
-                           APPLIED: [], REWARD: [], "dim": 2 * n_joints}
+                           APPLIED: [], REWARD: [], "dim": n_positions + n_velocities}
             elif event.get("event") == "end" and current is not None:
                 begun = current["event"]
                 if (event["episode"], event["key"]) != (begun["episode"], begun["key"]):
