@@ -530,7 +530,8 @@ def test_layout_panels_plot_what_the_bridge_and_the_recordings_carry():
     for panel_id, config in panels.items():
         if kinds[panel_id] == "RawMessages":
             assert set(config) <= raw_keys, set(config) - raw_keys
-            assert config["topicPath"] == f"{topics.DEFAULT_NAMESPACE}/{topics.EPISODE}"
+            shown = (topics.EPISODE, topics.STATE)   # the events; the latest state with its joint names
+            assert config["topicPath"] in {f"{topics.DEFAULT_NAMESPACE}/{name}" for name in shown}
             continue
         assert set(config) <= plot_keys, set(config) - plot_keys
         assert config["xAxisVal"] in ("timestamp", "index", "custom")
@@ -544,6 +545,8 @@ def test_layout_panels_plot_what_the_bridge_and_the_recordings_carry():
     for wanted in ("state.position[0]", "state.velocity[0]", "reward.data", "progress.data[1]", "progress.data[2]",
                    "swarm_fitness.data[:]"):
         assert f"{topics.DEFAULT_NAMESPACE}/{wanted}" in plotted, wanted
+    # A plug-in's JointState: one position per state variable (its own joint names), up to 8 of them plotted.
+    assert {f"{topics.DEFAULT_NAMESPACE}/state.position[{k}]" for k in range(8)} <= plotted
     # The step panels read topics the MCAP recordings hold under the same names.
     for name in (topics.STATE, topics.COMMAND, topics.APPLIED, topics.REWARD, topics.EPISODE):
         assert CHANNELS[name][0] == channels[name]
