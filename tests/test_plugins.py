@@ -381,7 +381,7 @@ def test_nodes_train_a_plug_in_through_the_ros_evaluator(cartpole, installed_car
             start_node("controller", ns, *common, log_dir=logs)]
     opt = start_node("optimizer", ns, *common, "-p", "evaluator:=ros", "-p", "seed:=3", "-p", "iterations:=2",
                      "-p", "swarm.size:=4", "-p", "retest_trajectories:=3", "-p", f"checkpoint_path:={state}",
-                     log_dir=logs)
+                     log_dir=logs, cwd=logs)   # its best-policy MCAP goes to the test's folder
     try:
         status = opt.wait(timeout=300)  # a hang guard only
     finally:
