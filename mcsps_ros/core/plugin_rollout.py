@@ -21,12 +21,17 @@ PURPOSE_ACTION)`` (hoisted as :func:`~mcsps_ros.core.rng.stream_base`), the
 package's Gibbs toss; the plant's own draws are its business, from the same
 counters.
 
-Policy maths (all on the state scaled by ``x_k = (s_k - low_k) / span_k``,
-``span = high - low``, the plug-in's ``state_low``/``state_high`` box):
+Policy maths (on the state scaled by ``x_k = (s_k - low_k) / span_k``, the
+policy's box: the plug-in's ``state_low``/``state_high``, or ``low = 0``,
+``span = 1`` (the state itself) for an RBF family with ``scaled=False``):
 
-* RBF features: ``phi_j = prod_k exp(-(x_k - c_{j_k})^2 / (2 sigma^2))`` over
-  the grid of ``K`` centres per dimension on [0, 1] (first dimension outer),
-  the product taken in dimension order: for two dimensions, the features of
+* RBF factors, per dimension k and centre c of that dimension:
+  ``f_kc = exp(-d^2 / (2 sigma_k^2))`` with ``d = x_k - c``, or for a periodic
+  dimension ``d = sin(x_k - c)``, computed as ``sin x_k cos c - cos x_k sin c``
+  (:func:`~mcsps_ros.core.policies.acrobot_angle_factor`, the centres' cos and
+  sin from libm). Features ``phi_j = ((f_0 f_1) f_2) ...`` over the grid of
+  the dimensions' centres (first dimension outer), the product taken in
+  dimension order: for two dimensions, the features of
   :func:`mcsps_ros.core.policies.gibbs_rbf_features`, bit for bit.
 * Linear features: ``phi_k = 2 x_k - 1`` (the box mapped to [-1, 1]).
 * Gibbs (discrete actions ``a_0..a_{n-1}``): logits ``l_i = c_i + sum_j
@@ -34,7 +39,16 @@ Policy maths (all on the state scaled by ``x_k = (s_k - low_k) / span_k``,
   ``exp(l_i - max l)`` (exactly 1 at the top) and the toss ``u`` picks the
   first ``i`` with ``u sum(e) <= e_0 + ... + e_i``: for three actions, the
   package's :func:`~mcsps_ros.core.policies.gibbs_choice`.
-* Tanh (a continuous command in ``[lo, hi]``): ``mid + half tanh(c + w . phi)``.
+* Tanh (a continuous command in ``[lo, hi]``): ``mid + half tanh(z)``
+  (``half tanh(z)`` when ``mid`` is 0). For the RBF features ``z = c + sum over
+  the grid of the first d - 1 dimensions of (f_0 ... f_{d-2}) (sum_c w f_{d-1,c})``:
+  the last dimension's weighted sum first, the order of the acrobot's policy
+  (:func:`~mcsps_ros.core.policies.acrobot_torque_trig`), which spares one
+  product per feature; for the linear ones ``z = c + w . phi``.
+* An LQR region (tanh families): in the box ``rlow <= s <= rhigh`` (the raw
+  state, inclusive) the command is ``clip(-sum_k K_k (s_k - s*_k), lo, hi)``,
+  summed in component order, instead of the tanh: the acrobot's
+  :func:`~mcsps_ros.core.policies.acrobot_lqr_torque` in its goal box.
 
 Caching: the three outer kernels are cached on disk by numba under a key of
 the plug-in's functions and the family (:class:`_PluginCache`; numba's own key
@@ -52,7 +66,7 @@ import numpy as np
 from numba import njit, prange
 from numba.core.caching import FunctionCache
 
-from .policies import rbf_factor, rbf_scale
+from .policies import acrobot_angle_factor, rbf_factor, rbf_scale
 from .rng import PURPOSE_ACTION, stream_base, stream_uniform
 
 # Policy families, the closure constant of the kernels.
@@ -70,28 +84,51 @@ def scale_state(state, low, span, x):
 
 
 @njit(cache=True, error_model="numpy")
-def rbf_grid_features(x, centres, inv_two_sigma_sq, phi, factors):
-    """Fill ``phi[0..K^d - 1]`` with the Gaussian RBF features of the scaled state ``x`` (d values).
+def rbf_axis_factors(x, centres, offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin, factors):
+    """``factors[offsets[k] + c]``: the RBF factor of scaled state ``x[k]`` and centre c of dimension k.
 
-    ``centres``: the K centres of every dimension; ``factors``: d K floats of scratch. The grid's first
-    dimension is outer; each feature is ``((f_0 f_1) f_2) ...``, the per-dimension factors multiplied in
-    dimension order (for d = 2 the products of :func:`~mcsps_ros.core.policies.gibbs_rbf_features`).
+    ``exp(-(x_k - c)^2 / (2 sigma_k^2))``, or on a ``periodic`` dimension ``exp(-sin^2(x_k - c) / (2 sigma_k^2))``
+    from ``sin x_k``, ``cos x_k`` and the centre's ``centre_cos``, ``centre_sin`` (the acrobot's angle factor).
+    ``centres`` holds every dimension's centres one after the other, dimension k's from ``offsets[k]`` to
+    ``offsets[k + 1]``; ``inv_two_sigma_sq[k]`` is ``1 / (2 sigma_k^2)``.
     """
-    d = x.shape[0]
-    n_c = centres.shape[0]
-    for k in range(d):
-        for c in range(n_c):
-            factors[k * n_c + c] = rbf_factor(x[k], centres[c], inv_two_sigma_sq, False)
-    for c in range(n_c):
-        phi[c] = factors[c]
-    n = n_c
-    for k in range(1, d):
-        # Expand in place from the back: entry a of the n so far becomes entries a K .. a K + K - 1.
+    for k in range(x.shape[0]):
+        inv = inv_two_sigma_sq[k]
+        if periodic[k]:
+            sin_x = math.sin(x[k])
+            cos_x = math.cos(x[k])
+            for c in range(offsets[k], offsets[k + 1]):
+                factors[c] = acrobot_angle_factor(sin_x, cos_x, centre_cos[c], centre_sin[c], inv, False)
+        else:
+            for c in range(offsets[k], offsets[k + 1]):
+                factors[c] = rbf_factor(x[k], centres[c], inv, False)
+
+
+@njit(cache=True, error_model="numpy")
+def rbf_grid(factors, offsets, n_dims, phi):
+    """Fill ``phi`` with the products of the first ``n_dims`` dimensions' factors over their grid; returns
+    how many (1, with ``phi[0] = 1``, for no dimension).
+
+    The grid's first dimension is outer; each product is ``((f_0 f_1) f_2) ...``, the per-dimension factors
+    multiplied in dimension order (for two dimensions the features of
+    :func:`~mcsps_ros.core.policies.gibbs_rbf_features`).
+    """
+    if n_dims == 0:
+        phi[0] = 1.0
+        return 1
+    for c in range(offsets[1] - offsets[0]):
+        phi[c] = factors[offsets[0] + c]
+    n = offsets[1] - offsets[0]
+    for k in range(1, n_dims):
+        first = offsets[k]
+        n_k = offsets[k + 1] - first
+        # Expand in place from the back: entry a of the n so far becomes entries a n_k .. a n_k + n_k - 1.
         for a in range(n - 1, -1, -1):
             prev = phi[a]
-            for c in range(n_c - 1, -1, -1):
-                phi[a * n_c + c] = prev * factors[k * n_c + c]
-        n *= n_c
+            for c in range(n_k - 1, -1, -1):
+                phi[a * n_k + c] = prev * factors[first + c]
+        n *= n_k
+    return n
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -129,12 +166,59 @@ def gibbs_pick(params, phi, n_features, n_actions, e, u):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def tanh_command(params, phi, n_features, lo, hi):
-    """``mid + half tanh(c + w . phi)``: a command in [lo, hi]."""
+def tanh_rbf_score(params, prefix, n_prefix, factors, last_first, n_last):
+    """``c + sum_a prefix[a] (sum_c w_{a n_last + c} f_{last, c})``: the tanh RBF policy's score.
+
+    ``prefix``: the :func:`rbf_grid` products of all dimensions but the last; ``factors[last_first ..]``
+    the last dimension's ``n_last`` factors. The inner sum starts from 0.0 and runs over the last
+    dimension's centres, as :func:`~mcsps_ros.core.policies.acrobot_torque_trig` sums.
+    """
+    z = params[0]
+    for a in range(n_prefix):
+        inner = 0.0
+        for c in range(n_last):
+            inner += params[1 + a * n_last + c] * factors[last_first + c]
+        z += prefix[a] * inner
+    return z
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def linear_score(params, phi, n_features):
+    """``c + w . phi``."""
     z = params[0]
     for j in range(n_features):
         z += params[1 + j] * phi[j]
-    return 0.5 * (lo + hi) + 0.5 * (hi - lo) * math.tanh(z)
+    return z
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def tanh_command(z, lo, hi):
+    """``mid + half tanh(z)``, a command in [lo, hi]; on a range symmetric about 0, ``half tanh(z)``
+    (no ``0 +``: the acrobot's ``2 tanh``, the sign of a zero kept)."""
+    mid = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo)
+    if mid == 0.0:
+        return half * math.tanh(z)
+    return mid + half * math.tanh(z)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def in_region(state, region_low, region_high):
+    """Whether ``region_low[k] <= state[k] <= region_high[k]`` for every component (the LQR region)."""
+    for k in range(state.shape[0]):
+        if not (region_low[k] <= state[k] <= region_high[k]):
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def lqr_command(state, gain, target, lo, hi):
+    """``clip(-sum_k K_k (s_k - s*_k), lo, hi)``, the sum in component order (as
+    :func:`~mcsps_ros.core.policies.acrobot_lqr_torque`'s)."""
+    acc = gain[0] * (state[0] - target[0])
+    for k in range(1, state.shape[0]):
+        acc += gain[k] * (state[k] - target[k])
+    return min(max(-acc, lo), hi)
 
 
 class _PluginCache(FunctionCache):
@@ -189,22 +273,37 @@ def _named(tag, **options):
     return jit
 
 
+# The policy's arguments after (params, state, u) in every kernel, in this order (PluginPolicy.kernel_args):
+# the box (low, span), the RBF centres of every dimension (centres, offsets), their widths, which dimensions
+# are periodic and the centres' cos and sin, the discrete actions, the command's range (lo, hi) and the LQR
+# region (gain, target, region_low, region_high; empty arrays for none).
+
+
 @functools.cache
 def _make_policy(family):
     rbf = family in (GIBBS_RBF, TANH_RBF)
     gibbs = family in (GIBBS_RBF, GIBBS_LINEAR)
 
     @_named(f"family{family}", error_model="numpy")
-    def policy(params, state, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, x, phi, factors, e):
-        """The command in ``state`` for toss ``u``: an action's value, or the tanh command."""
+    def policy(params, state, u, low, span, centres, offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin,
+               actions, lo, hi, gain, target, region_low, region_high, x, phi, factors, e):
+        """The command in ``state`` for toss ``u``: an action's value, the tanh command or the LQR's."""
+        if not gibbs and gain.shape[0] > 0 and in_region(state, region_low, region_high):
+            return lqr_command(state, gain, target, lo, hi)
         scale_state(state, low, span, x)
+        d = x.shape[0]
         if rbf:
-            rbf_grid_features(x, centres, inv_two_sigma_sq, phi, factors)
-        else:
-            linear_features(x, phi)
+            rbf_axis_factors(x, centres, offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin, factors)
+            if gibbs:
+                n = rbf_grid(factors, offsets, d, phi)
+                return actions[gibbs_pick(params, phi, n, actions.shape[0], e, u)]
+            n_prefix = rbf_grid(factors, offsets, d - 1, phi)
+            z = tanh_rbf_score(params, phi, n_prefix, factors, offsets[d - 1], offsets[d] - offsets[d - 1])
+            return tanh_command(z, lo, hi)
+        linear_features(x, phi)
         if gibbs:
-            return actions[gibbs_pick(params, phi, phi.shape[0], actions.shape[0], e, u)]
-        return tanh_command(params, phi, phi.shape[0], lo, hi)
+            return actions[gibbs_pick(params, phi, d, actions.shape[0], e, u)]
+        return tanh_command(linear_score(params, phi, d), lo, hi)
 
     return policy
 
@@ -222,7 +321,8 @@ def plugin_kernels(start, step, family):
 
     @_named(tag, error_model="numpy")
     def episode(params, key, ep, start_state, given, max_steps, record, states, commands, applied, rewards, low,
-                span, centres, inv_two_sigma_sq, actions, lo, hi, s, nxt, x, phi, factors, e):
+                span, centres, offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin, actions, lo, hi, gain,
+                target, region_low, region_high, s, nxt, x, phi, factors, e):
         """One episode; returns ``(total reward, steps)``. ``s``, ``nxt``: state scratch (d floats each)."""
         if given:
             for k in range(s.shape[0]):
@@ -237,7 +337,8 @@ def plugin_kernels(start, step, family):
         steps = 0
         while steps < max_steps:
             u = stream_uniform(base_a, steps)
-            a = policy(params, s, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, x, phi, factors, e)
+            a = policy(params, s, u, low, span, centres, offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin,
+                       actions, lo, hi, gain, target, region_low, region_high, x, phi, factors, e)
             r, done = step(s, a, key, ep, np.int64(steps), nxt)
             total += r
             for k in range(s.shape[0]):
@@ -255,7 +356,8 @@ def plugin_kernels(start, step, family):
 
     @_named(tag, parallel=True, error_model="numpy")
     def batch(params, episodes, starts, given, keys, max_steps, record, totals, steps, states, commands, applied,
-              rewards, low, span, centres, inv_two_sigma_sq, actions, lo, hi, n_features):
+              rewards, low, span, centres, offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin, actions, lo,
+              hi, gain, target, region_low, region_high, n_features):
         """Episodes ``episodes[p, m]`` of ``params[p]`` under ``keys[p]``, one per thread at a time.
 
         Start states from ``start``, or with ``given`` row p M + m of ``starts``; recorded into
@@ -273,12 +375,12 @@ def plugin_kernels(start, step, family):
             nxt = np.empty(d)
             x = np.empty(d)
             phi = np.empty(n_features)
-            factors = np.empty(d * centres.shape[0])
+            factors = np.empty(centres.shape[0])
             e = np.empty(max(actions.shape[0], 1))
             totals[p, m], steps[p, m] = episode(
                 params[p], keys[p], episodes[p, m], starts[g], given, max_steps, record, states[r], commands[r],
-                applied[r], rewards[r], low, span, centres, inv_two_sigma_sq, actions, lo, hi, s, nxt, x, phi,
-                factors, e)
+                applied[r], rewards[r], low, span, centres, offsets, inv_two_sigma_sq, periodic, centre_cos,
+                centre_sin, actions, lo, hi, gain, target, region_low, region_high, s, nxt, x, phi, factors, e)
 
     @_named(tag, error_model="numpy", inline="always")
     def start_lane(i, idx, episodes, starts, given, n_traj, keys, s, flat, row, ep_of, key_of, base_a, step_of,
@@ -302,32 +404,52 @@ def plugin_kernels(start, step, family):
     gibbs = family in (GIBBS_RBF, GIBBS_LINEAR)
 
     @_named(tag, error_model="numpy")
-    def lane_commands(active, s, u, lane_params, low, span, centres, inv_two_sigma_sq, actions, lo, hi, xs, phi,
-                      fac, logit, top, weight_sum, command):
+    def lane_commands(active, s, u, lane_params, low, span, centres, offsets, inv_two_sigma_sq, periodic, centre_cos,
+                      centre_sin, actions, lo, hi, gain, target, region_low, region_high, xs, phi, fac, logit, top,
+                      weight_sum, sin_x, cos_x, command):
         """``command[i]`` of the live lanes 0..active-1: :func:`policy` lane by lane, written as loops over
         the lanes (lane-major arrays, so that LLVM vectorises what has no maths call) in the same order of
-        operations, hence the same bits."""
+        operations, hence the same bits. A lane in the LQR region gets its LQR command in the end (its
+        tanh command, computed with the others', is dropped)."""
         d = low.shape[0]
-        n_c = centres.shape[0]
         n_f = phi.shape[0]
         for k in range(d):
             for i in range(active):
                 xs[k, i] = rbf_scale(s[i, k], low[k], span[k])
+        n = d  # the features the logits or the score sum over
         if rbf:
             for k in range(d):
-                for c in range(n_c):
+                inv = inv_two_sigma_sq[k]
+                if periodic[k]:
                     for i in range(active):
-                        fac[k * n_c + c, i] = rbf_factor(xs[k, i], centres[c], inv_two_sigma_sq, False)
-            for c in range(n_c):
-                for i in range(active):
-                    phi[c, i] = fac[c, i]
-            n = n_c
-            for k in range(1, d):
-                for a in range(n - 1, -1, -1):
-                    for c in range(n_c - 1, -1, -1):
+                        sin_x[i] = math.sin(xs[k, i])
+                        cos_x[i] = math.cos(xs[k, i])
+                    for c in range(offsets[k], offsets[k + 1]):
                         for i in range(active):
-                            phi[a * n_c + c, i] = phi[a, i] * fac[k * n_c + c, i]
-                n *= n_c
+                            fac[c, i] = acrobot_angle_factor(sin_x[i], cos_x[i], centre_cos[c], centre_sin[c], inv,
+                                                             False)
+                else:
+                    for c in range(offsets[k], offsets[k + 1]):
+                        for i in range(active):
+                            fac[c, i] = rbf_factor(xs[k, i], centres[c], inv, False)
+            n_dims = d if gibbs else d - 1  # the tanh's score sums the last dimension first (tanh_rbf_score)
+            if n_dims == 0:
+                for i in range(active):
+                    phi[0, i] = 1.0
+                n = 1
+            else:
+                for c in range(offsets[1] - offsets[0]):
+                    for i in range(active):
+                        phi[c, i] = fac[offsets[0] + c, i]
+                n = offsets[1] - offsets[0]
+                for k in range(1, n_dims):
+                    first = offsets[k]
+                    n_k = offsets[k + 1] - first
+                    for a in range(n - 1, -1, -1):
+                        for c in range(n_k - 1, -1, -1):
+                            for i in range(active):
+                                phi[a * n_k + c, i] = phi[a, i] * fac[first + c, i]
+                    n *= n_k
         else:
             for k in range(d):
                 for i in range(active):
@@ -360,18 +482,35 @@ def plugin_kernels(start, step, family):
                         pick = a
                         break
                 command[i] = actions[pick]
+            return
+        for i in range(active):
+            top[i] = lane_params[0, i]
+        if rbf:
+            last = offsets[d - 1]
+            n_last = offsets[d] - last
+            for a in range(n):
+                for i in range(active):
+                    weight_sum[i] = 0.0  # the inner sum over the last dimension (tanh_rbf_score's inner)
+                for c in range(n_last):
+                    for i in range(active):
+                        weight_sum[i] += lane_params[1 + a * n_last + c, i] * fac[last + c, i]
+                for i in range(active):
+                    top[i] += phi[a, i] * weight_sum[i]
         else:
-            for i in range(active):
-                top[i] = lane_params[0, i]
-            for j in range(n_f):
+            for j in range(n):
                 for i in range(active):
                     top[i] += lane_params[1 + j, i] * phi[j, i]
+        for i in range(active):
+            command[i] = tanh_command(top[i], lo, hi)
+        if gain.shape[0] > 0:
             for i in range(active):
-                command[i] = 0.5 * (lo + hi) + 0.5 * (hi - lo) * math.tanh(top[i])
+                if in_region(s[i], region_low, region_high):
+                    command[i] = lqr_command(s[i], gain, target, lo, hi)
 
     @_named(tag, error_model="numpy")
     def lanes(params, episodes, starts, given, keys, max_steps, first, last, width, totals, steps, low, span, centres,
-              inv_two_sigma_sq, actions, lo, hi, n_features):
+              offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin, actions, lo, hi, gain, target, region_low,
+              region_high, n_features):
         """Flat episodes ``first..last-1``, ``width`` at a time side by side (see the module docstring)."""
         n_traj = episodes.shape[1]
         d = low.shape[0]
@@ -390,10 +529,12 @@ def plugin_kernels(start, step, family):
         lane_params = np.zeros((n_par, w))  # lane-major copy of each lane's policy
         xs = np.zeros((d, w))
         phi = np.zeros((n_features, w))
-        fac = np.zeros((d * centres.shape[0], w))
+        fac = np.zeros((centres.shape[0], w))
         logit = np.zeros((max(actions.shape[0], 1), w))
         top = np.zeros(w)
         weight_sum = np.zeros(w)
+        sin_x = np.zeros(w)
+        cos_x = np.zeros(w)
         u = np.zeros(w)
         command = np.zeros(w)
         nxt_ep = first
@@ -407,8 +548,9 @@ def plugin_kernels(start, step, family):
         while active > 0:
             for i in range(active):
                 u[i] = stream_uniform(base_a[i], step_of[i])
-            lane_commands(active, s, u, lane_params, low, span, centres, inv_two_sigma_sq, actions, lo, hi, xs, phi,
-                          fac, logit, top, weight_sum, command)
+            lane_commands(active, s, u, lane_params, low, span, centres, offsets, inv_two_sigma_sq, periodic,
+                          centre_cos, centre_sin, actions, lo, hi, gain, target, region_low, region_high, xs, phi,
+                          fac, logit, top, weight_sum, sin_x, cos_x, command)
             for i in range(active):
                 r, dn = step(s[i], command[i], key_of[i], ep_of[i], step_of[i], nxt[i])
                 total[i] += r
@@ -449,7 +591,8 @@ def plugin_kernels(start, step, family):
 
     @_named(tag, parallel=True, error_model="numpy")
     def lanes_batch(params, episodes, starts, given, keys, max_steps, width, chunks, totals, steps, low, span, centres,
-                    inv_two_sigma_sq, actions, lo, hi, n_features):
+                    offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin, actions, lo, hi, gain, target,
+                    region_low, region_high, n_features):
         """:func:`batch` unrecorded, in ``chunks`` ranges of lanes run in parallel."""
         n = episodes.size
         for c in prange(chunks):
@@ -457,14 +600,17 @@ def plugin_kernels(start, step, family):
             last = (np.int64(c) + 1) * n // chunks
             if last > first:
                 lanes(params, episodes, starts, given, keys, max_steps, first, last, width, totals, steps, low, span,
-                      centres, inv_two_sigma_sq, actions, lo, hi, n_features)
+                      centres, offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin, actions, lo, hi, gain,
+                      target, region_low, region_high, n_features)
 
     @_named(tag, error_model="numpy")
-    def command(params, state, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, n_features):
+    def command(params, state, u, low, span, centres, offsets, inv_two_sigma_sq, periodic, centre_cos, centre_sin,
+                actions, lo, hi, gain, target, region_low, region_high, n_features):
         """The policy's command in ``state`` for toss ``u``."""
         d = low.shape[0]
-        return policy(params, state, u, low, span, centres, inv_two_sigma_sq, actions, lo, hi, np.empty(d),
-                      np.empty(n_features), np.empty(d * centres.shape[0]), np.empty(max(actions.shape[0], 1)))
+        return policy(params, state, u, low, span, centres, offsets, inv_two_sigma_sq, periodic, centre_cos,
+                      centre_sin, actions, lo, hi, gain, target, region_low, region_high, np.empty(d),
+                      np.empty(n_features), np.empty(centres.shape[0]), np.empty(max(actions.shape[0], 1)))
 
     return Kernels(*(_cached(k, salt) for k in (batch, lanes_batch, command)), policy)
 

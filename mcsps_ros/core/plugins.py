@@ -5,8 +5,8 @@ episode, state)`` (writes the start state, float64[:]) and ``step(state,
 action, key, episode, t, out) -> (reward, terminated)`` (writes the next state
 into ``out``), the state's names, units and scaling box, the actions (discrete
 values, or a continuous range), the policy family (:class:`GibbsRBF`,
-:class:`TanhRBF`, :class:`Linear`), the reported metric and the protocol's
-defaults. Random draws come from :func:`mcsps_ros.core.rng.uniform01` with the
+:class:`TanhRBF` with an optional :class:`LQRRegion`, :class:`Linear`), the
+reported metric, the fitness and the protocol's defaults. Random draws come from :func:`mcsps_ros.core.rng.uniform01` with the
 counters the step gets (``PURPOSE_INIT + i`` for the start, ``PURPOSE_NOISE``
 and up for the plant's own noise; ``PURPOSE_ACTION`` is the policy's toss), so
 an episode depends on its key and index only, in any batch.
@@ -20,8 +20,11 @@ loaded the first time a name that is not a built-in benchmark is asked for
 return over the M trajectories, the declared metric), so the swarm search,
 ``train`` and ``experiment`` run on it unchanged.
 
-The paper's three plants are built in with kernels of their own; they will
-become plug-ins of the same kind later. Guide: ``docs/own_plant.md``.
+The paper's three plants are specs of the same kind
+(:mod:`mcsps_ros.core.paper_plants`): :func:`find_plant` returns them for the
+built-in names and ``PluginProblem(name)`` runs them through the generic
+kernels (the built-in kernels' bits), while ``make_problem(name)`` keeps
+their specialised kernels. Guide: ``docs/own_plant.md``.
 """
 
 import math
@@ -39,6 +42,8 @@ from .rng import PURPOSE_ACTION, uniform01
 ENTRY_POINT_GROUP = "mcsps_ros.plants"
 RESERVED = ("gym",)  # benchmark names the package uses for something else
 METRICS = ("steps", "return")
+# A trajectory's fitness: its return (sum of rewards), or its return divided by its steps (the pendulum's).
+FITNESSES = ("return", "return_per_step")
 PROTOCOL_KEYS = ("iterations", "trajectories", "retest", "swarm_size")
 DEFAULT_PROTOCOL = {"iterations": 50, "trajectories": 1, "retest": 100, "swarm_size": 25}
 PROBE_STEPS = 20  # steps of the probe episode run when a plug-in's problem is first built
@@ -54,22 +59,53 @@ class PluginError(ValueError):
 class GibbsRBF:
     """Softmax over the discrete actions of linear scores on Gaussian RBF features.
 
-    ``centres_per_dim`` centres K per state dimension on the scaled state's [0, 1] (K^d features),
-    common width ``sigma`` (in scaled units); parameters ``n_actions (1 + K^d)`` in ``bounds``.
+    ``centres_per_dim`` centres K per state dimension on the scaled state's [0, 1] (K^d features), or
+    ``centres``: one sequence of centres per dimension (any number each, in the units the features see);
+    ``sigma``: the common width, or one per dimension (same units); parameters ``n_actions (1 + features)``
+    in ``bounds``. ``scaled=False``: the features see the state itself (state units: centres and widths
+    in them, the box unused), as the paper's pendulum policy does. ``periodic``: indices of dimensions that
+    are angles in rad (with ``scaled=False``): their distance to a centre is ``sin(s_k - c)``, not
+    ``s_k - c`` (a feature of period pi in ``s_k``, as the paper's acrobot policy's angle features).
     """
 
     centres_per_dim: int = 3
-    sigma: float = 0.3
+    sigma: object = 0.3
     bounds: tuple = (-100.0, 100.0)
+    centres: tuple = None
+    scaled: bool = True
+    periodic: tuple = ()
+
+
+@dataclass(frozen=True)
+class LQRRegion:
+    """A linear-quadratic regulator that takes over from a :class:`TanhRBF` inside a box of the state.
+
+    In the box ``low[k] <= s_k <= high[k]`` (every component, inclusive, on the state itself) the command
+    is ``clip(-sum_k gain[k] (s_k - target[k]), command low, command high)`` instead of the tanh; no angle
+    is wrapped (give a box in which ``s - target`` is the deviation you mean). ``gain``: K, the command's
+    units per state unit (e.g. from :func:`mcsps_ros.core.lqr.lqrd_gain`); ``target``: s*, ``low``,
+    ``high``: state units, one entry per state component. The paper's acrobot: its LQR in its goal box.
+    """
+
+    gain: tuple
+    target: tuple
+    low: tuple
+    high: tuple
 
 
 @dataclass(frozen=True)
 class TanhRBF:
-    """A continuous command ``mid + half tanh(c + w . phi)`` on Gaussian RBF features (as :class:`GibbsRBF`)."""
+    """A continuous command ``mid + half tanh(c + w . phi)`` on Gaussian RBF features (as :class:`GibbsRBF`:
+    ``centres_per_dim`` or ``centres``, ``sigma``, ``scaled``, ``periodic``), with an optional
+    :class:`LQRRegion` ``lqr`` inside which an LQR gives the command."""
 
     centres_per_dim: int = 3
-    sigma: float = 0.3
+    sigma: object = 0.3
     bounds: tuple = (-10.0, 10.0)
+    centres: tuple = None
+    scaled: bool = True
+    periodic: tuple = ()
+    lqr: LQRRegion = None
 
 
 @dataclass(frozen=True)
@@ -110,6 +146,9 @@ class Plant:
     protocol: dict = field(default_factory=dict)
     noisy: bool = True
     description: str = ""
+    fitness: str = "return"
+    selection_tolerance: float = 0.0
+    max_fitness: float = None
 
     def settings(self):
         """The protocol defaults: :data:`DEFAULT_PROTOCOL` updated with the plug-in's ``protocol``."""
@@ -152,8 +191,11 @@ def _fail(name, text):
     raise PluginError(f"plug-in {name!r}: {text}")
 
 
-def _floats(plant, field_name, n):
-    values = getattr(plant, field_name)
+_FIELD = object()  # _floats: the values are the plant's field of that name
+
+
+def _floats(plant, field_name, n, values=_FIELD):
+    values = getattr(plant, field_name) if values is _FIELD else values
     try:
         out = tuple(float(v) for v in values)
     except (TypeError, ValueError):
@@ -165,6 +207,61 @@ def _floats(plant, field_name, n):
     return out
 
 
+def _positive_number(value):
+    return (isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+            and math.isfinite(value) and value > 0)
+
+
+def _check_rbf(plant, names):
+    """The RBF family's fields: centres (or centres_per_dim), sigma, scaled, periodic and a TanhRBF's lqr."""
+    name, spec, d = plant.name, plant.policy, len(names)
+    if not isinstance(spec.scaled, bool):
+        _fail(name, f"policy scaled must be True or False, got {spec.scaled!r}")
+    if spec.centres is None:
+        k = spec.centres_per_dim
+        if not isinstance(k, int) or isinstance(k, bool) or k < 1 or k ** d > 100_000:
+            _fail(name, f"centres_per_dim must be an integer >= 1 with at most 100000 features, got {k!r}")
+    else:
+        try:
+            axes = [tuple(float(c) for c in axis) for axis in spec.centres]
+        except (TypeError, ValueError):
+            _fail(name, f"policy centres must be one sequence of numbers per state component, got {spec.centres!r}")
+        if len(axes) != d:
+            _fail(name, f"policy centres has {len(axes)} entries, state_names has {d}")
+        for k, axis in enumerate(axes):
+            if not axis or not all(math.isfinite(c) for c in axis):
+                _fail(name, f"policy centres for {names[k]!r} must be a non-empty sequence of finite numbers, "
+                            f"got {spec.centres[k]!r}")
+        if math.prod(len(a) for a in axes) > 100_000:
+            _fail(name, f"policy centres give {math.prod(len(a) for a in axes)} features, at most 100000")
+    sigma = spec.sigma
+    if isinstance(sigma, (tuple, list)):
+        if len(sigma) != d or not all(_positive_number(s) for s in sigma):
+            _fail(name, f"sigma must be a positive number or {d} of them (one per state component), got {sigma!r}")
+    elif not _positive_number(sigma):
+        _fail(name, f"sigma must be a positive number, got {sigma!r}")
+    try:
+        periodic = tuple(spec.periodic)
+    except TypeError:
+        _fail(name, f"policy periodic must be a sequence of state indices, got {spec.periodic!r}")
+    for k in periodic:
+        if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k < d or periodic.count(k) > 1:
+            _fail(name, f"policy periodic must hold distinct state indices 0..{d - 1}, got {spec.periodic!r}")
+    if periodic and spec.scaled:
+        _fail(name, "periodic dimensions need scaled=False (the features see the angle itself, in rad)")
+    lqr = getattr(spec, "lqr", None)
+    if lqr is None:
+        return
+    if not isinstance(lqr, LQRRegion):
+        _fail(name, f"policy lqr must be an LQRRegion or None, got {type(lqr).__name__}")
+    values = {}
+    for part in ("gain", "target", "low", "high"):
+        values[part] = _floats(plant, f"policy lqr {part}", d, getattr(lqr, part))
+    bad = [k for k in range(d) if not values["low"][k] <= values["high"][k]]
+    if bad:
+        _fail(name, f"policy lqr low must be at most high; not for {names[bad[0]]!r}")
+
+
 def check_plant(plant):
     """Check the spec of ``plant`` (no compilation); :class:`PluginError` naming the plug-in and the problem."""
     if not isinstance(plant, Plant):
@@ -172,7 +269,7 @@ def check_plant(plant):
     name = plant.name
     if not isinstance(name, str) or not _NAME.match(name):
         raise PluginError(f"plug-in name {name!r} must be lower-case letters, digits and _, starting with a letter")
-    if name in PROBLEMS or name in RESERVED:
+    if (name in PROBLEMS or name in RESERVED) and not _is_paper_plant(plant):
         _fail(name, f"the name is a built-in benchmark's; built-ins: {', '.join(sorted(PROBLEMS) + list(RESERVED))}")
     try:
         names = tuple(str(s) for s in plant.state_names)
@@ -214,12 +311,7 @@ def check_plant(plant):
     if isinstance(plant.policy, TanhRBF) and plant.actions is not None:
         _fail(name, "TanhRBF needs continuous=(low, high); discrete actions take GibbsRBF or Linear")
     if isinstance(plant.policy, (GibbsRBF, TanhRBF)):
-        k = plant.policy.centres_per_dim
-        if not isinstance(k, int) or k < 1 or k ** d > 100_000:
-            _fail(name, f"centres_per_dim must be an integer >= 1 with at most 100000 features, got {k!r}")
-        if not (isinstance(plant.policy.sigma, (int, float)) and math.isfinite(plant.policy.sigma)
-                and plant.policy.sigma > 0):
-            _fail(name, f"sigma must be a positive number, got {plant.policy.sigma!r}")
+        _check_rbf(plant, names)
     try:
         lo, hi = (float(v) for v in plant.policy.bounds)
     except (TypeError, ValueError):
@@ -232,6 +324,15 @@ def check_plant(plant):
         _fail(name, f"max_steps must be an integer >= 1, got {plant.max_steps!r}")
     if plant.metric not in METRICS:
         _fail(name, f"unknown metric {plant.metric!r}; choose one of {METRICS}")
+    if plant.fitness not in FITNESSES:
+        _fail(name, f"unknown fitness {plant.fitness!r}; choose one of {FITNESSES}")
+    tolerance = plant.selection_tolerance
+    if not (isinstance(tolerance, (int, float)) and not isinstance(tolerance, bool) and math.isfinite(tolerance)
+            and tolerance >= 0):
+        _fail(name, f"selection_tolerance must be a finite number >= 0, got {tolerance!r}")
+    top = plant.max_fitness
+    if top is not None and not (isinstance(top, (int, float)) and not isinstance(top, bool) and math.isfinite(top)):
+        _fail(name, f"max_fitness must be a finite number or None, got {top!r}")
     if not isinstance(plant.protocol, dict):
         _fail(name, f"protocol must be a dict, got {type(plant.protocol).__name__}")
     for key, value in plant.protocol.items():
@@ -247,7 +348,18 @@ def check_plant(plant):
 # Registry
 # --------------------------------------------------------------------------
 _REGISTRY = {}
-_PROBED = set()  # names whose probe episode passed in this process
+_PROBED = {}  # name -> the plant whose probe episode passed in this process
+
+
+def _paper_plants():
+    from . import paper_plants  # imports this module: here, not at the top
+
+    return paper_plants.PLANTS
+
+
+def _is_paper_plant(plant):
+    """Whether ``plant`` is the spec of a built-in benchmark (:mod:`mcsps_ros.core.paper_plants`)."""
+    return _paper_plants().get(plant.name) is plant
 
 
 def register_plant(plant, replace=False):
@@ -260,14 +372,14 @@ def register_plant(plant, replace=False):
     if old is not None and old is not plant and not replace:
         _fail(plant.name, "a plug-in of this name is already registered (replace=True replaces it)")
     _REGISTRY[plant.name] = plant
-    _PROBED.discard(plant.name)
+    _PROBED.pop(plant.name, None)
     return plant
 
 
 def unregister_plant(name):
     """Remove the plug-in ``name`` from the registry (no error if it is not there)."""
     _REGISTRY.pop(name, None)
-    _PROBED.discard(name)
+    _PROBED.pop(name, None)
 
 
 def _entry_points():
@@ -291,7 +403,10 @@ def _load(ep):
 
 
 def find_plant(name):
-    """The registered plug-in ``name``, loading its entry point if it has one; ``None`` if there is none."""
+    """The spec of benchmark ``name``: a built-in's (:mod:`mcsps_ros.core.paper_plants`), or the registered
+    plug-in ``name``, loading its entry point if it has one; ``None`` if there is none."""
+    if name in PROBLEMS:
+        return _paper_plants()[name]
     plant = _REGISTRY.get(name)
     if plant is not None:
         return plant
@@ -302,7 +417,8 @@ def find_plant(name):
 
 
 def plugin_names():
-    """Names of the registered plug-ins and of the installed entry points (none of them loaded)."""
+    """Names of the registered plug-ins and of the installed entry points (none of them loaded); not the
+    built-ins (:func:`benchmark_names` lists them too)."""
     return sorted(set(_REGISTRY) | {ep.name for ep in _entry_points()})
 
 
@@ -356,32 +472,63 @@ class PluginPolicy:
 
     ``family``: ``"gibbs_rbf"``, ``"gibbs_linear"``, ``"tanh_rbf"`` or ``"tanh_linear"``;
     ``centres_per_dim`` and ``sigma`` 0 for the linear ones; ``actions`` empty for a continuous
-    command, ``command_range`` empty for discrete actions.
+    command, ``command_range`` empty for discrete actions. RBF options (:class:`GibbsRBF`): ``centres``
+    (one tuple per dimension, or empty for ``centres_per_dim`` on [0, 1]), ``sigma`` (one or one per
+    dimension), ``scaled``, ``periodic``; the LQR region's ``lqr_gain``, ``lqr_target``, ``lqr_low``,
+    ``lqr_high`` (empty for none; :class:`LQRRegion`).
     """
 
-    def __init__(self, family, centres_per_dim, sigma, bounds, state_low, state_high, actions, command_range):
+    def __init__(self, family, centres_per_dim, sigma, bounds, state_low, state_high, actions, command_range,
+                 centres=(), scaled=True, periodic=(), lqr_gain=(), lqr_target=(), lqr_low=(), lqr_high=()):
         self.family = family
         self.centres_per_dim = int(centres_per_dim)
-        self.sigma = float(sigma)
+        per_dim = isinstance(sigma, (tuple, list, np.ndarray))
+        self.sigma = tuple(float(s) for s in sigma) if per_dim else float(sigma)
         self.bounds = tuple(float(b) for b in bounds)
         self.state_low = np.array(state_low, dtype=np.float64)
         self.state_high = np.array(state_high, dtype=np.float64)
         self.state_span = self.state_high - self.state_low
         self.actions = np.array(actions, dtype=np.float64)
         self.command_range = tuple(float(v) for v in command_range)
+        self.centres = tuple(tuple(float(c) for c in axis) for axis in centres)
+        self.scaled = bool(scaled)
+        self.periodic = tuple(int(k) for k in periodic)
+        self.lqr_gain, self.lqr_target, self.lqr_low, self.lqr_high = (
+            tuple(float(v) for v in part) for part in (lqr_gain, lqr_target, lqr_low, lqr_high))
         d = self.state_low.size
         rbf = family.endswith("_rbf")
-        k = self.centres_per_dim
-        self.centres = (np.linspace(0.0, 1.0, k) if k > 1 else np.array([0.5])) if rbf else np.zeros(1)
-        self.inv_two_sigma_sq = 1.0 / (2.0 * self.sigma ** 2) if rbf else 0.0
-        self.n_features = k ** d if rbf else d
+        if rbf:
+            k = self.centres_per_dim
+            axes = ([np.array(a) for a in self.centres] if self.centres
+                    else [np.linspace(0.0, 1.0, k) if k > 1 else np.array([0.5])] * d)
+            sigmas = self.sigma if per_dim else (self.sigma,) * d
+            # Python floats, as the built-in policies compute 1 / (2 sigma^2).
+            inv = [1.0 / (2.0 * s ** 2) for s in sigmas]
+        else:
+            axes, inv = [np.zeros(0)] * d, [0.0] * d
+        self.centre_values = np.concatenate(axes) if rbf else np.zeros(1)  # every dimension's centres in turn
+        self.centre_offsets = np.array([0] + [a.size for a in axes], dtype=np.int64).cumsum()
+        self.inv_two_sigma_sq = np.array(inv, dtype=np.float64)
+        self.periodic_mask = np.zeros(d, dtype=np.bool_)
+        self.periodic_mask[list(self.periodic)] = True
+        # cos and sin of the centres from libm (math's, not numpy's SIMD loops), as the acrobot's policy takes them.
+        self.centre_cos = np.array([math.cos(c) for c in self.centre_values])
+        self.centre_sin = np.array([math.sin(c) for c in self.centre_values])
+        # The box the features see: the plant's, or the state itself ((s - 0) / 1 is s, bit for bit).
+        self.policy_low = self.state_low.copy() if self.scaled or not rbf else np.zeros(d)
+        self.policy_span = self.state_span.copy() if self.scaled or not rbf else np.ones(d)
+        self.n_features = math.prod(a.size for a in axes) if rbf else d
         self.n_outputs = self.actions.size if family.startswith("gibbs") else 1
         self.n_parameters = self.n_outputs * (1 + self.n_features)
         self.kernel_family = {"gibbs_rbf": plugin_rollout.GIBBS_RBF, "gibbs_linear": plugin_rollout.GIBBS_LINEAR,
                               "tanh_rbf": plugin_rollout.TANH_RBF, "tanh_linear": plugin_rollout.TANH_LINEAR}[family]
         lo, hi = self.command_range if self.command_range else (0.0, 0.0)
-        # The policy's arguments after (params, state, u) in every kernel call.
-        self.kernel_args = (self.state_low, self.state_span, self.centres, self.inv_two_sigma_sq, self.actions, lo, hi)
+        region = tuple(np.array(part, dtype=np.float64)
+                       for part in (self.lqr_gain, self.lqr_target, self.lqr_low, self.lqr_high))
+        # The policy's arguments after (params, state, u) in every kernel call (plugin_rollout's order).
+        self.kernel_args = (self.policy_low, self.policy_span, self.centre_values, self.centre_offsets,
+                            self.inv_two_sigma_sq, self.periodic_mask, self.centre_cos, self.centre_sin,
+                            self.actions, lo, hi, *region)
 
     @classmethod
     def of(cls, plant):
@@ -389,15 +536,24 @@ class PluginPolicy:
         discrete = plant.actions is not None
         if isinstance(spec, Linear):
             family, k, sigma = ("gibbs_linear" if discrete else "tanh_linear"), 0, 0.0
+            rbf = {}
         else:
             family, k, sigma = ("gibbs_rbf" if discrete else "tanh_rbf"), spec.centres_per_dim, spec.sigma
+            rbf = dict(centres=spec.centres or (), scaled=spec.scaled, periodic=spec.periodic)
+            lqr = getattr(spec, "lqr", None)
+            if lqr is not None:
+                rbf.update(lqr_gain=lqr.gain, lqr_target=lqr.target, lqr_low=lqr.low, lqr_high=lqr.high)
         return cls(family, k, sigma, spec.bounds, plant.state_low, plant.state_high,
-                   plant.actions if discrete else (), () if discrete else plant.continuous)
+                   plant.actions if discrete else (), () if discrete else plant.continuous, **rbf)
 
 
 class PluginProblem(Problem):
-    """The plug-in plant ``benchmark`` with its policy: fitness = mean return over M, metric as declared.
+    """The plug-in plant ``benchmark`` with its policy: fitness = the mean over M of each trajectory's return
+    (or return per step, as the spec's ``fitness`` says), metric as declared.
 
+    ``benchmark``: a name (:func:`find_plant`: a plug-in, or a built-in's spec, so that
+    ``PluginProblem("pendulum")`` runs the paper's pendulum through the generic kernels, to compare with
+    ``make_problem("pendulum")``'s own), or a :class:`Plant` (checked, not registered).
     No early cutoffs; recorded batches run in the one-episode kernel (the lanes record nothing). ``maths``
     is accepted for the interface of the built-ins; plug-ins run libm maths only.
     """
@@ -406,7 +562,11 @@ class PluginProblem(Problem):
     selection_tolerance = 0.0
 
     def __init__(self, benchmark, maths="libm"):
-        plant = find_plant(benchmark)
+        if isinstance(benchmark, Plant):
+            plant = check_plant(benchmark)
+            benchmark = plant.name
+        else:
+            plant = find_plant(benchmark)
         if plant is None:
             raise PluginError(unknown_benchmark(benchmark))
         if maths != "libm":
@@ -416,11 +576,13 @@ class PluginProblem(Problem):
         super().__init__(PluginPlant(plant), PluginPolicy.of(plant))
         self.spec = plant
         self.metric_name = plant.metric
+        self.selection_tolerance = float(plant.selection_tolerance)
+        self.max_fitness = None if plant.max_fitness is None else float(plant.max_fitness)
         self.kernels = plugin_rollout.plugin_kernels(plant.start, plant.step, self.policy.kernel_family)
         self.dim = len(plant.state_names)
-        if benchmark not in _PROBED:
+        if _PROBED.get(benchmark) is not plant:
             self._probe()
-            _PROBED.add(benchmark)
+            _PROBED[benchmark] = plant
 
     def _probe(self):
         # Probe episode 0 of key 0 with the zero policy through the plant's own compiled functions (the types
@@ -506,9 +668,15 @@ class PluginProblem(Problem):
             return rollouts.totals
         return rollouts.steps.astype(np.float64)
 
+    def trajectory_fitness(self, rollouts):
+        """A trajectory's return, or with the spec's ``fitness="return_per_step"`` its return / steps."""
+        if self.spec.fitness == "return_per_step":
+            return rollouts.totals / rollouts.steps
+        return rollouts.totals
+
     def fitness(self, rollouts):
-        """Equation (4): the mean return over each policy's M trajectories."""
-        return _row_means(rollouts.totals)
+        """Equation (4): the mean over each policy's M trajectories of :meth:`trajectory_fitness`."""
+        return _row_means(self.trajectory_fitness(rollouts))
 
     def reference_episode(self, params, key, episode):
         """Plain-Python replay of one episode (the ``.py_func`` of the policy and of the plant's functions).
@@ -519,7 +687,7 @@ class PluginProblem(Problem):
         pol, plant = self.policy, self.spec
         d = self.dim
         x, phi = np.empty(d), np.empty(pol.n_features)
-        factors, e = np.empty(d * pol.centres.size), np.empty(max(pol.actions.size, 1))
+        factors, e = np.empty(pol.centre_values.size), np.empty(max(pol.actions.size, 1))
         with np.errstate(over="ignore"):
             s = np.zeros(d)
             plant.start.py_func(np.uint64(key), np.int64(episode), s)
