@@ -118,6 +118,38 @@ def test_best_policy_recording_is_the_batch_rollout_bit_for_bit(cartpole, record
     assert list(first_command.name) == [topics.PLUGIN_COMMAND_JOINT]
 
 
+def test_the_recorder_takes_a_plug_in_by_name_or_as_a_plant_and_refuses_a_bad_plant(cartpole, tmp_path):
+    from types import SimpleNamespace
+
+    from mcsps_ros.recording.bag import McapRecorder
+
+    for benchmark in ("cartpole", cartpole.plant):   # the registered name, or the problem's plant itself
+        path = tmp_path / "one.mcap"
+        with McapRecorder(path, benchmark) as rec:
+            rec.write_step(0, [0.5, 0.0, -0.25, 0.0])
+            with pytest.raises(ValueError, match="a cartpole state has 4 components, got 2"):
+                rec.write_step(1, [0.0, 0.0])
+        meta = read_recording(path).metadata
+        assert (meta["benchmark"], meta["dt"], meta["state_names"], meta["state_units"]) == ("cartpole", 0.02,
+                                                                                              NAMES, UNITS)
+    good = dict(name="mine", dt=0.5, state_names=("a", "b"), state_units=("m", "m/s"))
+    for change, message in [
+            (dict(name=None), "a recorder needs a benchmark name or a plant with name, dt, state_names and "
+                              "state_units; a SimpleNamespace lacks them"),
+            (dict(name="Not a name"), "plant name 'Not a name' is neither a built-in benchmark's nor a plug-in's"),
+            (dict(state_units=("m",)), "plant 'mine': 2 state names and 1 units; one unit per name"),
+            (dict(dt=0.0), "plant 'mine': dt must be a positive number of seconds, got 0.0"),
+            (dict(name="pendulum"), None)]:   # a built-in's name with its layout's 2 components: accepted
+        fields = {k: v for k, v in {**good, **change}.items() if v is not None}
+        if message is None:
+            McapRecorder(tmp_path / "ok.mcap", SimpleNamespace(**fields)).abort()
+            continue
+        with pytest.raises(ValueError) as info:
+            McapRecorder(tmp_path / "bad.mcap", SimpleNamespace(**fields))
+        assert str(info.value).startswith(message) and "\n" not in str(info.value), str(info.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.mcap"]   # nothing left by the refused ones
+
+
 def png_dimensions(path):
     data = Path(path).read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"

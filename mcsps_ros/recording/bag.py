@@ -188,7 +188,7 @@ def recorded_plant(benchmark):
         names, units = [str(v) for v in plant.state_names], [str(v) for v in plant.state_units]
     except (AttributeError, TypeError, ValueError) as exc:
         raise ValueError(f"a recorder needs a benchmark name or a plant with name, dt, state_names and "
-                         f"state_units; {type(plant).__name__} does not do ({exc})") from None
+                         f"state_units; a {type(plant).__name__} lacks them ({exc})") from None
     if not isinstance(name, str) or not (name in JOINTS or _PLUGIN_NAME.match(name)):
         raise ValueError(f"plant name {name!r} is neither a built-in benchmark's nor a plug-in's "
                          f"(lower-case letters, digits and _)")
