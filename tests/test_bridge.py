@@ -412,9 +412,14 @@ def check_training_through_the_bridge(ros, tmp_path, ns, bridge, port, optimizer
         def bridged(name):
             return client.decoded(f"{ns}/{name}", Float64MultiArray)
 
+        # swarm_fitness is volatile: a subscriber matched after a message never gets it, and under load the
+        # bridge matched the optimizer's fitness publisher only after iteration 3 (a busy-loop run of the
+        # suite), so the run also goes on until a fitness message has reached the probe and the client.
         assert probe.wait(lambda: (progress and progress[-1].data[0] >= 3
-                                   and any(m.data[0] >= 3 for m in bridged(topics.PROGRESS)))
-                          or opt.poll() is not None, 120.0), output(opt)
+                                   and any(m.data[0] >= 3 for m in bridged(topics.PROGRESS))
+                                   and fitness_probe.messages[topics.SWARM_FITNESS]
+                                   and bridged(topics.SWARM_FITNESS))
+                          or opt.poll() is not None, 300.0), output(opt)
         assert stop(opt) == [130], output(opt)
         # The last iteration's progress may still be queued in the probe's subscription when the process ends.
 
