@@ -6,10 +6,11 @@ action, key, episode, t, out) -> (reward, terminated)`` (writes the next state
 into ``out``), the state's names, units and scaling box, the actions (discrete
 values, or a continuous range), the policy family (:class:`GibbsRBF`,
 :class:`TanhRBF` with an optional :class:`LQRRegion`, :class:`Linear`), the
-reported metric, the fitness and the protocol's defaults. Random draws come from :func:`mcsps_ros.core.rng.uniform01` with the
-counters the step gets (``PURPOSE_INIT + i`` for the start, ``PURPOSE_NOISE``
-and up for the plant's own noise; ``PURPOSE_ACTION`` is the policy's toss), so
-an episode depends on its key and index only, in any batch.
+reported metric, the fitness and the protocol's defaults. Random draws come
+from :func:`mcsps_ros.core.rng.uniform01` with the counters the step gets
+(``PURPOSE_INIT + i`` for the start, ``PURPOSE_NOISE`` and up for the plant's
+own noise; ``PURPOSE_ACTION`` is the policy's toss), so an episode depends on
+its key and index only, in any batch.
 
 Registry: :func:`register_plant` at run time, or an entry point of the group
 ``mcsps_ros.plants`` (``name = "module:PLANT"``) in an installed package,
