@@ -14,7 +14,7 @@ import subprocess
 import sys
 
 # About equal shares of the compile work (the lane kernels take as long as all the rest of a plant's).
-PARTS = ("gibbs_single", "gibbs_lanes", "acrobot", "wide_vectors")
+PARTS = ("gibbs_single", "gibbs_lanes", "acrobot", "wide_vectors", "plugins")
 
 
 def _as_the_nodes_do(benchmarks):
@@ -87,6 +87,27 @@ def _wide_vectors():
     problem.rollout(rng.uniform(-3.0, 3.0, (12, 30)), np.arange(12).reshape(12, 1), 78, record=True)
 
 
+def _plugins():
+    """The generic plug-in kernels (one set per plug-in's functions and policy family) of the paper's plants'
+    specs and of the example cart-pole, each kernel once: lanes, one episode at a time, recorded."""
+    import numpy as np
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "examples", "cartpole"))
+    import mcsps_cartpole
+
+    from mcsps_ros.core import paper_plants
+    from mcsps_ros.core.plugins import PluginProblem
+
+    rng = np.random.default_rng(0)
+    for spec in (*paper_plants.PLANTS.values(), mcsps_cartpole.PLANT):
+        problem = PluginProblem(spec)
+        params = rng.uniform(-1.0, 1.0, (2, problem.n_parameters))
+        episodes = np.arange(16).reshape(2, 8)
+        problem.rollout(params, episodes, 5)
+        problem.rollout(params[:1], episodes[:1, :2], 5, record=True)
+        problem.run_scalar(params, episodes, 5)
+
+
 def _environ(part):
     if part != "wide_vectors":
         return None
@@ -117,4 +138,5 @@ if __name__ == "__main__":
     # One episode at a time (gibbs_batch), searches, gradient, and what the nodes compile at their start:
     {"gibbs_single": lambda: (_gibbs(2, True), _as_the_nodes_do(["pendulum", "mountain_car"])),
      "gibbs_lanes": lambda: _gibbs(40, False),   # batches of 8 and more episodes (gibbs_lanes_batch)
-     "acrobot": lambda: (_acrobot(), _as_the_nodes_do(["acrobot"])), "wide_vectors": _wide_vectors}[sys.argv[1]]()
+     "acrobot": lambda: (_acrobot(), _as_the_nodes_do(["acrobot"])), "wide_vectors": _wide_vectors,
+     "plugins": _plugins}[sys.argv[1]]()
