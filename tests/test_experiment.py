@@ -151,3 +151,37 @@ def test_ctrl_c_keeps_finished_trials(tmp_path):
     for t in res.trials:
         assert t["iteration"] == list(range(41))
     assert np.all(res.matrix("metric") >= 1)
+
+
+def _hold_lock_until_killed(lock, holding):
+    """A pool worker's start (experiment._worker_init), then inside ``lock`` until a signal ends the process:
+    as a worker inside the result queue's put when Pool.terminate() ends it."""
+    experiment._worker_init()
+    with lock:
+        holding.set()
+        while True:
+            time.sleep(1.0)   # the child's idle wait; the test waits on events
+
+
+def test_a_pool_worker_ended_by_sigterm_releases_the_locks_it_holds():
+    """Pool.terminate() ends its workers with SIGTERM; a worker killed inside the result queue's lock left
+    it held and terminate() waited forever for the parent's task thread (a busy-loop run of the suite hung
+    so in test_lockstep's shared-pool test). A worker of ours exits through an exception instead, which
+    releases the lock: the parent can take it, and the worker's status is 128 + SIGTERM."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")   # as experiment.worker_pool starts its workers
+    lock, holding = ctx.Lock(), ctx.Event()
+    worker = ctx.Process(target=_hold_lock_until_killed, args=(lock, holding))
+    worker.start()
+    try:
+        assert holding.wait(timeout=120), "the worker never took the lock"
+        worker.terminate()
+        assert lock.acquire(timeout=120), "the lock stayed held by the ended worker"
+        lock.release()
+        worker.join(timeout=120)
+        assert worker.exitcode == 128 + signal.SIGTERM
+    finally:
+        if worker.is_alive():
+            worker.kill()
+            worker.join(timeout=30)

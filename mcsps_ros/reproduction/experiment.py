@@ -386,9 +386,18 @@ def _one_thread():
     numba.set_num_threads(1)  # one trial per core: no oversubscription
 
 
+def _exit_on_sigterm(signum, frame):
+    raise SystemExit(128 + signum)
+
+
 def _worker_init():
     # Ctrl-C reaches the whole process group; only the parent handles it, then ends the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Pool.terminate() ends the workers with SIGTERM. Killed outright, a worker that was inside the result
+    # queue's put (it holds the queue's lock, shared with the parent's task thread) never releases it, and
+    # terminate() then waits forever for that thread (seen under a busy loop, where a worker is often
+    # preempted holding the lock). As an exception, the signal unwinds the put, which releases the lock.
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     _one_thread()
 
 
