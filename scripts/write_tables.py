@@ -159,6 +159,14 @@ def rollout_targets_table(doc):
     return table(["plant", "episodes per call", "cores", "kernel", "steps/s", "target", "ratio"], out)
 
 
+def rollout_plugins_table(doc):
+    """A plug-in's lane speed beside the pendulum's (same batch and cores, measured in the same run)."""
+    out = [[PLANT.get(r["plant"], r["plant"]), r["batch"], r["cores"], r["kernel"], mega(r["steps_per_s"]),
+            f"{r['vs_pendulum_lanes']:.2f}" if "vs_pendulum_lanes" in r else "-"]
+           for r in doc["rows"]]
+    return table(["plant", "episodes per call", "cores", "kernel", "steps/s", "share of the pendulum's lanes"], out)
+
+
 def readme_performance_table(doc):
     """The README's small table: one core, 256 episodes per call, each kernel."""
     by = {(r["plant"], r["kernel"]): r["steps_per_s"] for r in doc["rows"] if r["batch"] == 256 and r["cores"] == 1}
@@ -407,6 +415,8 @@ COMMANDS = {
     "rollout": "python benchmarks/rollout.py --json docs/data/rollout.json",
     "rollout_targets": "python benchmarks/rollout.py --vector-width 512 --batches 256 --cores 1 --kernels lanes-vector "
                        "--json docs/data/rollout_targets.json",
+    "rollout_plugins": "python benchmarks/rollout.py --plants pendulum cartpole --batches 256 --cores 1 --kernels "
+                       "lanes --json docs/data/rollout_plugins.json",
     "ros_loop": "python benchmarks/ros_loop.py --json docs/data/ros_loop.json",
     "realtime_rate": "python benchmarks/realtime_rate.py --json docs/data/realtime_rate.json",
     "reproduce": "python benchmarks/reproduce.py --quiet --json docs/data/reproduce.json",
@@ -427,6 +437,7 @@ TABLES = {
     "rollout": ("rollout", "rollout", rollout_table),
     "rollout_targets": ("rollout_targets", "rollout", rollout_targets_table),
     "readme_performance": ("rollout", "rollout", readme_performance_table),
+    "rollout_plugins": ("rollout_plugins", "rollout", rollout_plugins_table),
     "ros_loop": ("ros_loop", "ros_loop", ros_loop_table),
     "ros_fleet": ("ros_loop", "ros_loop", ros_fleet_table),
     "realtime_rate": ("realtime_rate", "realtime_rate", realtime_rate_table),
