@@ -89,17 +89,21 @@ def _wide_vectors():
 
 def _plugins():
     """The generic plug-in kernels (one set per plug-in's functions and policy family) of the paper's plants'
-    specs and of the example cart-pole, each kernel once: lanes, one episode at a time, recorded."""
+    specs, the example cart-pole and test_plugins.py's mountain car (discrete and continuous), each kernel
+    once: lanes, one episode at a time, recorded."""
+    import dataclasses
+
     import numpy as np
 
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "examples", "cartpole"))
+    import test_plugins  # its mountain car's functions (and it puts examples/cartpole on sys.path)
     import mcsps_cartpole
 
     from mcsps_ros.core import paper_plants
-    from mcsps_ros.core.plugins import PluginProblem
+    from mcsps_ros.core.plugins import PluginProblem, TanhRBF
 
+    continuous_car = dataclasses.replace(test_plugins.CAR, actions=None, continuous=(-1.0, 1.0), policy=TanhRBF())
     rng = np.random.default_rng(0)
-    for spec in (*paper_plants.PLANTS.values(), mcsps_cartpole.PLANT):
+    for spec in (*paper_plants.PLANTS.values(), mcsps_cartpole.PLANT, test_plugins.CAR, continuous_car):
         problem = PluginProblem(spec)
         params = rng.uniform(-1.0, 1.0, (2, problem.n_parameters))
         episodes = np.arange(16).reshape(2, 8)
