@@ -480,7 +480,12 @@ def test_lockstep_clock_drives_nodes_on_sim_time(ros, tmp_path):
         rollouts.rollout(np.zeros((1, problem.n_parameters)), np.array([[0]]), 0)
         clocks = probe.messages[topics.CLOCK]
         assert probe.wait(lambda: clocks and clocks[-1].clock.sec == 20, TIMEOUT)  # 2000 steps of 0.01 s
-        assert probe.wait(lambda: node.get_clock().now().nanoseconds == 20 * 10 ** 9, TIMEOUT)
+        # rclpy's TimeSource takes /clock best effort, depth 1: under load the last samples of the episode's
+        # 2000 can be lost on their way to it (a busy-loop run of the suite lost the very last), and sim time
+        # then stands at the last one it got. It follows the episode to its last half second, never past it.
+        end = 20 * 10 ** 9
+        assert probe.wait(lambda: node.get_clock().now().nanoseconds >= end - 5 * 10 ** 8, TIMEOUT)
+        assert node.get_clock().now().nanoseconds <= end
     finally:
         probe.close()
         ros.drop(node)
