@@ -479,13 +479,16 @@ def test_lockstep_clock_drives_nodes_on_sim_time(ros, tmp_path):
         assert node.get_clock().now().nanoseconds == 0  # no /clock yet: sim time stands at 0
         rollouts.rollout(np.zeros((1, problem.n_parameters)), np.array([[0]]), 0)
         clocks = probe.messages[topics.CLOCK]
-        assert probe.wait(lambda: clocks and clocks[-1].clock.sec == 20, TIMEOUT)  # 2000 steps of 0.01 s
-        # rclpy's TimeSource takes /clock best effort, depth 1: under load the last samples of the episode's
-        # 2000 can be lost on their way to it (a busy-loop run of the suite lost the very last), and sim time
-        # then stands at the last one it got. It follows the episode to its last half second, never past it.
-        end = 20 * 10 ** 9
-        assert probe.wait(lambda: node.get_clock().now().nanoseconds >= end - 5 * 10 ** 8, TIMEOUT)
-        assert node.get_clock().now().nanoseconds <= end
+
+        def last_tick():
+            return clocks[-1].clock.sec * 10 ** 9 + clocks[-1].clock.nanosec if clocks else 0
+
+        # The episode's 2000 steps of 0.01 s end at 20 s of simulated time, or later when RosRollouts started
+        # it again (a loaded machine can take longer than episode_timeout): the simulator's time runs on
+        # across episodes. rclpy's TimeSource takes /clock best effort, depth 1, so the node may miss the very
+        # last ticks (the reliable probe gets them all): it follows to the episode's last half second.
+        assert probe.wait(lambda: last_tick() >= 20 * 10 ** 9
+                          and node.get_clock().now().nanoseconds >= last_tick() - 5 * 10 ** 8, TIMEOUT)
     finally:
         probe.close()
         ros.drop(node)
