@@ -114,6 +114,20 @@ def start_node(name, namespace=None, *ros_args, log_dir=None, cwd=None):
     return proc
 
 
+def start_example_module(example, module, log_dir, *args):
+    """``python -m MODULE ARGS`` of an example package that is not installed (its folder ``example`` first on
+    PYTHONPATH), as its own process with its stdout/stderr in files of ``log_dir`` (read by :func:`output`)."""
+    env = os.environ.copy()
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(example), env.get("PYTHONPATH")]))
+    name = module.rsplit(".", 1)[-1]
+    stem = f"{name}-{uuid.uuid4().hex[:6]}"
+    with open(os.path.join(log_dir, f"{stem}.out"), "w") as out, open(os.path.join(log_dir, f"{stem}.err"), "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", module, *args], env=env, stdout=out, stderr=err,
+                                start_new_session=True, preexec_fn=die_with_parent())
+    proc.log_dir, proc.log_stem, proc.node_name = str(log_dir), stem, name
+    return proc
+
+
 def output(proc):
     """(stdout, stderr) text of a process started with ``log_dir``."""
     texts = []

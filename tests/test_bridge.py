@@ -32,7 +32,7 @@ from mcsps_ros import topics
 from mcsps_ros.nodes.bridge import FORWARDED, INSTALL_HINT
 from mcsps_ros.nodes.common import CLOCK_QOS, PROGRESS_QOS, STREAM_QOS, UPDATE_QOS
 from mcsps_ros.recording.bag import CHANNELS, DEFINITIONS
-from ros_helpers import Probe, die_with_parent, output, start_node, stop, unique_namespace
+from ros_helpers import Probe, output, start_example_module, start_node, stop, unique_namespace
 
 pytestmark = pytest.mark.ros  # starts ROS node processes or servers
 
@@ -348,17 +348,8 @@ def test_an_external_tuning_reaches_the_client_with_the_tuned_names(ros, tmp_pat
     Foxglove client through the bridge as for a training of the package's own policies, and the best holds
     the three gains under their names."""
     ns, logs = unique_namespace(), str(tmp_path)
-    example = ROOT / "examples" / "pid_tuning"
-    env = os.environ.copy()
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(example), env.get("PYTHONPATH")]))
-    pair = []
-    for module in ("simulator_node", "controller_node"):
-        with open(os.path.join(logs, f"{module}.out"), "w") as out, open(os.path.join(logs, f"{module}.err"), "w") as err:
-            proc = subprocess.Popen([sys.executable, "-m", f"pid_tuning.{module}", "--ros-args", "-r", f"__ns:={ns}"],
-                                    env=env, stdout=out, stderr=err, start_new_session=True,
-                                    preexec_fn=die_with_parent())
-        proc.log_dir, proc.log_stem, proc.node_name = logs, module, module
-        pair.append(proc)
+    pair = [start_example_module(ROOT / "examples" / "pid_tuning", f"pid_tuning.{module}", logs, "--ros-args", "-r",
+                                 f"__ns:={ns}") for module in ("simulator_node", "controller_node")]
     task = Path(tmp_path, "task.yaml")   # the example's task with names relative to the optimizer's namespace
     task.write_text("/**/optimizer:\n  ros__parameters:\n    evaluator: external\n    external:\n"
                     "      target_node: pid_controller\n      parameters: [kp, ki, kd]\n"

@@ -30,7 +30,7 @@ from mcsps_ros.nodes import external_evaluator
 from mcsps_ros.nodes.common import PROGRESS_QOS
 from mcsps_ros.nodes.external_evaluator import ExternalEvaluationError, ExternalRollouts
 from ros_helpers import (Probe, assert_checkpoint_matches, call_service, die_with_parent, output, run_node_cmd,
-                         start_node, stop, unique_namespace)
+                         start_example_module, start_node, stop, unique_namespace)
 
 pytestmark = pytest.mark.ros  # rclpy nodes in this process, and node processes
 
@@ -433,16 +433,8 @@ GAIN_RANGES = (np.array([PID_PARAMETERS[g][1] for g in GAINS]), np.array([PID_PA
 def pid_node(module, namespace, log_dir, *ros_args):
     """Start one of the example's nodes (``simulator_node``, ``controller_node``) as its own process, as a user
     would, from the example's folder on PYTHONPATH (it is not installed in the test environment)."""
-    env = os.environ.copy()
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [EXAMPLE, env.get("PYTHONPATH")]))
-    stem = f"{module}-{os.urandom(3).hex()}"
-    out = open(os.path.join(log_dir, f"{stem}.out"), "w")
-    err = open(os.path.join(log_dir, f"{stem}.err"), "w")
-    proc = subprocess.Popen([sys.executable, "-m", f"pid_tuning.{module}", "--ros-args", "-r", f"__ns:={namespace}",
-                             *ros_args], env=env, stdout=out, stderr=err, start_new_session=True,
-                            preexec_fn=die_with_parent())
-    proc.log_dir, proc.log_stem, proc.node_name = log_dir, stem, module
-    return proc
+    return start_example_module(EXAMPLE, f"pid_tuning.{module}", log_dir, "--ros-args", "-r", f"__ns:={namespace}",
+                                *ros_args)
 
 
 def pid_copy(namespace, log_dir):

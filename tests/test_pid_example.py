@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 import yaml
 
-from ros_helpers import assert_bits_equal, call_service, die_with_parent, output, stop, unique_namespace
+from ros_helpers import (assert_bits_equal, call_service, die_with_parent, output, start_example_module, stop,
+                         unique_namespace)
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "pid_tuning"
 sys.path.insert(0, str(EXAMPLE))
@@ -160,15 +161,8 @@ def test_the_package_is_an_ament_python_package():
 
 def start(module, namespace, log_dir, *ros_args):
     """``python -m pid_tuning.<module>`` as its own process, with the example on its PYTHONPATH."""
-    env = os.environ.copy()
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(EXAMPLE), env.get("PYTHONPATH")]))
-    stem = f"{module}-{uuid.uuid4().hex[:6]}"
-    cmd = [sys.executable, "-m", f"pid_tuning.{module}", "--ros-args", "-r", f"__ns:={namespace}", *ros_args]
-    with open(log_dir / f"{stem}.out", "w") as out, open(log_dir / f"{stem}.err", "w") as err:
-        proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=err, start_new_session=True,
-                                preexec_fn=die_with_parent())
-    proc.log_dir, proc.log_stem, proc.node_name = str(log_dir), stem, module
-    return proc
+    return start_example_module(EXAMPLE, f"pid_tuning.{module}", log_dir, "--ros-args", "-r", f"__ns:={namespace}",
+                                *ros_args)
 
 
 class Pair:
@@ -421,15 +415,7 @@ def test_the_launched_tuning_runs_to_its_end_and_sets_the_gains(tmp_path):
     commands, _ = launch(params_dir=str(tmp_path), tune="true", namespace=namespace, task_file=str(task_path))
     modules = {**{name: f"pid_tuning.{module.split('.')[-1]}" for name, module in console_scripts().items()},
                "optimizer": "mcsps_ros.nodes.optimizer"}
-    env = os.environ.copy()
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(EXAMPLE), env.get("PYTHONPATH")]))
-    procs = {}
-    for argv in commands:
-        with open(tmp_path / f"{argv[0]}.out", "w") as out, open(tmp_path / f"{argv[0]}.err", "w") as err:
-            procs[argv[0]] = proc = subprocess.Popen([sys.executable, "-m", modules[argv[0]], *argv[1:]], env=env,
-                                                     stdout=out, stderr=err, start_new_session=True,
-                                                     preexec_fn=die_with_parent())
-        proc.log_dir, proc.log_stem, proc.node_name = str(tmp_path), argv[0], argv[0]
+    procs = {argv[0]: start_example_module(EXAMPLE, modules[argv[0]], tmp_path, *argv[1:]) for argv in commands}
     optimizer = procs.pop("optimizer")
     try:
         status = optimizer.wait(timeout=600.0)   # bounds a hang only
