@@ -13,7 +13,8 @@ import os
 import subprocess
 import sys
 
-# About equal shares of the compile work (the lane kernels take as long as all the rest of a plant's).
+# One process each, all at once: both cores stay busy while two parts are left. The parts are not equal
+# shares (gibbs_lanes and plugins compile about 2.5 times as long as wide_vectors).
 PARTS = ("gibbs_single", "gibbs_lanes", "acrobot", "wide_vectors", "plugins")
 
 
