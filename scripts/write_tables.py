@@ -46,6 +46,7 @@ MACHINE_FIELDS = ("cpu", "cores")
 ROW_FIELDS = {
     "rollout": ("plant", "kernel", "batch", "cores", "steps_per_s"),
     "ros_loop": ("setup", "steps_per_s", "same_returns"),
+    "gym_rollout": ("env", "policy", "batch", "steps_per_s", "make_vec_steps_per_s", "ratio"),
     "reproduce": ("run", "experiment", "wall_seconds", "headline"),
     "realtime_rate": ("check", "measured", "target", "unit", "bounds", "ok"),
     "compile_time": ("case",),
@@ -165,6 +166,13 @@ def rollout_plugins_table(doc):
             f"{r['vs_pendulum_lanes']:.2f}" if "vs_pendulum_lanes" in r else "-"]
            for r in doc["rows"]]
     return table(["plant", "episodes per call", "cores", "kernel", "steps/s", "share of the pendulum's lanes"], out)
+
+
+def gym_rollout_table(doc):
+    """train --gym's rollouts beside a gymnasium.make_vec loop, per environment and batch (same run)."""
+    out = [[r["env"], r["policy"], r["batch"], number(r["steps_per_s"], 0), number(r["make_vec_steps_per_s"], 0),
+            f"{r['ratio']:.2f}x"] for r in doc["rows"]]
+    return table(["environment", "policy", "episodes per call", "steps/s", "make_vec loop, steps/s", "ratio"], out)
 
 
 def readme_performance_table(doc):
@@ -417,6 +425,7 @@ COMMANDS = {
                        "--json docs/data/rollout_targets.json",
     "rollout_plugins": "python benchmarks/rollout.py --plants pendulum cartpole --batches 256 --cores 1 --kernels "
                        "lanes --json docs/data/rollout_plugins.json",
+    "gym_rollout": "python benchmarks/gym_rollout.py --json docs/data/gym_rollout.json",
     "ros_loop": "python benchmarks/ros_loop.py --json docs/data/ros_loop.json",
     "realtime_rate": "python benchmarks/realtime_rate.py --json docs/data/realtime_rate.json",
     "reproduce": "python benchmarks/reproduce.py --quiet --json docs/data/reproduce.json",
@@ -438,6 +447,7 @@ TABLES = {
     "rollout_targets": ("rollout_targets", "rollout", rollout_targets_table),
     "readme_performance": ("rollout", "rollout", readme_performance_table),
     "rollout_plugins": ("rollout_plugins", "rollout", rollout_plugins_table),
+    "gym_rollout": ("gym_rollout", "gym_rollout", gym_rollout_table),
     "ros_loop": ("ros_loop", "ros_loop", ros_loop_table),
     "ros_fleet": ("ros_loop", "ros_loop", ros_fleet_table),
     "realtime_rate": ("realtime_rate", "realtime_rate", realtime_rate_table),

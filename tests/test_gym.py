@@ -76,8 +76,8 @@ def plain_loop(problem, params, seed):
 
 
 def test_done_mask_counts_steps_and_rewards_as_a_plain_env_loop(cartpole):
-    """Episodes ending at different steps in one vector environment (autoreset after each end): each counts its
-    own steps and rewards only, bit for bit those of a plain single-env loop with the same seed and actions."""
+    """Episodes ending at different steps in one batch: each counts its own steps and rewards only, bit for bit
+    those of a plain single-env loop with the same seed and actions."""
     key = 99
     episodes = np.arange(12).reshape(3, 4) + 1000
     cartpole.max_envs = 5  # 12 episodes in chunks of 5, 5 and 2
@@ -211,6 +211,37 @@ def test_vector_entry_point_is_used_when_it_seeds_each_env_as_make_does(toy_envs
     with GymProblem(one_seed) as problem:
         assert problem.vectorization == "sync"
         assert problem.rollout(params, episodes, 5).totals.tolist() == rollouts.totals.tolist()
+
+
+class CountedWalk(ToyWalk):
+    """ToyWalk counting every step taken by any of its instances."""
+
+    steps_taken = 0
+
+    def step(self, action):
+        CountedWalk.steps_taken += 1
+        return super().step(action)
+
+
+def test_the_sync_path_steps_only_the_episodes_still_running():
+    """An episode that ended is not stepped again: the environments take exactly the steps the episodes count
+    (a vector environment would step every sub-environment until the batch's longest episode ended)."""
+    gymnasium.register("MCSPSCountedWalk-v0", entry_point=CountedWalk, max_episode_steps=40)
+    try:
+        with GymProblem("MCSPSCountedWalk-v0") as problem:
+            assert problem.vectorization == "sync"
+            params = np.array([[0.0, 0.0, 0.0, 1.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0]])
+            episodes = np.arange(30).reshape(3, 10)
+            CountedWalk.steps_taken = 0
+            rollouts = problem.rollout(params, episodes, 5)
+            assert CountedWalk.steps_taken == rollouts.steps.sum()
+            assert rollouts.steps.max() == 40 and rollouts.steps.min() < 10  # lengths that differ, in one batch
+            for p in range(3):
+                for m in range(10):
+                    assert (rollouts.steps[p, m], rollouts.totals[p, m]) == plain_loop(
+                        problem, params[p], reset_seed(5, episodes[p, m])), (p, m)
+    finally:
+        del gymnasium.registry["MCSPSCountedWalk-v0"]
 
 
 def test_cartpole_runs_sync(cartpole):
@@ -395,7 +426,7 @@ def test_cartpole_reaches_475_on_fresh_episodes_of_the_retest_stream(cartpole):
 def test_pendulum_reaches_minus_200_on_fresh_episodes_of_the_retest_stream(pendulum):
     """rbf policy (K = 3: 28 parameters), 25 particles, M = 1, 150 iterations (7,525 training episodes), re-tests
     on 1 episode; the final selection over every personal best on 50 re-test episodes, confirmed on 100 further
-    fresh episodes. About 45 s of CPU. This budget is seed-dependent (docs/gym.md): seed 1 gets there (-187.7),
+    fresh episodes. About a minute of CPU. This budget is seed-dependent (docs/gym.md): seed 1 gets there (-187.7),
     seeds 2 and 3 end at -244.5 and -262.2."""
     search = MonteCarloSwarmPolicySearch(pendulum, seed=1, trajectories=1, retest_trajectories=1, size=25)
     history = search.run(150)

@@ -12,26 +12,29 @@ a :class:`GymError` naming the ``gym`` extra.
 Episodes. Episode ``e`` of rollout key ``k`` starts with ``reset(seed=S)``,
 ``S = reset_seed(k, e)`` (:func:`reset_seed`: the 64-bit SplitMix64 hash of
 the two integers that :mod:`mcsps_ros.core.rng` uses for its draws, under the
-purpose :data:`PURPOSE_GYM_RESET`). A request of P policies x M episodes is
-one vector environment of ``num_envs = P M`` (chunks of at most
-:attr:`GymProblem.max_envs`), reset with all its seeds at once; an episode
-ends at ``terminated`` or ``truncated`` (gymnasium's time limit). The vector
-environment autoresets a finished sub-environment on its next step: a done
-mask stops counting its steps and rewards at its end, and the batch steps on
-until every episode has ended. ``Rollouts.totals`` is the return (the sum of
-rewards, in float64, in step order) and ``Rollouts.steps`` the episode's
-length, as the same seed and the same actions give in a plain
-``gymnasium.make(ENV_ID)`` loop. Fitness (equation 4) = the mean return over
-the M episodes; the metric = the mean return (on the re-test stream, for
-the reports).
+purpose :data:`PURPOSE_GYM_RESET`). A request of P policies x M episodes
+runs ``n = P M`` sub-environments side by side (chunks of at most
+:attr:`GymProblem.max_envs`), each reset from its own seed; an episode ends
+at ``terminated`` or ``truncated`` (gymnasium's time limit).
+``Rollouts.totals`` is the return (the sum of rewards, in float64, in step
+order) and ``Rollouts.steps`` the episode's length, as the same seed and the
+same actions give in a plain ``gymnasium.make(ENV_ID)`` loop. Fitness
+(equation 4) = the mean return over the M episodes; the metric = the mean
+return (on the re-test stream, for the reports).
 
 Vectorisation. ``vector_entry_point`` when the environment registers one and
 it resets each sub-environment from its own seed, as ``gymnasium.make`` does
-(checked once, on two sub-environments); else ``sync``. An episode must not
-depend on the batch it runs in (the swarm's look-ahead and ``experiment``'s
-lockstep groups batch episodes differently and promise the same history):
-CartPole-v1's vector entry point takes one seed for the whole batch and draws
-every start from one generator, so CartPole runs ``sync``.
+(checked once, on two sub-environments; its next-step autoreset is masked:
+the batch steps on until every episode has ended); else ``sync``: the problem
+keeps one ``gymnasium.make(ENV_ID)`` per sub-environment of its largest batch
+and steps them itself, the observations batched in the observation space's dtype as
+gymnasium's ``SyncVectorEnv`` batches them (so the policy sees the same
+bits), without its per-step copies and autoresets: an episode that ended costs
+nothing more. An episode must not depend on the batch it runs in (the swarm's
+look-ahead and ``experiment``'s lockstep groups batch episodes differently and
+promise the same history): CartPole-v1's vector entry point takes one seed for
+the whole batch and draws every start from one generator, so CartPole runs
+``sync``.
 
 Policies, on the observation scaled to [-1, 1] per component: ``(x - mid) /
 half`` from the Box bounds where both are finite, ``tanh(x /``
@@ -112,7 +115,7 @@ class GymProblem(Problem):
 
     Noisy (episodes differ by their reset seed), no early cutoffs, no recorded per-step arrays. The
     problem is its own ``policy`` (its options say everything a checkpoint must compare). Closes its
-    vector environments on :meth:`close` (or as a context manager).
+    environments on :meth:`close` (or as a context manager).
     """
 
     name = "gym"
@@ -137,7 +140,8 @@ class GymProblem(Problem):
         self.policy = self
         self.plant = None
         self._gym = gym
-        self._vector_envs = OrderedDict()  # num_envs -> vector environment
+        self._vector_envs = OrderedDict()  # num_envs -> vector environment (vector_entry_point)
+        self._single_envs = []  # the sync path's environments, one per sub-environment of the largest batch
         self.max_envs = MAX_ENVS
         try:
             env = gym.make(env_id)
@@ -283,9 +287,11 @@ class GymProblem(Problem):
         return env
 
     def close(self):
-        """Close every vector environment this problem holds."""
+        """Close every environment this problem holds."""
         while self._vector_envs:
             self._vector_envs.popitem()[1].close()
+        while self._single_envs:
+            self._single_envs.pop().close()
 
     def __enter__(self):
         return self
@@ -319,7 +325,9 @@ class GymProblem(Problem):
         return Rollouts(totals.reshape(episodes.shape), steps.reshape(episodes.shape))
 
     def _play(self, weights, seeds):
-        """Returns and lengths of one vector environment's episodes, sub-environment i from ``seeds[i]``."""
+        """Returns and lengths of ``len(seeds)`` episodes side by side, episode i from ``seeds[i]``."""
+        if self.vectorization == "sync":
+            return self._play_single_envs(weights, seeds)
         n = len(seeds)
         env = self._vector_env(n)
         obs, _ = env.reset(seed=list(seeds))
@@ -334,6 +342,33 @@ class GymProblem(Problem):
             steps[alive] += 1
             alive &= ~(np.asarray(terminated) | np.asarray(truncated)) & (steps < cap)
         return totals, steps
+
+    def _play_single_envs(self, weights, seeds):
+        """:meth:`_play` on this problem's own ``gymnasium.make`` environments, stepping the running ones only."""
+        n = len(seeds)
+        while len(self._single_envs) < n:
+            self._single_envs.append(self._gym.make(self.env_id))
+        envs = self._single_envs[:n]
+        obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
+        # Python floats and ints: the same IEEE double sums as float64 arrays, cheaper one element at a time.
+        totals = [0.0] * n
+        steps = [0] * n
+        cap = self.max_steps or STEP_CAP
+        dtype = self.observation_space.dtype
+        running = list(range(n))
+        while running:
+            # Batched in the space's dtype, as SyncVectorEnv batches them: the policy sees the same bits.
+            batch = np.stack([obs[i] for i in running]).astype(dtype, copy=False)
+            actions = self.actions(weights[running], batch)
+            still = []
+            for action, i in zip(actions, running):
+                obs[i], reward, terminated, truncated, _ = envs[i].step(action)
+                totals[i] += float(reward)
+                steps[i] += 1
+                if not (terminated or truncated) and steps[i] < cap:
+                    still.append(i)
+            running = still
+        return np.array(totals, dtype=np.float64), np.array(steps, dtype=np.int64)
 
     def trajectory_metric(self, rollouts):
         """The return of each episode (the reports' metric is the mean return)."""
