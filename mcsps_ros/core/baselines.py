@@ -202,6 +202,7 @@ class _Baseline:
         self._reported = None      # (position, evaluation index or -1) of the latest row's pick
         self._retested = None      # (position, metric) of the last re-test
         self._global_state = None  # this method's own state of NumPy's global generator
+        self._holding_global_rng = False  # inside _own_global_rng (an inner one then swaps nothing)
 
     # -- what a subclass provides ---------------------------------------------------------------------------
     def _start(self, budget):
@@ -227,20 +228,23 @@ class _Baseline:
     # -- NumPy's global generator, per method ------------------------------------------------------------------
     @contextlib.contextmanager
     def _own_global_rng(self):
-        """Inside: a call into the library, NumPy's global generator in this method's own state (for
-        libraries that draw from it, ``_uses_global_rng``) and the library's warnings silenced."""
+        """Inside: calls into the library, NumPy's global generator in this method's own state (for
+        libraries that draw from it, ``_uses_global_rng``) and the library's warnings silenced; the caller's
+        state is back on leaving. Nested, the inner one changes nothing."""
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the libraries' notes (flat fitness, settings) are not ours to print
-            if not self._uses_global_rng:
+            if not self._uses_global_rng or self._holding_global_rng:  # nested: the outer one swaps
                 yield
                 return
             with _GLOBAL_RNG:
                 outside = np.random.get_state()
                 if self._global_state is not None:
                     np.random.set_state(self._global_state)
+                self._holding_global_rng = True
                 try:
                     yield
                 finally:
+                    self._holding_global_rng = False
                     self._global_state = np.random.get_state()
                     np.random.set_state(outside)
 
@@ -309,21 +313,28 @@ class _Baseline:
                 self._start(self.budget)
         start = time.perf_counter()
         goal = min(self.checkpoint(target) // self.per_estimate, self.budget)
+        batch = None
         while len(self.history) <= target and self.evaluations < goal:
-            batch = self._ask_within(goal - self.evaluations)
+            if batch is None:
+                batch = self._ask_within(goal - self.evaluations)
             rollouts = yield self.trainer.request(np.clip(batch, self.lower, self.upper))
             fitness = self.problem.fitness(rollouts)
             rows, told = [], 0  # rows: (row, pick) of the checkpoints this batch reaches
-            for j, f in enumerate(fitness):
-                self._keep(float(f), self.evaluations, batch[j])
-                self.evaluations += 1
-                row = len(self.history) + len(rows)
-                if row <= target and self.evaluations * self.per_estimate == self.checkpoint(row):
-                    # What the method reports after its first checkpoint(row) trajectories: told those only.
-                    self._tell_through(told, j + 1, fitness)
-                    told = j + 1
-                    rows.append((row, self._pick_now()))
-            self._tell_through(told, len(fitness), fitness)
+            # One swap of the global generator for the batch's tells, picks and (no row to re-test and report
+            # first) the next ask: nothing else runs between them, and each swap costs two state copies.
+            with self._own_global_rng():
+                for j, f in enumerate(fitness):
+                    self._keep(float(f), self.evaluations, batch[j])
+                    self.evaluations += 1
+                    row = len(self.history) + len(rows)
+                    if row <= target and self.evaluations * self.per_estimate == self.checkpoint(row):
+                        # What the method reports after its first checkpoint(row) trajectories: told those only.
+                        self._tell_through(told, j + 1, fitness)
+                        told = j + 1
+                        rows.append((row, self._pick_now()))
+                self._tell_through(told, len(fitness), fitness)
+                # With no row the history is unchanged, so the loop goes on exactly when evaluations < goal.
+                batch = self._ask_within(goal - self.evaluations) if not rows and self.evaluations < goal else None
             for row, (position, index) in rows:
                 metric = yield from self._retest_requests(position)
                 self._reported = (position, index)
