@@ -183,6 +183,68 @@ def test_pycma_gets_its_own_seed_and_leaves_the_global_generator_alone():
     assert search.settings()["population"] == 14
 
 
+class GlobalDrawer(baselines._Baseline):
+    """A library that draws from NumPy's global generator in every call: its ask, each tell, its pick."""
+
+    method = "global-drawer"
+    _uses_global_rng = True
+
+    def _start(self, budget):
+        np.random.seed(self._seed_ints(1)[0])
+
+    def _ask(self, room):
+        return np.random.uniform(self.lower, self.upper, (min(3, room), self.lower.size))
+
+    def _tell_one(self, j, fitness):
+        np.random.random()
+
+    def _recommendation(self):
+        return np.random.uniform(self.lower, self.upper)
+
+
+def test_a_library_drawing_from_the_global_generator_gets_its_own_draws_alone_and_interleaved():
+    """Two such methods interleaved in one lockstep group each get the history they get alone, and the
+    caller's own draws between their requests are untouched: the swap of the global generator covers each
+    stretch of library calls and ends before anything else runs."""
+    def method(seed):
+        return GlobalDrawer(make_problem("pendulum", maths="vector"), seed=seed, retest_trajectories=3)
+
+    def rows(history):
+        return [(r.iteration, r.best_estimate, r.best_metric, r.trajectories_used, r.best_index) for r in history]
+
+    alone = [rows(method(seed).run(6)) for seed in (1, 2)]
+    assert len(alone[0]) == 7 and alone[0] != alone[1]
+    caller_draws = [0]
+
+    def drawing_between(search):
+        requests = search.requests(6)
+        request = next(requests)
+        while True:
+            np.random.random()  # the caller's own draw, between two of the method's requests
+            caller_draws[0] += 1
+            try:
+                request = requests.send((yield request))
+            except StopIteration as stop:
+                return stop.value
+
+    np.random.seed(77)
+    searches = [method(seed) for seed in (1, 2)]
+    together = run_lockstep([drawing_between(s) for s in searches], searches[0].problem)
+    assert [rows(h) for h in together] == alone
+    reference = np.random.RandomState(77)  # what np.random.seed(77) and the caller's draws alone give
+    reference.random_sample(caller_draws[0])
+    assert caller_draws[0] > 14 and np.random.random() == reference.random_sample()
+    # Nested, the inner one swaps nothing: the draw is the method's next, as with one; the caller's is back after.
+    twin = method(1)
+    twin.run(6)
+    with searches[0]._own_global_rng():
+        with searches[0]._own_global_rng():
+            nested = np.random.random()
+    with twin._own_global_rng():
+        single = np.random.random()
+    assert nested == single and np.random.random() == reference.random_sample()
+
+
 def test_population_options():
     cma_search = experiment.build_method(config_of(PENDULUM + ["--method", "cmaes", "--population", "6"]), [1, 2, 3, 4])
     request = next(cma_search.requests(4))
