@@ -439,6 +439,9 @@ COMMANDS = {
     "reproduce_compare_gradient": "python benchmarks/reproduce_profile.py --compare BEFORE AFTER --only "
                                   "pendulum_gradient mountain_car_gradient --json "
                                   "docs/data/reproduce_compare_gradient.json",
+    "reproduce_compare_baselines": "python benchmarks/reproduce_profile.py --compare BEFORE AFTER --paths "
+                                   "mcsps_ros/core/baselines.py --only pendulum_pso mountain_car_pso acrobot_pso "
+                                   "pendulum_ngopt --json docs/data/reproduce_compare_baselines.json",
 }
 
 # NAME: (data file, its benchmark, how to draw it)
@@ -463,6 +466,7 @@ TABLES = {
     "reproduce_phases": ("reproduce_profile", "reproduce_profile", reproduce_phases_table),
     "reproduce_compare": ("reproduce_compare", "reproduce_compare", reproduce_compare_table),
     "reproduce_compare_gradient": ("reproduce_compare_gradient", "reproduce_compare", reproduce_compare_table),
+    "reproduce_compare_baselines": ("reproduce_compare_baselines", "reproduce_compare", reproduce_compare_table),
 }
 
 
