@@ -321,7 +321,7 @@ class _Baseline:
             fitness = self.problem.fitness(rollouts)
             rows, told = [], 0  # rows: (row, pick) of the checkpoints this batch reaches
             # One swap of the global generator for the batch's tells, picks and (no row to re-test and report
-            # first) the next ask: nothing else runs between them, and each swap costs two state copies.
+            # first) the next ask: nothing else runs between them, and a swap copies its state four times.
             with self._own_global_rng():
                 for j, f in enumerate(fitness):
                     self._keep(float(f), self.evaluations, batch[j])

@@ -24,17 +24,17 @@ return (on the re-test stream, for the reports).
 
 Vectorisation. ``vector_entry_point`` when the environment registers one and
 it resets each sub-environment from its own seed, as ``gymnasium.make`` does
-(checked once, on two sub-environments; its next-step autoreset is masked:
-the batch steps on until every episode has ended); else ``sync``: the problem
+(checked once, on two sub-environments; its next-step autoreset is masked: the
+batch steps on until every episode has ended); else ``sync``: the problem
 keeps one ``gymnasium.make(ENV_ID)`` per sub-environment of its largest batch
 and steps them itself, the observations batched in the observation space's
 dtype as gymnasium's ``SyncVectorEnv`` batches them (so the policy sees the
 same bits), without its per-step copies and autoresets: an episode that ended
-costs nothing more. An episode must not depend on the batch it runs in (the swarm's
-look-ahead and ``experiment``'s lockstep groups batch episodes differently and
-promise the same history): CartPole-v1's vector entry point takes one seed for
-the whole batch and draws every start from one generator, so CartPole runs
-``sync``.
+costs nothing more. An episode must not depend on the batch it runs in (the
+swarm's look-ahead and ``experiment``'s lockstep groups batch episodes
+differently and promise the same history): CartPole-v1's vector entry point
+takes one seed for the whole batch and draws every start from one generator,
+so CartPole runs ``sync``.
 
 Policies, on the observation scaled to [-1, 1] per component: ``(x - mid) /
 half`` from the Box bounds where both are finite, ``tanh(x /``
