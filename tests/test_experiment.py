@@ -120,6 +120,44 @@ def test_torn_last_line_is_ignored(tmp_path):
         load_results(path)
 
 
+# A pool worker as Pool.terminate() finds it: the main thread blocked on the task queue's lock (which the parent
+# holds while it ends the pool), and the SIGTERM handed by the kernel to another of the worker's threads.
+BLOCKED_WORKER = """
+import multiprocessing, signal, sys, threading
+from mcsps_ros.reproduction import experiment
+experiment._worker_init()
+held = multiprocessing.Lock()
+held.acquire()
+def other_thread():
+    sys.stdin.readline()
+    signal.pthread_kill(threading.get_ident(), signal.SIGTERM)
+threading.Thread(target=other_thread, daemon=True).start()
+print("ready", flush=True)
+held.acquire()
+"""
+
+
+def test_a_pool_worker_blocked_on_a_lock_ends_on_a_sigterm_taken_by_another_thread():
+    """The kernel gives a process's SIGTERM to any of its threads that does not block it (numba's and the BLAS's
+    included). Then the main thread, blocked in a semaphore, is not interrupted and never runs the Python
+    handler: Pool.terminate() waited forever for such a worker (seen once in a whole-suite run)."""
+    proc = subprocess.Popen([sys.executable, "-c", BLOCKED_WORKER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline() == "ready\n", proc.stderr.read()
+        wchan = f"/proc/{proc.pid}/task/{proc.pid}/wchan"
+        deadline = time.monotonic() + 60
+        while "futex" not in open(wchan).read():  # the main thread is in the semaphore's wait
+            assert time.monotonic() < deadline and proc.poll() is None, "the worker never blocked"
+            time.sleep(0.01)
+        proc.stdin.write("signal\n")
+        proc.stdin.flush()
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM, proc.stderr.read()
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def test_ctrl_c_keeps_finished_trials(tmp_path):
     """SIGINT to the whole process group (as a terminal's Ctrl-C) mid-run: valid file, finished trials kept."""
     # --lockstep 1: trials finish one by one, so the signal comes two trials in, not after a lockstep group's.

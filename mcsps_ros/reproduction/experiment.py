@@ -80,6 +80,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 import uuid
 
@@ -386,8 +387,37 @@ def _one_thread():
     numba.set_num_threads(1)  # one trial per core: no oversubscription
 
 
+_sigterm_seen = False  # a pool worker's first SIGTERM raises; the copy forwarded to the main thread does not
+
+
 def _exit_on_sigterm(signum, frame):
-    raise SystemExit(128 + signum)
+    global _sigterm_seen
+    if not _sigterm_seen:
+        _sigterm_seen = True
+        raise SystemExit(128 + signum)
+
+
+def _forward_sigterm_to_main_thread():
+    """Send the main thread a SIGTERM of its own whenever the process gets one.
+
+    The kernel hands a process's signal to any thread that does not block it, numba's and the BLAS's
+    included. Python runs its handler in the main thread only, once that thread is back in the interpreter:
+    a main thread blocked in a semaphore (a pool worker waiting for the task queue's lock, which the parent
+    holds while it ends the pool) is not woken, and Pool.terminate() waits for it forever. Whatever thread
+    takes the signal, its C handler writes the signal's number to the wakeup fd; this thread reads it and
+    signals the main thread itself, which interrupts the wait.
+    """
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+    main = threading.main_thread().ident
+
+    def forward():
+        while True:
+            if signal.SIGTERM in os.read(read_end, 64):
+                signal.pthread_kill(main, signal.SIGTERM)
+
+    threading.Thread(target=forward, name="sigterm-to-main-thread", daemon=True).start()
 
 
 def _worker_init():
@@ -398,6 +428,7 @@ def _worker_init():
     # terminate() then waits forever for that thread (seen under a busy loop, where a worker is often
     # preempted holding the lock). As an exception, the signal unwinds the put, which releases the lock.
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    _forward_sigterm_to_main_thread()
     _one_thread()
 
 
