@@ -158,6 +158,28 @@ def test_a_pool_worker_blocked_on_a_lock_ends_on_a_sigterm_taken_by_another_thre
         proc.wait()
 
 
+def test_a_pool_workers_sigterm_never_raises_inside_a_locks_enter_or_exit(monkeypatch):
+    """multiprocessing's Lock.__enter__/__exit__ are Python around the C acquire/release, so a SystemExit raised in
+    them leaves the lock taken (the result queue's, shared with the parent: Pool.terminate() then hangs). There
+    the handler sends the signal again, to be handled at the next instruction boundary; anywhere else it raises,
+    once."""
+    import multiprocessing.synchronize
+    import threading
+
+    sent = []
+    monkeypatch.setattr(experiment.signal, "pthread_kill", lambda thread, signum: sent.append((thread, signum)))
+    monkeypatch.setattr(experiment, "_sigterm_seen", False)
+    for method in (multiprocessing.synchronize.SemLock.__enter__, multiprocessing.synchronize.SemLock.__exit__):
+        frame = type("Frame", (), {"f_code": method.__code__})
+        experiment._exit_on_sigterm(signal.SIGTERM, frame)
+    assert sent == [(threading.main_thread().ident, signal.SIGTERM)] * 2 and not experiment._sigterm_seen
+    with pytest.raises(SystemExit) as stopped:
+        experiment._exit_on_sigterm(signal.SIGTERM, sys._getframe())
+    assert stopped.value.code == 128 + signal.SIGTERM and experiment._sigterm_seen
+    experiment._exit_on_sigterm(signal.SIGTERM, sys._getframe())  # the forwarded copy: nothing more
+    assert len(sent) == 2
+
+
 def test_ctrl_c_keeps_finished_trials(tmp_path):
     """SIGINT to the whole process group (as a terminal's Ctrl-C) mid-run: valid file, finished trials kept."""
     # --lockstep 1: trials finish one by one, so the signal comes two trials in, not after a lockstep group's.

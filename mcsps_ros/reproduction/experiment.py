@@ -77,6 +77,7 @@ if __name__ == "__main__":  # python -m: the signal handler goes in before the i
 import argparse
 import contextlib
 import multiprocessing
+import multiprocessing.synchronize
 import os
 import signal
 import sys
@@ -388,13 +389,24 @@ def _one_thread():
 
 
 _sigterm_seen = False  # a pool worker's first SIGTERM raises; the copy forwarded to the main thread does not
+# multiprocessing's Lock.__enter__ and __exit__ are Python functions around the C acquire and release: raised
+# inside them (at the acquire's return, or before the release), SystemExit leaves the with statement with the
+# lock still taken. The result queue's lock is shared with the parent, whose Pool.terminate() then waits
+# forever for its task thread (a whole-suite run hung so).
+_LOCK_FRAMES = (multiprocessing.synchronize.SemLock.__enter__.__code__,
+                multiprocessing.synchronize.SemLock.__exit__.__code__)
 
 
 def _exit_on_sigterm(signum, frame):
     global _sigterm_seen
-    if not _sigterm_seen:
-        _sigterm_seen = True
-        raise SystemExit(128 + signum)
+    if _sigterm_seen:
+        return
+    if frame is not None and frame.f_code in _LOCK_FRAMES:
+        # Not inside the lock's own frames: the signal again, handled at the next instruction boundary.
+        signal.pthread_kill(threading.main_thread().ident, signum)
+        return
+    _sigterm_seen = True
+    raise SystemExit(128 + signum)
 
 
 def _forward_sigterm_to_main_thread():
