@@ -158,26 +158,34 @@ def test_a_pool_worker_blocked_on_a_lock_ends_on_a_sigterm_taken_by_another_thre
         proc.wait()
 
 
-def test_a_pool_workers_sigterm_never_raises_inside_a_locks_enter_or_exit(monkeypatch):
+def test_a_pool_workers_sigterm_inside_a_locks_enter_or_exit_leaves_the_lock_free(monkeypatch):
     """multiprocessing's Lock.__enter__/__exit__ are Python around the C acquire/release, so a SystemExit raised in
-    them leaves the lock taken (the result queue's, shared with the parent: Pool.terminate() then hangs). There
-    the handler sends the signal again, to be handled at the next instruction boundary; anywhere else it raises,
-    once."""
+    them can leave the lock taken (the result queue's, shared with the parent: Pool.terminate() then hangs).
+    Handled there with the lock taken by this thread, the SIGTERM releases it before it raises; a lock this
+    thread does not hold is left alone; a second SIGTERM does nothing."""
     import multiprocessing.synchronize
-    import threading
 
-    sent = []
-    monkeypatch.setattr(experiment.signal, "pthread_kill", lambda thread, signum: sent.append((thread, signum)))
+    def frame_of(method, lock):
+        return type("Frame", (), {"f_code": method.__code__, "f_locals": {"self": lock}})
+
+    enter, exit_ = multiprocessing.synchronize.SemLock.__enter__, multiprocessing.synchronize.SemLock.__exit__
+    for method in (enter, exit_):
+        monkeypatch.setattr(experiment, "_sigterm_seen", False)
+        lock = multiprocessing.Lock()
+        lock.acquire()  # as at the acquire's return in __enter__, or before the release in __exit__
+        with pytest.raises(SystemExit) as stopped:
+            experiment._exit_on_sigterm(signal.SIGTERM, frame_of(method, lock))
+        assert stopped.value.code == 128 + signal.SIGTERM
+        assert lock.acquire(block=False)  # released
+        lock.release()
     monkeypatch.setattr(experiment, "_sigterm_seen", False)
-    for method in (multiprocessing.synchronize.SemLock.__enter__, multiprocessing.synchronize.SemLock.__exit__):
-        frame = type("Frame", (), {"f_code": method.__code__})
-        experiment._exit_on_sigterm(signal.SIGTERM, frame)
-    assert sent == [(threading.main_thread().ident, signal.SIGTERM)] * 2 and not experiment._sigterm_seen
-    with pytest.raises(SystemExit) as stopped:
-        experiment._exit_on_sigterm(signal.SIGTERM, sys._getframe())
-    assert stopped.value.code == 128 + signal.SIGTERM and experiment._sigterm_seen
-    experiment._exit_on_sigterm(signal.SIGTERM, sys._getframe())  # the forwarded copy: nothing more
-    assert len(sent) == 2
+    held_elsewhere = multiprocessing.Lock()
+    taken = held_elsewhere.acquire(block=False)  # taken, but as if by another process: not ours
+    held_elsewhere._semlock._after_fork()  # forgets this thread's ownership (count 0), the semaphore stays taken
+    with pytest.raises(SystemExit):
+        experiment._exit_on_sigterm(signal.SIGTERM, frame_of(enter, held_elsewhere))
+    assert taken and not held_elsewhere.acquire(block=False)  # still taken: not released by us
+    experiment._exit_on_sigterm(signal.SIGTERM, sys._getframe())  # a second SIGTERM: nothing
 
 
 def test_ctrl_c_keeps_finished_trials(tmp_path):

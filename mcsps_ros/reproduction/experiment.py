@@ -401,11 +401,11 @@ def _exit_on_sigterm(signum, frame):
     global _sigterm_seen
     if _sigterm_seen:
         return
-    if frame is not None and frame.f_code in _LOCK_FRAMES:
-        # Not inside the lock's own frames: the signal again, handled at the next instruction boundary.
-        signal.pthread_kill(threading.main_thread().ident, signum)
-        return
     _sigterm_seen = True
+    if frame is not None and frame.f_code in _LOCK_FRAMES:
+        lock = frame.f_locals.get("self")
+        if lock is not None and lock._semlock._is_mine():  # taken by this thread: the with will not release it
+            lock._semlock.release()
     raise SystemExit(128 + signum)
 
 
