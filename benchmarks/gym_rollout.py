@@ -3,8 +3,9 @@
 For each environment with its policy, at several batch sizes (episodes per
 ``rollout`` call, random policies from a seeded generator, one episode each),
 prints the steps per second of :meth:`mcsps_ros.core.gym_problem.GymProblem.rollout`
-and of the loop a user would write with gymnasium's own vector environment:
-``gymnasium.make_vec(ENV_ID, vectorization_mode="sync")``, reset with every
+and of the problem's own vector-environment route (the one a vector entry
+point takes, and the sync path's before it) on
+``gymnasium.make_vec(ENV_ID, vectorization_mode="sync")``: reset with every
 seed, the same policy's actions, a done mask over the next-step autoreset,
 stepped until the batch's longest episode has ended. Both count the same
 episode steps (the returns are checked to be the same bits) and run in this
@@ -33,21 +34,6 @@ ENVIRONMENTS = (("CartPole-v1", "linear"), ("Pendulum-v1", "rbf"))
 BATCHES = (1, 8, 64, 256)
 
 
-def make_vec_loop(problem, env, weights, seeds):
-    """Returns and lengths through ``env`` (``gymnasium.make_vec``, sync), masking each sub-environment after
-    its end."""
-    n = len(seeds)
-    obs, _ = env.reset(seed=list(seeds))
-    alive = np.ones(n, dtype=bool)
-    totals, steps = np.zeros(n), np.zeros(n, dtype=np.int64)
-    while alive.any():
-        obs, rewards, terminated, truncated, _ = env.step(problem.actions(weights, obs))
-        totals[alive] += np.asarray(rewards, dtype=np.float64)[alive]
-        steps[alive] += 1
-        alive &= ~(np.asarray(terminated) | np.asarray(truncated))
-    return totals, steps
-
-
 def measure(env_id, family, batch, repeats, seed):
     """One row: steps/s of the rollout and of the make_vec loop over ``repeats`` batches of ``batch`` episodes."""
     with GymProblem(env_id, family=family) as problem:
@@ -60,8 +46,9 @@ def measure(env_id, family, batch, repeats, seed):
         env = gymnasium.make_vec(env_id, num_envs=batch, vectorization_mode="sync")  # made once, as ours
         try:
             start = time.perf_counter()
-            theirs = [make_vec_loop(problem, env, problem.weights(params[r]),
-                                    [reset_seed(seed, e) for e in range(r * batch, (r + 1) * batch)])
+            # The route of the vector entry point, on a sync vector environment: the loop before the sync path.
+            theirs = [problem._play_vector_env(env, problem.weights(params[r]),
+                                               [reset_seed(seed, e) for e in range(r * batch, (r + 1) * batch)])
                       for r in range(repeats)]
             theirs_seconds = time.perf_counter() - start
         finally:

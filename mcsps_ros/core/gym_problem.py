@@ -328,8 +328,12 @@ class GymProblem(Problem):
         """Returns and lengths of ``len(seeds)`` episodes side by side, episode i from ``seeds[i]``."""
         if self.vectorization == "sync":
             return self._play_single_envs(weights, seeds)
+        return self._play_vector_env(self._vector_env(len(seeds)), weights, seeds)
+
+    def _play_vector_env(self, env, weights, seeds):
+        """:meth:`_play` on ``env``, a gymnasium vector environment of ``len(seeds)`` sub-environments, its
+        next-step autoreset masked (every sub-environment steps until the batch's longest episode has ended)."""
         n = len(seeds)
-        env = self._vector_env(n)
         obs, _ = env.reset(seed=list(seeds))
         alive = np.ones(n, dtype=bool)
         totals = np.zeros(n)
